@@ -1,0 +1,57 @@
+# Primary config of every rfmpose task. Each group below has one file per option, named after
+# the registered component it selects (configs/<group>/<name>.yaml).
+defaults:
+  - data: synth
+  - encoder: pointnet
+  - pose: rot6d
+  - integrator: euler
+  - ranker: auto
+  - aggregator: markley
+  - trainer: cpu
+  - stage: fm
+  - debug: null
+  - experiment: null
+  - _self_
+
+# Filled in by the CLI: the subcommand being run.
+task: fit
+seed: 0
+# Run folder; null = <output_root>/<task>/<timestamp>, made by the CLI.
+run_dir: null
+output_root: outputs
+# A checkpoint to evaluate, track or predict with; baseline:centroid names the trivial baseline.
+ckpt: null
+# An FM checkpoint that initialises the PPO stage.
+init_from: null
+
+# Inference settings shared by validation, eval, predict and track.
+sampling:
+  num_candidates: 50   # K
+  steps: 20            # H
+  keep_ratio: 0.6      # ρ of the ranker
+
+# rfmpose track: sequence folder and tracking settings.
+track:
+  seq: null
+  init: gt_noise       # gt_noise (CAPTRA protocol) | detect (full single-frame estimate)
+  start_time: 0.7      # t0 of the warm-started flow
+  num_candidates: 10
+  min_points: 50
+
+# rfmpose predict: filled from its --flags.
+predict:
+  ckpt: null
+  input: null
+  category: null
+  depth: null
+  mask: null
+  intrinsics: null
+  output: null
+
+# rfmpose eval: which split, where, and which tables.
+eval:
+  split: test        # test | val
+  device: cpu
+  max_batches: null
+  map: true          # NOCS-style mAP
+  strict: false      # < instead of <= (Omni6DPose's convention)

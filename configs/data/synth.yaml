@@ -1,0 +1,34 @@
+# The embedded synthetic NOCS world (default data). `rfmpose data synth` writes it; fitting
+# generates it first if `root` has no world.json. Generator parameters: rfmpose.data.synth.
+name: synth
+root: ${oc.env:RFMPOSE_DATA,data_cache}/synth/default
+num_points: 512          # CPU default; the protocol's 1024 for comparisons with papers
+batch_size: 32
+num_workers: 0
+val_split: test          # shapes unseen in training
+cache_points: 2048       # points kept per crop in the crop cache
+min_points: 50           # fewer points: instance skipped (and counted)
+seed: 0
+augment:
+  enabled: true
+  rot_deg: 15.0          # rotation perturbation about the object origin (max angle)
+  scale_range: [0.8, 1.2]  # per-axis box scaling in the object frame
+  jitter_std: 0.002      # metres
+  jitter_clip: 0.005
+  shift_std: 0.0
+  prob: 1.0
+world:
+  train_scenes: 150
+  test_scenes: 50
+  seq_count: 2
+  seq_frames: 120
+  objects_per_scene: [4, 6]
+  seed: 0
+  frames_per_scene: 4
+  test_frames_per_scene: 2
+  train_shapes: 20       # shape instances per category (train and test are disjoint)
+  test_shapes: 6
+  distractors: [1, 2]
+  color: false           # also write shaded NNNN_color.png files
+  noise: true
+  overwrite: false

@@ -1,0 +1,2 @@
+name: midpoint
+steps: ${sampling.steps}

@@ -1,0 +1,2 @@
+name: axis_angle
+translation_scale: 0.1

@@ -1,0 +1,2 @@
+name: quaternion
+translation_scale: 0.1

@@ -1,0 +1,2 @@
+name: rot6d
+translation_scale: 0.1

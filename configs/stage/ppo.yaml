@@ -1,0 +1,31 @@
+# @package _global_
+# Stage 2: PPO refinement of a stage-1 checkpoint (rfmpose.training.ppo.PPOModule).
+#   rfmpose fit stage=ppo init_from=outputs/fit/<run>/checkpoints/last.ckpt
+# One training step is one PPO update on a batch of objects (data.batch_size of them).
+stage:
+  name: ppo
+ppo:
+  sigma: 0.2                 # std of the Gaussian actions (fixed)
+  rollout_steps: ${sampling.steps}  # H of the rollouts (the same H as at inference)
+  rollouts_per_object: 8     # K' trajectories per object and update
+  ppo_epochs: 5              # passes over each rollout
+  minibatch_size: 1024       # transitions per gradient step
+  clip_range: 0.1            # epsilon of the clipped surrogate (log-probs are means over dims)
+  gae_lambda: 0.95           # GAE lambda, gamma = 1
+  target_kl: 0.02            # approximate-KL early stop of an update (0: off)
+  actor_lr: 3.0e-5
+  critic_lr: 1.0e-3
+  critic_warmup_updates: 10  # updates in which only the critic learns
+  anchor_coef: 0.1           # penalty towards the frozen stage-1 policy's mean action
+  value_target: return       # return (A + V_old) | advantage (the paper's form)
+  value_coef: 1.0
+  tau_rot_deg: 5.0           # tau_R of the rotation reward
+  tau_trans_cm: 2.0          # tau_T of the translation reward
+  reward_bonus: 1.0          # b, added inside the threshold
+  train_encoder: false       # fine-tune the point encoder too (slow on a CPU)
+  actor_clip_grad_norm: 1.0
+  critic_clip_grad_norm: 1.0
+  critic_hidden_dim: 256
+  max_ratio: 100.0           # numerical guard: stop if a ratio exceeds this
+trainer:
+  max_epochs: 10

@@ -1,0 +1,7 @@
+# One CUDA GPU.
+defaults:
+  - cpu
+  - _self_
+accelerator: gpu
+devices: 1
+precision: 32-true

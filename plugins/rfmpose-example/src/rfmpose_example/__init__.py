@@ -1,0 +1,1 @@
+"""An example rfmpose plugin: copy this folder to start your own."""

@@ -1,0 +1,1 @@
+"""Hydra configs of the example plugin, added to rfmpose's search path."""

@@ -1,0 +1,2 @@
+name: trimmed_markley
+trim: 0.2

@@ -1,0 +1,7 @@
+"""``python -m rfmpose`` is the ``rfmpose`` command."""
+
+import sys
+
+from rfmpose.cli import main
+
+sys.exit(main())

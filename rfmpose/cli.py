@@ -1,0 +1,295 @@
+"""The ``rfmpose`` command line.
+
+``rfmpose <task> [options] [key=value ...]``: the task picks what to run, the ``key=value``
+arguments are Hydra overrides of the config tree in ``configs/`` (``stage=ppo``,
+``encoder=pointnet2``, ``trainer.max_epochs=3``, ...). This module imports nothing heavy at
+the top, so that ``rfmpose --help`` answers at once; each task imports what it needs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from dataclasses import dataclass
+from typing import Sequence
+
+#: Environment variable holding the run folder, so DDP children re-launched from ``sys.argv``
+#: write into the parent's folder instead of making a new one.
+RUN_DIR_ENV = "RFMPOSE_RUN_DIR"
+
+OVERRIDES_HELP = (
+    "Hydra overrides, e.g. stage=ppo encoder=pointnet2 trainer=gpu trainer.max_epochs=5 "
+    "data.root=/data/nocs. Groups: stage, data, encoder, pose, integrator, ranker, aggregator, "
+    "trainer, debug, experiment. Add --cfg to print the composed config and exit."
+)
+
+
+@dataclass(frozen=True)
+class Task:
+    """A subcommand: its one-line summary, longer help and the module whose ``run`` it calls."""
+
+    summary: str
+    description: str
+    module: str
+    hydra: bool = True
+
+
+TASKS: dict[str, Task] = {
+    "fit": Task(
+        "train a model (stage=fm: flow-matching pretraining; stage=ppo: PPO refinement)",
+        "Train with Lightning. `rfmpose fit stage=fm` pretrains the flow on the default "
+        "synthetic world; `rfmpose fit stage=ppo init_from=RUN/checkpoints/last.ckpt` refines "
+        "it with PPO. Checkpoints, logs and the config go into the run folder.",
+        "rfmpose.tasks.fit",
+    ),
+    "eval": Task(
+        "evaluate a checkpoint on a test split with the NOCS metrics",
+        "Run `ckpt=PATH` (or ckpt=baseline:centroid) on the test split of `data=...` and "
+        "write metrics.json and predictions.jsonl into the run folder.",
+        "rfmpose.tasks.eval",
+    ),
+    "track": Task(
+        "track object poses through a sequence of frames",
+        "Follow every instance of a REAL275-layout scene folder or a synthetic sequence, "
+        "seeding each frame with the previous estimate. --seq PATH is the sequence.",
+        "rfmpose.tasks.track",
+    ),
+    "predict": Task(
+        "estimate poses of point clouds from a file",
+        "Estimate the pose of objects in an .npz/.npy/.ply file (or a depth image + mask) and "
+        "write them as JSON.",
+        "rfmpose.tasks.predict",
+    ),
+    "data": Task(
+        "make or inspect data sets (data synth: generate the synthetic world; data info)",
+        "`rfmpose data synth [data.root=DIR data.world.train_scenes=N ...]` renders the "
+        "synthetic NOCS world; `rfmpose data info [data=nocs data.root=DIR]` counts instances "
+        "per split and category.",
+        "rfmpose.tasks.data",
+    ),
+    "plugins": Task(
+        "list registered components (--check imports every plugin)",
+        "List every registered component: kind, name, aliases and origin (built-in or the "
+        "plugin's distribution and version). --check imports each plugin and reports failures.",
+        "rfmpose.tasks.plugins",
+        hydra=False,
+    ),
+}
+
+DATA_ACTIONS = ("synth", "info")
+
+
+def _version() -> str:
+    from rfmpose import __version__
+
+    return __version__
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    lines = [f"  {name:<9}{task.summary}" for name, task in TASKS.items()]
+    parser = argparse.ArgumentParser(
+        prog="rfmpose",
+        description="Category-level 6D object pose estimation and tracking with RFM-Pose.",
+        epilog="tasks:\n" + "\n".join(lines) + "\n\nRun `rfmpose TASK --help` for a task's options.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"rfmpose {_version()}")
+    parser.add_argument("task", nargs="?", choices=list(TASKS), metavar="TASK", help="the task to run")
+    return parser
+
+
+def _task_parser(name: str) -> argparse.ArgumentParser:
+    task = TASKS[name]
+    parser = argparse.ArgumentParser(prog=f"rfmpose {name}", description=task.description)
+    if name == "data":
+        parser.add_argument("action", choices=DATA_ACTIONS, help="synth: generate; info: count")
+    if name == "track":
+        parser.add_argument("--seq", help="sequence folder (REAL275 test scene or synthetic)")
+    if name == "plugins":
+        parser.add_argument("--check", action="store_true", help="import every plugin")
+        parser.add_argument("--kind", help="only this component kind")
+        return parser
+    if name == "predict":
+        parser.add_argument("--ckpt", help="checkpoint (default: the bundled model)")
+        parser.add_argument("--input", help=".npz with points (M,N,3) and category (M,), or .npy/.ply")
+        parser.add_argument("--category", help="category of a single .npy/.ply cloud")
+        parser.add_argument("--depth", help="depth image (uint16 mm PNG)")
+        parser.add_argument("--mask", help="instance mask PNG")
+        parser.add_argument("--intrinsics", help="fx,fy,cx,cy or a .txt/.json file")
+        parser.add_argument("--output", help="output JSON file")
+    parser.add_argument("--cfg", action="store_true", help="print the composed config and exit")
+    parser.add_argument("--verbose", action="store_true", help="full stack traces on errors")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help=OVERRIDES_HELP)
+    return parser
+
+
+def config_dir() -> str:
+    """Absolute path of the config tree, from the installed package or the source checkout."""
+    try:
+        from importlib.resources import files
+
+        path = files("rfmpose.configs")
+        if (path / "config.yaml").is_file():
+            return str(path)
+    except ModuleNotFoundError:
+        pass
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return os.path.join(here, "configs")
+
+
+def plugin_search_path() -> list[str]:
+    """Hydra search-path entries (``pkg://...``) of plugins' ``rfmpose.configs`` entry points."""
+    from importlib import metadata
+
+    from rfmpose.registry import CONFIG_ENTRY_POINT_GROUP
+
+    return [f"pkg://{ep.value}" for ep in metadata.entry_points(group=CONFIG_ENTRY_POINT_GROUP)]
+
+
+def compose_config(task: str, overrides: Sequence[str] = ()):
+    """Compose the config of ``task`` with Hydra overrides, plugins' config packages included.
+
+    Args:
+        task: Task name, stored as ``cfg.task``.
+        overrides: Hydra overrides.
+
+    Returns:
+        (DictConfig): The composed config (not yet resolved).
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    extra = list(overrides)
+    search = plugin_search_path()
+    if search:
+        extra.append("hydra.searchpath=[" + ",".join(search) + "]")
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3", job_name=task):
+        cfg = compose(config_name="config", overrides=[f"task={task}", *extra])
+    return cfg
+
+
+def make_run_dir(cfg) -> str:
+    """Create the run folder of ``cfg`` (reusing the parent's under DDP) and store it in cfg."""
+    from datetime import datetime
+
+    run_dir = cfg.get("run_dir") or os.environ.get(RUN_DIR_ENV)
+    if not run_dir:
+        stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+        base = os.path.join(str(cfg.output_root), str(cfg.task), stamp)
+        run_dir, n = base, 1
+        while os.path.exists(run_dir):
+            run_dir, n = f"{base}_{n}", n + 1
+    run_dir = os.path.abspath(str(run_dir))
+    os.makedirs(run_dir, exist_ok=True)
+    os.environ[RUN_DIR_ENV] = run_dir
+    cfg.run_dir = run_dir
+    return run_dir
+
+
+def _hydra_errors() -> tuple[type[BaseException], ...]:
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    return (HydraException, OmegaConfBaseException)
+
+
+def _one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line, keeping Hydra's list of available options."""
+    lines = [line.strip() for line in (str(exc).strip() or type(exc).__name__).splitlines()]
+    first = lines[0]
+    if "Available options in" in str(exc):
+        start = next(i for i, line in enumerate(lines) if line.startswith("Available options in"))
+        options = []
+        for line in lines[start + 1 :]:
+            if not line or line.startswith("Config search path"):
+                break
+            options.append(line)
+        return f"{first}; available: {', '.join(options)}"
+    if len(lines) > 1 and lines[1].startswith("To append"):
+        return f"{first} {lines[1]}"
+    return first
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``rfmpose`` command line; returns the exit code.
+
+    Args:
+        argv: Arguments without the program name (``sys.argv[1:]`` by default).
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        _top_parser().print_help()
+        return 0
+    if args[0] == "--version":
+        print(f"rfmpose {_version()}")
+        return 0
+    name = args[0]
+    if name not in TASKS:
+        close = [t for t in TASKS if t.startswith(name[:2])]
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        print(f"rfmpose: error: unknown task {name!r}{hint}; tasks: {', '.join(TASKS)}", file=sys.stderr)
+        return 2
+    parser = _task_parser(name)
+    try:
+        opts = parser.parse_args(args[1:])
+    except SystemExit as exc:  # --help or a usage error, already printed by argparse
+        return int(exc.code or 0)
+    verbose = bool(getattr(opts, "verbose", False)) or os.environ.get("HYDRA_FULL_ERROR") == "1"
+    try:
+        return _run(name, opts)
+    except KeyboardInterrupt:
+        print("rfmpose: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if verbose or not _is_user_facing(exc):
+            raise
+        print(f"rfmpose {name}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+
+
+def _is_user_facing(exc: BaseException) -> bool:
+    from rfmpose.errors import UserError
+    from rfmpose.registry import RegistryError
+
+    return isinstance(exc, (UserError, RegistryError, *_hydra_errors()))
+
+
+def _run(name: str, opts: argparse.Namespace) -> int:
+    import importlib
+
+    task = TASKS[name]
+    module = importlib.import_module(task.module)
+    if not task.hydra:
+        return int(module.main(opts))
+    overrides = list(opts.overrides)
+    if name == "track" and opts.seq:
+        overrides.append(f"track.seq={_quote(opts.seq)}")
+    if name == "data":
+        overrides.append(f"+data_action={opts.action}")
+    if name == "predict":
+        overrides += [
+            f"predict.{key}={_quote(value)}"
+            for key in ("ckpt", "input", "category", "depth", "mask", "intrinsics", "output")
+            if (value := getattr(opts, key)) is not None
+        ]
+    cfg = compose_config(name, overrides)
+    if opts.cfg:
+        from omegaconf import OmegaConf
+
+        print(OmegaConf.to_yaml(cfg))
+        return 0
+    if name in ("fit", "eval", "track"):
+        make_run_dir(cfg)
+    return int(module.run(cfg) or 0)
+
+
+def _quote(value: str) -> str:
+    """Quote a path for a Hydra override so that ``=``, spaces and commas survive."""
+    escaped = str(value).replace("\\", "\\\\").replace("'", "\\'")
+    return f"'{escaped}'"
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""Registered data modules (registry kind ``datamodule``): ``synth``, ``nocs``, ``omni6dpose``.
+
+Constructor keyword arguments are the keys of ``configs/data/<name>.yaml`` (minus ``name``).
+Every loader yields batches of the object samples of ``docs/developer/contracts.md``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+from torch.utils.data import ConcatDataset, DataLoader
+
+from rfmpose.data.augment import build_augment
+from rfmpose.data.nocs import ObjectDataset, build_cropset
+from rfmpose.errors import UserError
+from rfmpose.registry import register
+
+
+def _nonempty(cs, path) -> None:
+    if len(cs) == 0:
+        raise UserError(f"{path}: no object crops with at least the minimum number of points "
+                        f"({cs.frames} frames read, {cs.skipped} instances too small)")
+
+
+def _plain(x: Any) -> Any:
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(x, (DictConfig, ListConfig)):
+            return OmegaConf.to_container(x, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    return x
+
+
+class _ObjectDataModule(L.LightningDataModule):
+    """Common loaders over train/val/test datasets set by ``setup``."""
+
+    def __init__(self, num_points: int, batch_size: int, num_workers: int,
+                 augment: dict | None, seed: int = 0) -> None:
+        super().__init__()
+        if int(num_points) < 1:
+            raise UserError(f"data.num_points={num_points}; expected a positive integer")
+        self.num_points, self.batch_size = int(num_points), int(batch_size)
+        self.num_workers, self.seed = int(num_workers), int(seed)
+        self.augment = build_augment(_plain(augment))
+        self.train_set = self.val_set = self.test_set = None
+
+    def _loader(self, ds, shuffle: bool) -> DataLoader:
+        return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle,
+                          num_workers=self.num_workers, drop_last=False,
+                          persistent_workers=self.num_workers > 0)
+
+    def train_dataloader(self) -> DataLoader:
+        if self.train_set is None:
+            self.setup("fit")
+        return self._loader(self.train_set, True)
+
+    def val_dataloader(self) -> DataLoader:
+        if self.val_set is None:
+            self.setup("validate")
+        return self._loader(self.val_set, False)
+
+    def test_dataloader(self) -> DataLoader:
+        if self.test_set is None:
+            self.setup("test")
+        return self._loader(self.test_set, False)
+
+
+@register("datamodule", "synth")
+class SynthDataModule(_ObjectDataModule):
+    """The synthetic world (the default): ``prepare_data`` generates it under ``root`` if missing.
+
+    Args:
+        root: World folder (holds ``world.json``).
+        num_points: Points per object sample.
+        batch_size: Batch size of every loader.
+        num_workers: DataLoader workers.
+        augment: Augmentation options (``rfmpose.data.augment.Augment``), training only.
+        world: Generator parameters (``rfmpose.data.synth.generate_world``).
+        val_split: Split used for validation (the test split: shapes unseen in training).
+        cache_points: Points kept per crop in the crop cache.
+        min_points: Instances with fewer points are skipped (and counted).
+        seed: Seed of evaluation point sampling.
+    """
+
+    def __init__(self, root: str = "data_cache/synth/default", num_points: int = 512,
+                 batch_size: int = 32, num_workers: int = 0, augment: dict | None = None,
+                 world: dict | None = None, val_split: str = "test", cache_points: int = 2048,
+                 min_points: int = 50, seed: int = 0) -> None:
+        super().__init__(num_points, batch_size, num_workers, augment, seed)
+        self.root = Path(str(root))
+        self.world = dict(_plain(world) or {})
+        self.val_split, self.cache_points, self.min_points = val_split, int(cache_points), int(min_points)
+
+    def prepare_data(self) -> None:
+        if (self.root / "world.json").exists():
+            return
+        from rfmpose.data.synth import generate_world
+
+        generate_world(self.root, **self.world)
+
+    def _split(self, split: str, train: bool) -> ObjectDataset:
+        cs = build_cropset(self.root / split, "synth", self.min_points, self.cache_points,
+                           cache_dir=self.root / "cache", seed=self.seed)
+        _nonempty(cs, self.root / split)
+        return ObjectDataset(cs, self.num_points, self.augment if train else None, train, self.seed)
+
+    def setup(self, stage: str | None = None) -> None:
+        if not (self.root / "world.json").exists():
+            import torch.distributed as dist
+
+            if dist.is_available() and dist.is_initialized():  # never generate on every rank
+                raise UserError(f"no synthetic world at {self.root}; run `rfmpose data synth "
+                                f"data.root={self.root}` first")
+            self.prepare_data()
+        if stage in (None, "fit") and self.train_set is None:
+            self.train_set = self._split("train", True)
+        if stage in (None, "fit", "validate") and self.val_set is None:
+            self.val_set = self._split(self.val_split, False)
+        if stage in (None, "test", "predict") and self.test_set is None:
+            self.test_set = self._split("test", False)
+
+
+@register("datamodule", "nocs")
+class NocsDataModule(_ObjectDataModule):
+    """CAMERA25 + REAL275 in the SPD layout under a user's ``root``.
+
+    Args:
+        root: Folder holding ``CAMERA/`` and ``Real/`` (and optionally ``obj_models/``).
+        num_points: Points per object sample (1024 in the protocol).
+        batch_size: Batch size of every loader.
+        num_workers: DataLoader workers.
+        augment: Augmentation options (``rfmpose.data.augment.Augment``), training only.
+        train_splits: Split folders (relative to ``root``) concatenated for training.
+        val_split: Split folder for validation.
+        test_split: Split folder for testing.
+        detections: Folder of Mask R-CNN ``results_*.pkl`` for the test split (None = GT masks).
+        mug_meta: SPD's ``mug_meta.pkl`` (None = ``root/obj_models/mug_meta.pkl`` if present) to
+            move mug origins back to the bounding-box centre.
+        cache_dir: Crop cache (None = ``root/cache``).
+        cache_points: Points kept per crop in the crop cache.
+        min_points: Instances with fewer points are skipped (and counted).
+        seed: Seed of evaluation point sampling.
+    """
+
+    def __init__(self, root: str = "data/NOCS", num_points: int = 1024, batch_size: int = 32,
+                 num_workers: int = 2, augment: dict | None = None,
+                 train_splits: tuple[str, ...] | list[str] = ("CAMERA/train", "Real/train"),
+                 val_split: str = "Real/test", test_split: str = "Real/test",
+                 detections: str | None = None, mug_meta: str | None = None,
+                 cache_dir: str | None = None, cache_points: int = 2048, min_points: int = 50,
+                 seed: int = 0) -> None:
+        super().__init__(num_points, batch_size, num_workers, augment, seed)
+        self.root = Path(str(root))
+        self.train_splits, self.val_split, self.test_split = list(train_splits), val_split, test_split
+        self.detections = detections
+        mm = mug_meta if mug_meta is not None else self.root / "obj_models" / "mug_meta.pkl"
+        self.mug_meta = mm if Path(mm).exists() or mug_meta is not None else None
+        self.cache_dir = Path(cache_dir) if cache_dir else self.root / "cache"
+        self.cache_points, self.min_points = int(cache_points), int(min_points)
+
+    def _split(self, split: str, train: bool, detections: str | None = None) -> ObjectDataset:
+        path = self.root / split
+        if not path.is_dir():
+            raise UserError(f"NOCS split folder {path} not found; expected data.root to hold "
+                            "CAMERA/{train,val} and Real/{train,test} in the SPD layout")
+        cs = build_cropset(path, None, self.min_points, self.cache_points, detections,
+                           self.mug_meta, self.cache_dir, self.seed)
+        _nonempty(cs, path)
+        return ObjectDataset(cs, self.num_points, self.augment if train else None, train, self.seed)
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit") and self.train_set is None:
+            sets = [self._split(s, True) for s in self.train_splits]
+            self.train_set = sets[0] if len(sets) == 1 else ConcatDataset(sets)
+        if stage in (None, "fit", "validate") and self.val_set is None:
+            self.val_set = self._split(self.val_split, False)
+        if stage in (None, "test", "predict") and self.test_set is None:
+            self.test_set = self._split(self.test_split, False, self.detections)
+
+
+@register("datamodule", "omni6dpose")
+class Omni6DPoseDataModule(_ObjectDataModule):
+    """Omni6DPose: SOPE (simulated) for training, ROPE (real) for testing.
+
+    Args:
+        root: Folder holding ``SOPE/`` and ``ROPE/`` (and ``Meta/obj_meta.json``).
+        num_points: Points per object sample.
+        batch_size: Batch size of every loader.
+        num_workers: DataLoader workers.
+        augment: Augmentation options (``rfmpose.data.augment.Augment``), training only.
+        train_split: Training folder, relative to ``root``.
+        val_split: Validation folder, relative to ``root``.
+        test_split: Test folder, relative to ``root``.
+        obj_meta: Object meta file with the symmetry labels (None = ``root/Meta/obj_meta.json``
+            and ``root/Meta/real_obj_meta.json``, merged, those that exist).
+        cache_dir: Crop cache (None = ``root/cache``).
+        cache_points: Points kept per crop in the crop cache.
+        min_points: Instances with fewer points are skipped (and counted).
+        seed: Seed of evaluation point sampling.
+    """
+
+    def __init__(self, root: str = "data/Omni6DPose", num_points: int = 1024,
+                 batch_size: int = 32, num_workers: int = 2, augment: dict | None = None,
+                 train_split: str = "SOPE", val_split: str = "ROPE", test_split: str = "ROPE",
+                 obj_meta: str | None = None, cache_dir: str | None = None,
+                 cache_points: int = 2048, min_points: int = 50, seed: int = 0) -> None:
+        super().__init__(num_points, batch_size, num_workers, augment, seed)
+        self.root = Path(str(root))
+        self.splits = {"train": train_split, "val": val_split, "test": test_split}
+        self.obj_meta = obj_meta
+        self.cache_dir = Path(cache_dir) if cache_dir else self.root / "cache"
+        self.cache_points, self.min_points = int(cache_points), int(min_points)
+
+    def _split(self, which: str, train: bool):
+        from rfmpose.data.omni6dpose import build_omni_cropset
+
+        meta = self.obj_meta or [self.root / "Meta" / "obj_meta.json",
+                                 self.root / "Meta" / "real_obj_meta.json"]
+        cs = build_omni_cropset(self.root / self.splits[which], meta, self.min_points,
+                                self.cache_points, self.cache_dir, self.seed)
+        _nonempty(cs, self.root / self.splits[which])
+        return ObjectDataset(cs, self.num_points, self.augment if train else None, train, self.seed)
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit") and self.train_set is None:
+            self.train_set = self._split("train", True)
+        if stage in (None, "fit", "validate") and self.val_set is None:
+            self.val_set = self._split("val", False)
+        if stage in (None, "test", "predict") and self.test_set is None:
+            self.test_set = self._split("test", False)
+
+
+__all__ = ["SynthDataModule", "NocsDataModule", "Omni6DPoseDataModule"]

@@ -1,0 +1,107 @@
+"""Ordered per-frame sources for tracking: a REAL275 test scene or a synthetic sequence.
+
+A scene folder (``<root>/Real/test/scene_1`` or a synthetic world's ``<root>/seq/scene_1``)
+yields its frames in order; each frame carries the object samples (the contract's dicts) of the
+instances visible in it with at least ``min_pixels`` mask pixels, keyed by model name (the
+instance's identity across frames; ``model#inst_id`` if a model appears twice in a scene).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from rfmpose.data.nocs import (
+    FIELD_KEYS, MIN_POINTS, crop_frame, detect_kind, read_meta, sample_points, to_sample,
+)
+from rfmpose.errors import UserError
+
+
+@dataclass
+class SequenceFrame:
+    """One frame of a sequence.
+
+    Attributes:
+        index: Position in the sequence (0-based).
+        frame_id: ``Real/test/scene_1/0000``-style id.
+        samples: Object samples keyed by instance key (model name).
+    """
+
+    index: int
+    frame_id: str
+    samples: dict[str, dict[str, Any]]
+
+
+class FrameSource:
+    """Iterate a scene folder frame by frame, in frame-number order.
+
+    Args:
+        scene_dir: The scene folder.
+        num_points: Points per object sample.
+        kind: ``real``, ``camera`` or ``synth`` (detected from the path when None).
+        min_pixels: An instance enters a frame's samples with at least this many mask pixels
+            (CAPTRA's 50).
+        min_points: ... and at least this many valid depth points.
+        seed: Seed of the per-frame point sampling (deterministic).
+    """
+
+    def __init__(self, scene_dir: str | Path, num_points: int = 1024, kind: str | None = None,
+                 min_pixels: int = 50, min_points: int = MIN_POINTS, seed: int = 0) -> None:
+        self.scene_dir = Path(scene_dir)
+        if not self.scene_dir.is_dir():
+            raise UserError(f"sequence folder {self.scene_dir} does not exist")
+        self.prefixes = sorted(p.with_name(p.name[: -len("_meta.txt")])
+                               for p in self.scene_dir.glob("*_meta.txt"))
+        if not self.prefixes:
+            raise UserError(f"no frames (NNNN_meta.txt) in sequence folder {self.scene_dir}")
+        self.kind = kind or detect_kind(self.scene_dir.parent)
+        self.num_points, self.min_pixels, self.min_points = num_points, min_pixels, min_points
+        self.seed = seed
+        self.skipped = 0
+        self._keys = self._instance_keys()
+
+    def _instance_keys(self) -> dict[int, str]:
+        meta = read_meta(f"{self.prefixes[0]}_meta.txt")
+        names = [m for _, _, m in meta]
+        return {i: (m if names.count(m) == 1 else f"{m}#{i}") for i, _, m in meta}
+
+    def instances(self) -> list[str]:
+        """Keys of the scene's instances (from the first frame's meta file)."""
+        return list(self._keys.values())
+
+    def __len__(self) -> int:
+        return len(self.prefixes)
+
+    def __getitem__(self, index: int) -> SequenceFrame:
+        prefix = self.prefixes[index]
+        crops, skipped = crop_frame(prefix, self.kind, self.min_points, None, None, self.min_pixels)
+        self.skipped += skipped
+        samples = {}
+        for c in crops:
+            iid = int(c["instance_id"])
+            key = self._keys.get(iid, f"{c['model']}#{iid}")
+            rng = np.random.default_rng([self.seed, index, iid])
+            crop = {k: c[k] for k in (*FIELD_KEYS, "frame_id")}
+            samples[key] = to_sample(crop, sample_points(c["points"], self.num_points, rng))
+        fid = crops[0]["frame_id"] if crops else f"{self.scene_dir.parent.name}/{self.scene_dir.name}/{prefix.name}"
+        return SequenceFrame(index, fid, samples)
+
+    def __iter__(self) -> Iterator[SequenceFrame]:
+        for i in range(len(self)):
+            yield self[i]
+
+
+def list_sequences(split_dir: str | Path) -> list[Path]:
+    """Scene folders of a split (``Real/test`` or a world's ``seq``), in natural order."""
+    split_dir = Path(split_dir)
+    if not split_dir.is_dir():
+        raise UserError(f"sequence split folder {split_dir} does not exist")
+
+    def key(p: Path):
+        tail = p.name.rsplit("_", 1)[-1]
+        return (int(tail) if tail.isdigit() else 1 << 30, p.name)
+
+    return sorted((p for p in split_dir.iterdir() if p.is_dir() and any(p.glob("*_meta.txt"))), key=key)

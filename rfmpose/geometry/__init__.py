@@ -1,0 +1,1 @@
+"""Geometry core: rotations, pose parameterisations, point clouds and boxes."""

@@ -1,0 +1,108 @@
+"""3D bounding boxes and the 3D IoU of the NOCS evaluation, in CATRE's corrected form.
+
+A box is given by a pose ``(R, t)`` (object → camera, scale removed) and its metric side
+lengths ``size`` in the object frame (NOCS size × scale), so that its corners are
+``R · (±size/2) + t``. That is the same box as NOCS's ``sRT`` applied to ``±nocs_size/2``.
+
+The IoU is that of the two *axis-aligned boxes in the camera frame* around the transformed
+corners. The NOCS/SPD code takes the min/max of the corners over the wrong axis; CATRE's fix,
+reproduced here, takes it per camera axis over the 8 corners. For y-symmetric objects the
+prediction is rotated about its own y axis in ``steps`` steps of ``360°/steps`` (NOCS: 20 × 18°)
+and the best IoU is kept.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from rfmpose.geometry.rotations import rotation_about_y
+
+#: Signs of the 8 corners of a box centred at the origin, ``(8, 3)``.
+_CORNER_SIGNS = (
+    (1, 1, 1),
+    (1, 1, -1),
+    (-1, 1, 1),
+    (-1, 1, -1),
+    (1, -1, 1),
+    (1, -1, -1),
+    (-1, -1, 1),
+    (-1, -1, -1),
+)
+
+
+def box_corners(size: Tensor) -> Tensor:
+    """The 8 corners ``±size/2`` of boxes centred at the origin, ``(..., 8, 3)``."""
+    signs = torch.tensor(_CORNER_SIGNS, dtype=size.dtype, device=size.device)
+    return signs * (size[..., None, :] / 2.0)
+
+
+def transformed_corners(rot: Tensor, trans: Tensor, size: Tensor) -> Tensor:
+    """Corners ``R · (±size/2) + t`` in the camera frame, ``(..., 8, 3)``."""
+    corners = box_corners(size)
+    return torch.einsum("...ij,...kj->...ki", rot, corners) + trans[..., None, :]
+
+
+def camera_aabb(rot: Tensor, trans: Tensor, size: Tensor) -> tuple[Tensor, Tensor]:
+    """Min and max corners ``(..., 3)`` of the camera-frame axis-aligned box around a posed box."""
+    corners = transformed_corners(rot, trans, size)
+    return corners.amin(dim=-2), corners.amax(dim=-2)
+
+
+def aabb_iou(min_a: Tensor, max_a: Tensor, min_b: Tensor, max_b: Tensor) -> Tensor:
+    """IoU of axis-aligned boxes given by their min and max corners ``(..., 3)``."""
+    lo = torch.maximum(min_a, min_b)
+    hi = torch.minimum(max_a, max_b)
+    inter = (hi - lo).clamp_min(0.0).prod(dim=-1)
+    vol_a = (max_a - min_a).prod(dim=-1)
+    vol_b = (max_b - min_b).prod(dim=-1)
+    union = vol_a + vol_b - inter
+    return torch.where(union > 0, inter / union.clamp_min(1e-30), torch.zeros_like(inter))
+
+
+def iou_3d(
+    rot_pred: Tensor,
+    trans_pred: Tensor,
+    size_pred: Tensor,
+    rot_gt: Tensor,
+    trans_gt: Tensor,
+    size_gt: Tensor,
+    symmetric: Tensor | bool = False,
+    steps: int = 20,
+) -> Tensor:
+    """3D IoU of predicted and ground-truth boxes (CATRE's corrected NOCS IoU).
+
+    Args:
+        rot_pred: ``(..., 3, 3)`` predicted rotations (scale removed).
+        trans_pred: ``(..., 3)`` predicted translations, metres.
+        size_pred: ``(..., 3)`` predicted metric box sizes.
+        rot_gt: ``(..., 3, 3)`` ground-truth rotations.
+        trans_gt: ``(..., 3)`` ground-truth translations.
+        size_gt: ``(..., 3)`` ground-truth metric box sizes.
+        symmetric: bool or bool tensor broadcastable to the batch shape; where True the
+            prediction is also rotated about its y axis by ``k · 360°/steps``, ``k < steps``,
+            and the best IoU is kept (the ground-truth class and handle flag decide it).
+        steps: Number of rotations tried for symmetric objects (NOCS: 20).
+
+    Returns:
+        ``(...)`` IoU in ``[0, 1]``.
+    """
+    gt_min, gt_max = camera_aabb(rot_gt, trans_gt, size_gt)
+    pr_min, pr_max = camera_aabb(rot_pred, trans_pred, size_pred)
+    plain = aabb_iou(pr_min, pr_max, gt_min, gt_max)
+    if isinstance(symmetric, bool) and not symmetric:
+        return plain
+    angles = torch.arange(steps, dtype=rot_pred.dtype, device=rot_pred.device) * (
+        2.0 * math.pi / steps
+    )
+    ry = rotation_about_y(angles)  # (steps, 3, 3)
+    # Rotate about the object's own y axis: R · Ry(k·Δ), as NOCS does with RT_1 @ Ry.
+    rots = rot_pred[..., None, :, :] @ ry
+    k_min, k_max = camera_aabb(rots, trans_pred[..., None, :], size_pred[..., None, :])
+    best = aabb_iou(k_min, k_max, gt_min[..., None, :], gt_max[..., None, :]).amax(dim=-1)
+    if isinstance(symmetric, bool):
+        return best
+    sym = torch.as_tensor(symmetric, device=plain.device).bool()
+    return torch.where(sym, best, plain)

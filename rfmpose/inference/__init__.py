@@ -1,0 +1,1 @@
+"""Inference: rankers and aggregators of candidate poses, estimators and checkpoint loading."""

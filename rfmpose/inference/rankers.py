@@ -1,0 +1,145 @@
+"""Rankers: choose which of K candidate poses go into the average.
+
+A ranker maps per-candidate scores to 0/1 keep-weights, for rotation and translation
+independently (the paper ranks rotations by V_rot and translations by V_trans). Interface::
+
+    rot_keep, trans_keep = ranker(rot_scores, trans_scores, keep_ratio=0.6)
+
+``rot_scores`` and ``trans_scores`` are ``(B, K)``; higher is better. A ranker that needs no
+scores ignores them (they may be None; ``num_candidates`` and ``batch_size`` then give the
+shape). The returned weights are ``(B, K)`` floats in {0, 1} with exactly
+``keep_count(K, keep_ratio)`` ones per row (all K for ``none``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from rfmpose.registry import register
+
+
+def keep_count(num_candidates: int, keep_ratio: float) -> int:
+    """How many of ``num_candidates`` a keep-ratio keeps: ``ceil(ρ·K)``, at least 1.
+
+    Raises:
+        ValueError: If ``keep_ratio`` is not in (0, 1].
+    """
+    if not 0.0 < keep_ratio <= 1.0:
+        raise ValueError(f"keep_ratio must be in (0, 1], got {keep_ratio}")
+    return max(1, min(num_candidates, math.ceil(keep_ratio * num_candidates - 1e-9)))
+
+
+def top_k_mask(scores: Tensor, keep: int) -> Tensor:
+    """0/1 float mask ``(B, K)`` of the ``keep`` highest scores in each row."""
+    idx = scores.topk(keep, dim=-1).indices
+    return torch.zeros_like(scores, dtype=torch.float32).scatter_(-1, idx, 1.0)
+
+
+def _shape(rot_scores, trans_scores, num_candidates, batch_size) -> tuple[tuple[int, int], torch.device]:
+    ref = rot_scores if rot_scores is not None else trans_scores
+    if ref is not None:
+        return tuple(ref.shape), ref.device
+    if num_candidates is None:
+        raise ValueError("a ranker given no scores needs num_candidates")
+    return (int(batch_size or 1), int(num_candidates)), torch.device("cpu")
+
+
+class Ranker:
+    """Base class of rankers.
+
+    Attributes:
+        needs_scores: Whether the ranker reads the critic's values.
+        needs_ground_truth: Whether it reads ground truth (evaluation-only oracles).
+    """
+
+    needs_scores = False
+    needs_ground_truth = False
+
+    def __call__(
+        self,
+        rot_scores: Tensor | None,
+        trans_scores: Tensor | None,
+        keep_ratio: float,
+        num_candidates: int | None = None,
+        batch_size: int | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """Keep-weights for rotations and translations, each ``(B, K)``."""
+        raise NotImplementedError
+
+
+@register("ranker", "value", aliases=("critic",))
+class ValueRanker(Ranker):
+    """Keep the top ρ by the critic: rotations by V_rot, translations by V_trans."""
+
+    needs_scores = True
+
+    def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
+        """Top-ρ masks of the two score tables."""
+        if rot_scores is None or trans_scores is None:
+            raise ValueError("the value ranker needs critic scores; this model has no critic")
+        keep = keep_count(rot_scores.shape[-1], keep_ratio)
+        return top_k_mask(rot_scores, keep), top_k_mask(trans_scores, keep)
+
+
+@register("ranker", "none", aliases=("all", "mean"))
+class KeepAllRanker(Ranker):
+    """Keep every candidate (plain averaging); ignores ``keep_ratio``."""
+
+    def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
+        """All-ones masks."""
+        shape, device = _shape(rot_scores, trans_scores, num_candidates, batch_size)
+        ones = torch.ones(shape, dtype=torch.float32, device=device)
+        return ones, ones.clone()
+
+
+@register("ranker", "auto")
+class AutoRanker(Ranker):
+    """Rank by the critic when the model has one (stage=ppo), keep all candidates otherwise.
+
+    The default of the configs, so that one command evaluates either stage sensibly.
+    """
+
+    def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
+        """Value ranking with scores, all-ones masks without."""
+        if rot_scores is not None and trans_scores is not None:
+            return ValueRanker()(rot_scores, trans_scores, keep_ratio)
+        return KeepAllRanker()(None, None, keep_ratio, num_candidates, batch_size)
+
+
+@register("ranker", "random")
+class RandomRanker(Ranker):
+    """Keep a uniformly random ρ-subset (the same subset for rotation and translation).
+
+    Args:
+        seed: Seed of the ranker's own generator, for reproducible ablations.
+    """
+
+    def __init__(self, seed: int = 0) -> None:
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
+        """Random top-ρ masks."""
+        shape, device = _shape(rot_scores, trans_scores, num_candidates, batch_size)
+        noise = torch.rand(shape, generator=self.generator)
+        mask = top_k_mask(noise, keep_count(shape[-1], keep_ratio)).to(device)
+        return mask, mask.clone()
+
+
+@register("ranker", "oracle", aliases=("ground_truth",))
+class OracleRanker(Ranker):
+    """Keep the top ρ by true error (ablation only: it reads ground truth).
+
+    The caller passes negative errors as scores: ``-rotation_error`` and ``-translation_error``.
+    Training and prediction refuse this ranker; only evaluation may use it.
+    """
+
+    needs_scores = True
+    needs_ground_truth = True
+
+    def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
+        """Top-ρ masks of the negative errors."""
+        keep = keep_count(rot_scores.shape[-1], keep_ratio)
+        return top_k_mask(rot_scores, keep), top_k_mask(trans_scores, keep)

@@ -1,0 +1,153 @@
+"""Result tables in the layout of the paper's tables, as Markdown (readable as plain text too).
+
+One row per method, columns ``IoU25 IoU50 IoU75`` (only when some row has them), then
+``5°2cm 5°5cm 10°2cm 10°5cm``; accuracies and APs are stored as fractions and printed as
+percentages. Per-category tables have one row per category plus the mean. ``rfmpose eval``
+prints these, and the benchmark docs are generated with the same functions.
+
+A row is a mapping from result keys (``5deg2cm``, ``IoU50``, ``rot_err``, ``trans_err``,
+``count``) to numbers, as written under ``"mean"`` and ``"per_category"`` in ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+from rfmpose.categories import CATEGORIES
+
+#: Pose accuracy / AP columns of the paper's tables.
+POSE_COLUMNS: tuple[str, ...] = ("5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm")
+#: 3D IoU AP columns, shown when present.
+IOU_COLUMNS: tuple[str, ...] = ("IoU25", "IoU50", "IoU75")
+#: Error and count columns of the per-category tables.
+ERROR_COLUMNS: tuple[str, ...] = ("rot_err", "trans_err", "count")
+
+_LABELS = {"rot_err": "rot (°)", "trans_err": "trans (cm)", "count": "n"}
+_FRACTION = re.compile(r"^(IoU\d+|[\d.]+deg[\d.]+cm)$")
+
+
+def column_label(key: str) -> str:
+    """Header of a result key: ``5deg2cm`` → ``5°2cm``; ``rot_err`` → ``rot (°)``."""
+    if key in _LABELS:
+        return _LABELS[key]
+    return key.replace("deg", "°") if _FRACTION.match(key) else key
+
+
+def format_value(key: str, value: Any, digits: int = 1) -> str:
+    """A cell: fractions (accuracies, APs) as percentages, counts as integers, ``-`` if missing."""
+    if value is None:
+        return "-"
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    if math.isnan(x):
+        return "-"
+    if key == "count":
+        return str(int(x))
+    if _FRACTION.match(key):
+        return f"{100.0 * x:.{digits}f}"
+    return f"{x:.{max(digits, 2)}f}"
+
+
+def default_columns(rows: Iterable[Mapping[str, Any]]) -> list[str]:
+    """IoU columns present in any row, then the four pose columns."""
+    rows = list(rows)
+    iou = [k for k in IOU_COLUMNS if any(k in r for r in rows)]
+    return iou + list(POSE_COLUMNS)
+
+
+def _markdown(header: Sequence[str], body: Sequence[Sequence[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in body)) if body else len(h)
+              for i, h in enumerate(header)]
+    def line(cells: Sequence[str]) -> str:
+        first = cells[0].ljust(widths[0])
+        rest = [c.rjust(w) for c, w in zip(cells[1:], widths[1:])]
+        return "| " + " | ".join([first, *rest]) + " |"
+    sep = "|" + "|".join(
+        [":" + "-" * (widths[0] + 1)] + ["-" * (w + 1) + ":" for w in widths[1:]]
+    ) + "|"
+    return "\n".join([line(header), sep, *(line(r) for r in body)])
+
+
+def format_table(
+    rows: Mapping[str, Mapping[str, Any]] | Sequence[tuple[str, Mapping[str, Any]]],
+    columns: Sequence[str] | None = None,
+    first_header: str = "Method",
+    title: str | None = None,
+    digits: int = 1,
+) -> str:
+    """The paper's table: one row per method.
+
+    Args:
+        rows: ``{method: {key: value}}`` or a sequence of ``(method, {key: value})`` (order kept).
+        columns: Result keys to show; default :func:`default_columns`.
+        first_header: Header of the first column.
+        title: Optional line printed above the table.
+        digits: Decimals of the percentages.
+
+    Returns:
+        A Markdown table (no trailing newline).
+    """
+    items = list(rows.items()) if isinstance(rows, Mapping) else list(rows)
+    cols = list(columns) if columns is not None else default_columns(r for _, r in items)
+    header = [first_header] + [column_label(c) for c in cols]
+    body = [[str(name)] + [format_value(c, r.get(c), digits) for c in cols] for name, r in items]
+    table = _markdown(header, body)
+    return f"{title}\n{table}" if title else table
+
+
+def format_category_table(
+    per_category: Mapping[str, Mapping[str, Any]],
+    mean: Mapping[str, Any] | None = None,
+    columns: Sequence[str] | None = None,
+    title: str | None = None,
+    digits: int = 1,
+    skip_empty: bool = True,
+) -> str:
+    """Per-category table: one row per category (NOCS order), then ``mean``.
+
+    Args:
+        per_category: ``{category: {key: value}}``.
+        mean: The mean row, if any.
+        columns: Result keys; default the pose (and present IoU) columns, then the error
+            and count columns present.
+        title: Optional line above the table.
+        digits: Decimals of the percentages.
+        skip_empty: Leave out categories whose ``count`` is 0.
+    """
+    names = [c for c in CATEGORIES if c in per_category]
+    names += [c for c in per_category if c not in names]
+    items = [(n, per_category[n]) for n in names
+             if not (skip_empty and per_category[n].get("count", 1) == 0)]
+    if mean is not None:
+        items.append(("mean", mean))
+    if columns is None:
+        columns = default_columns(r for _, r in items)
+        columns += [k for k in ERROR_COLUMNS if any(k in r for _, r in items)]
+    return format_table(items, columns, first_header="Category", title=title, digits=digits)
+
+
+def eval_tables(metrics: Mapping[str, Any], method: str) -> str:
+    """The tables ``rfmpose eval`` prints, from its ``metrics.json`` content.
+
+    An accuracy row (with the IoU APs when sizes were predicted), the NOCS mAP row, and the
+    per-category accuracy table with mean errors.
+    """
+    acc = metrics["accuracy"]
+    parts = []
+    main = dict(acc["mean"])
+    nocs = metrics.get("map")
+    if nocs is not None:
+        main.update({k: v for k, v in nocs["mean"].items() if k in IOU_COLUMNS})
+    parts.append(format_table([(method, main)], title="Accuracy (%)"))
+    if nocs is not None:
+        parts.append(format_table([(method, nocs["mean"])], title="NOCS mAP (%)"))
+    parts.append(
+        format_category_table(acc["per_category"], acc["mean"],
+                              title=f"Per category, {method} (accuracy %, mean errors)")
+    )
+    return "\n\n".join(parts)

@@ -1,0 +1,1 @@
+"""Sampling: fixed-step ODE integrators for the flow."""

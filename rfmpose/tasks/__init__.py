@@ -1,0 +1,1 @@
+"""The tasks behind ``rfmpose <task>``: each module has ``run(cfg) -> int`` (or ``main(opts)``)."""

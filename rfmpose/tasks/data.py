@@ -1,0 +1,109 @@
+"""``rfmpose data synth|info``: generate the synthetic world, or count a data set's instances.
+
+``rfmpose data synth [data.root=DIR data.world.train_scenes=N ...]`` writes the world described
+by ``cfg.data.world`` under ``cfg.data.root``. ``rfmpose data info [data=nocs data.root=DIR]``
+prints frames and labelled instances per split and category (from the label files alone).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from rfmpose.categories import CATEGORIES
+from rfmpose.errors import UserError
+
+ACTIONS = ("synth", "info")
+
+
+def _container(x: Any) -> Any:
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+
+    if isinstance(x, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(x, resolve=True)
+    return x
+
+
+def split_dirs(root: Path) -> list[Path]:
+    """Split folders under ``root``: a world's train/test/seq, or NOCS CAMERA/*, Real/*, or
+    Omni6DPose SOPE/ROPE."""
+    out = []
+    for sub in ("train", "test", "seq", "CAMERA/train", "CAMERA/val", "Real/train", "Real/test",
+                "SOPE", "ROPE"):
+        if (root / sub).is_dir():
+            out.append(root / sub)
+    return out
+
+
+def count_split(split: Path) -> tuple[int, Counter]:
+    """Frames and labelled instances per category of a split folder."""
+    import pickle
+
+    counts: Counter = Counter()
+    labels = sorted(split.glob("*/*_label.pkl"))
+    if labels:
+        for p in labels:
+            try:
+                with open(p, "rb") as f:
+                    lab = pickle.load(f)
+            except Exception as exc:
+                raise UserError(f"cannot read label file {p}: {type(exc).__name__}: {exc}") from None
+            for c in lab["class_ids"]:
+                counts[CATEGORIES[int(c) - 1] if 1 <= int(c) <= 6 else "other"] += 1
+        return len(labels), counts
+    metas = sorted(split.glob("*/*_meta.json"))
+    for p in metas:
+        for obj in json.loads(p.read_text()).get("objects", {}).values():
+            name = obj.get("meta", {}).get("class_name", "other")
+            counts[name if name in CATEGORIES else "other"] += 1
+    return len(metas), counts
+
+
+def info(root: Path) -> str:
+    """The ``data info`` table of a data root."""
+    splits = split_dirs(root)
+    if not splits:
+        raise UserError(f"no data splits under {root}; expected train/test/seq (synthetic world), "
+                        "CAMERA/ and Real/ (NOCS) or SOPE/ROPE (Omni6DPose)")
+    cols = list(CATEGORIES)
+    lines = [f"data root: {root}"]
+    if (root / "world.json").exists():
+        w = json.loads((root / "world.json").read_text())
+        lines.append(f"synthetic world v{w.get('version')} seed {w['params']['seed']}: "
+                     + ", ".join(f"{k}={v}" for k, v in w["params"].items() if k != "seed"))
+    lines.append(f"{'split':<14}{'frames':>8}" + "".join(f"{c:>8}" for c in cols)
+                 + f"{'other':>8}{'total':>8}")
+    for split in splits:
+        frames, c = count_split(split)
+        name = str(split.relative_to(root))
+        lines.append(f"{name:<14}{frames:>8}" + "".join(f"{c.get(k, 0):>8}" for k in cols)
+                     + f"{c.get('other', 0):>8}{sum(c.values()):>8}")
+    return "\n".join(lines)
+
+
+def run(cfg) -> int:
+    """Entry point of ``rfmpose data``; ``cfg.data_action`` is ``synth`` or ``info``."""
+    action = cfg.get("data_action") if hasattr(cfg, "get") else None
+    if action not in ACTIONS:
+        raise UserError(f"data action {action!r}; expected one of: {', '.join(ACTIONS)}")
+    data = cfg.data
+    root = Path(str(data.root))
+    if action == "info":
+        print(info(root))
+        return 0
+    if data.get("name") != "synth":
+        raise UserError(f"`rfmpose data synth` generates the synthetic world; data={data.get('name')} "
+                        "is read from disk (use data=synth or synth_tiny)")
+    from rfmpose.data.synth import generate_world
+
+    world = dict(_container(data.get("world")) or {})
+    t0 = time.perf_counter()
+    generate_world(root, **world)
+    dt = time.perf_counter() - t0
+    size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+    print(f"world written to {root} in {dt:.1f} s, {size / 1e6:.1f} MB on disk")
+    print(info(root))
+    return 0

@@ -1,0 +1,306 @@
+"""``rfmpose eval ckpt=... [data=...]``: run an estimator over a data split and score it.
+
+Writes into ``cfg.run_dir`` (atomically: temp file, then ``os.replace``):
+
+- ``metrics.json``: accuracy at 5°2cm … 10°5cm and mean errors, overall and per category;
+  the NOCS-style mAP at those columns (plus IoU25/50/75 when sizes are predicted), per
+  category, with the whole AP grid; the resolved config;
+- ``predictions.jsonl``: one line per instance with frame and instance ids, category, score,
+  predicted and ground-truth R and t, handle visibility, sizes if any and the two errors.
+
+Then prints the tables of :func:`rfmpose.metrics.report.eval_tables` and both paths.
+
+Settings, read from ``cfg.eval`` with these defaults::
+
+    eval:
+      split: test        # test | val: which dataloader of the datamodule
+      device: cpu        # device of the estimator
+      max_batches: null  # stop after this many batches (smoke runs)
+      map: true          # also compute the NOCS-style mAP
+      strict: false      # < instead of <= at the accuracy thresholds (Omni6DPose)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from rfmpose.categories import CATEGORIES
+from rfmpose.errors import UserError
+from rfmpose.metrics.errors import pose_errors
+from rfmpose.metrics.nocs_map import NocsMAP
+from rfmpose.metrics.pose_accuracy import PoseAccuracy
+from rfmpose.metrics.report import eval_tables
+
+DEFAULTS: dict[str, Any] = {
+    "split": "test",
+    "device": "cpu",
+    "max_batches": None,
+    "map": True,
+    "strict": False,
+}
+
+METRICS_FILE = "metrics.json"
+PREDICTIONS_FILE = "predictions.jsonl"
+
+
+@dataclass
+class EvalResult:
+    """What :func:`evaluate` returns: the ``metrics.json`` content (without the config) and
+    the per-instance records of ``predictions.jsonl``."""
+
+    metrics: dict[str, Any]
+    records: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _cpu(x: Any, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    return torch.as_tensor(x).detach().cpu().to(dtype)
+
+
+def _listify(x: Any, n: int) -> list[Any]:
+    if isinstance(x, torch.Tensor):
+        return x.reshape(-1).tolist() if x.ndim else [x.item()] * n
+    if isinstance(x, (list, tuple)):
+        return list(x)
+    return [x] * n
+
+
+def evaluate(
+    estimator: Any,
+    batches: Iterable[Mapping[str, Any]],
+    max_batches: int | None = None,
+    compute_map: bool = True,
+    strict: bool = False,
+) -> EvalResult:
+    """Run ``estimator.estimate`` over batches of object samples and score the poses.
+
+    Args:
+        estimator: Has ``estimate(batch) -> {"R", "t"[, "size"]}``.
+        batches: Collated batches of object samples (a dataloader).
+        max_batches: Stop after this many batches.
+        compute_map: Also compute the NOCS-style mAP (every frame's instances are gathered
+            first, so frames may span batches).
+        strict: ``<`` instead of ``≤`` at the accuracy thresholds.
+
+    Raises:
+        UserError: If the split is empty.
+    """
+    acc = PoseAccuracy(strict=strict)
+    records: list[dict[str, Any]] = []
+    cols: dict[str, list[Any]] = {k: [] for k in (
+        "frame_id", "category", "score", "R_pred", "t_pred", "size_pred", "R_gt", "t_gt",
+        "size_gt", "handle_visible")}
+    any_size_pred = False
+    all_size_pred = True
+    with torch.no_grad():
+        for b, batch in enumerate(batches):
+            if max_batches is not None and b >= max_batches:
+                break
+            out = estimator.estimate(batch)
+            r_pred, t_pred = _cpu(out["R"]), _cpu(out["t"])
+            r_gt, t_gt = _cpu(batch["R"]), _cpu(batch["t"])
+            n = r_gt.shape[0]
+            cat = _cpu(batch["category"], torch.long).reshape(-1)
+            handle = (_cpu(batch["handle_visible"], torch.bool).reshape(-1)
+                      if "handle_visible" in batch else torch.ones(n, dtype=torch.bool))
+            score = (_cpu(batch["score"]).reshape(-1) if "score" in batch
+                     else torch.ones(n, dtype=torch.float64))
+            size_pred = _cpu(out["size"]) if out.get("size") is not None else None
+            size_gt = _cpu(batch["size"]) if batch.get("size") is not None else None
+            any_size_pred |= size_pred is not None
+            all_size_pred &= size_pred is not None
+            rot_err, trans_err = pose_errors(r_pred, t_pred, r_gt, t_gt, cat, handle)
+            acc.update({"rot_err": rot_err, "trans_err": trans_err}, {"category": cat})
+
+            frame_ids = [str(f) for f in _listify(batch.get("frame_id", ""), n)]
+            inst_ids = [int(i) for i in _listify(batch.get("instance_id", -1), n)]
+            for i in range(n):
+                rec: dict[str, Any] = {
+                    "frame_id": frame_ids[i],
+                    "instance_id": inst_ids[i],
+                    "category": CATEGORIES[int(cat[i])],
+                    "score": float(score[i]),
+                    "R_pred": r_pred[i].tolist(),
+                    "t_pred": t_pred[i].tolist(),
+                    "R_gt": r_gt[i].tolist(),
+                    "t_gt": t_gt[i].tolist(),
+                    "handle_visible": bool(handle[i]),
+                    "rot_err_deg": float(rot_err[i]),
+                    "trans_err_cm": float(trans_err[i]),
+                }
+                if size_pred is not None:
+                    rec["size_pred"] = size_pred[i].tolist()
+                if size_gt is not None:
+                    rec["size_gt"] = size_gt[i].tolist()
+                records.append(rec)
+            for key, val in (("frame_id", frame_ids), ("category", cat), ("score", score),
+                             ("R_pred", r_pred), ("t_pred", t_pred), ("size_pred", size_pred),
+                             ("R_gt", r_gt), ("t_gt", t_gt), ("size_gt", size_gt),
+                             ("handle_visible", handle)):
+                cols[key].append(val)
+    if not records:
+        raise UserError("the evaluation split yielded no instances; check data= and eval.split")
+
+    metrics: dict[str, Any] = {
+        "num_instances": len(records),
+        "units": {"accuracy": "fraction", "map": "fraction", "rot_err": "degrees",
+                  "trans_err": "cm"},
+        "accuracy": {"thresholds": [list(t) for t in acc.thresholds], "strict": strict,
+                     **acc.summary()},
+    }
+    if compute_map:
+        sized = any_size_pred and all_size_pred and all(v is not None for v in cols["size_gt"])
+        frames = [f for part in cols["frame_id"] for f in part]
+        cat_all = torch.cat(cols["category"])
+        preds = {"frame_id": frames, "category": cat_all, "score": torch.cat(cols["score"]),
+                 "R": torch.cat(cols["R_pred"]), "t": torch.cat(cols["t_pred"])}
+        target = {"frame_id": frames, "category": cat_all, "R": torch.cat(cols["R_gt"]),
+                  "t": torch.cat(cols["t_gt"]),
+                  "handle_visible": torch.cat(cols["handle_visible"])}
+        if sized:
+            preds["size"] = torch.cat(cols["size_pred"])
+            target["size"] = torch.cat(cols["size_gt"])
+        nocs = NocsMAP()
+        nocs.update(preds, target)
+        res = nocs.compute()
+        summary = nocs.summary(res)
+        metrics["map"] = {
+            **summary,
+            "num_gt": {name: int(res["num_gt"][c]) for c, name in enumerate(CATEGORIES)},
+            "iou_matching": sized,
+            "grid": {
+                "degrees": res["degrees"].tolist(),
+                "shifts_cm": res["shifts"].tolist(),
+                "mean_pose_ap": res["mean_pose_ap"].tolist(),
+                "pose_ap": {name: res["pose_ap"][c].tolist()
+                            for c, name in enumerate(CATEGORIES)},
+            },
+        }
+    return EvalResult(metrics=metrics, records=records)
+
+
+def _json_safe(x: Any) -> Any:
+    """NaN and infinities become null (strict JSON); numpy and torch scalars become floats."""
+    if isinstance(x, Mapping):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (torch.Tensor, np.ndarray)):
+        return _json_safe(x.tolist())
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _resolved_config(cfg: Any) -> Any:
+    try:
+        from omegaconf import DictConfig, OmegaConf
+    except ImportError:  # pragma: no cover
+        return cfg
+    if isinstance(cfg, DictConfig):
+        try:
+            return OmegaConf.to_container(cfg, resolve=True)
+        except Exception:  # an interpolation that cannot resolve: keep it as written
+            return OmegaConf.to_container(cfg, resolve=False)
+    return cfg
+
+
+def _settings(cfg: Any) -> dict[str, Any]:
+    ev = cfg.get("eval", None) or {}
+    out = dict(DEFAULTS)
+    for k in DEFAULTS:
+        if k in ev and ev[k] is not None:
+            out[k] = ev[k]
+    if out["split"] not in ("test", "val"):
+        raise UserError(f"eval.split={out['split']!r}; expected test or val")
+    return out
+
+
+def _dataloader(cfg: Any, split: str) -> Any:
+    from rfmpose import registry
+
+    spec = cfg.get("data", None)
+    if not spec:
+        raise UserError("no data set configured: pass data=NAME (e.g. data=synth)")
+    try:
+        dm = registry.build("datamodule", spec)
+    except (registry.RegistryError, TypeError) as exc:
+        raise UserError(f"data: {exc}") from None
+    if hasattr(dm, "prepare_data"):
+        dm.prepare_data()
+    if hasattr(dm, "setup"):
+        dm.setup("test" if split == "test" else "validate")
+    return getattr(dm, f"{split}_dataloader")()
+
+
+def run(cfg: Any) -> int:
+    """``rfmpose eval``: score ``cfg.ckpt`` on ``cfg.data``'s split; write and print results.
+
+    Raises:
+        UserError: No ``ckpt``, no ``run_dir``, a bad checkpoint or data spec, an empty split.
+    """
+    from rfmpose.inference.loading import load_estimator
+
+    ckpt = cfg.get("ckpt", None)
+    if ckpt is None:
+        raise UserError(
+            "rfmpose eval needs a checkpoint: ckpt=PATH (written by rfmpose fit) or "
+            "ckpt=baseline:centroid"
+        )
+    if cfg.get("run_dir", None) is None:
+        raise UserError("run_dir is not set; run eval through the rfmpose CLI or set run_dir=")
+    run_dir = Path(str(cfg.run_dir))
+    opts = _settings(cfg)
+    estimator = load_estimator(str(ckpt), device=str(opts["device"]), cfg=cfg)
+    loader = _dataloader(cfg, opts["split"])
+    max_batches = opts["max_batches"]
+    result = evaluate(
+        estimator,
+        loader,
+        max_batches=int(max_batches) if max_batches is not None else None,
+        compute_map=bool(opts["map"]),
+        strict=bool(opts["strict"]),
+    )
+    method = getattr(estimator, "name", None) or str(ckpt)
+    metrics = {"method": method, "ckpt": str(ckpt), "split": opts["split"], **result.metrics,
+               "config": _resolved_config(cfg)}
+    metrics_path = run_dir / METRICS_FILE
+    preds_path = run_dir / PREDICTIONS_FILE
+    write_atomic(
+        preds_path,
+        "".join(json.dumps(_json_safe(r), allow_nan=False) + "\n" for r in result.records),
+    )
+    write_atomic(metrics_path, json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n")
+    print(eval_tables(metrics, method))
+    print(f"\nmetrics: {metrics_path}")
+    print(f"predictions: {preds_path}")
+    return 0

@@ -1,0 +1,121 @@
+"""``rfmpose fit``: train a model.
+
+``stage=fm`` pretrains the flow (:class:`rfmpose.training.fm.FlowMatchingModule`);
+``stage=ppo init_from=FM.ckpt`` refines it with PPO (:class:`rfmpose.training.ppo.PPOModule`).
+The run folder ``cfg.run_dir`` receives
+``checkpoints/last.ckpt`` and ``checkpoints/best-*.ckpt`` (best by ``val/5deg2cm``, both
+written atomically), CSV logs (``csv/metrics.csv``) and TensorBoard logs (``tb/``).
+``stage.resume=PATH`` continues an interrupted run from a checkpoint (weights, EMA, optimiser,
+schedule and step counters).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from rfmpose.errors import UserError
+
+#: Validation metric that picks the best checkpoint.
+MONITOR = "val/5deg2cm"
+
+
+def _atomic_checkpoint_class():
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    class AtomicModelCheckpoint(ModelCheckpoint):
+        """A ModelCheckpoint that writes ``name.tmp`` and renames it onto ``name``, so an
+        interrupted save never leaves a truncated ``last.ckpt`` (``os.replace`` is atomic)."""
+
+        def _save_checkpoint(self, trainer: Any, filepath: str) -> None:
+            tmp = f"{filepath}.tmp"
+            trainer.save_checkpoint(tmp, self.save_weights_only)
+            if trainer.is_global_zero and os.path.exists(tmp):
+                os.replace(tmp, filepath)
+            trainer.strategy.barrier("atomic_checkpoint")
+            self._last_global_step_saved = trainer.global_step
+            self._last_checkpoint_saved = filepath
+            if trainer.is_global_zero:
+                from weakref import proxy
+
+                for logger in trainer.loggers:
+                    logger.after_save_checkpoint(proxy(self))
+
+    return AtomicModelCheckpoint
+
+
+def trainer_kwargs(cfg_trainer: Any) -> dict[str, Any]:
+    """Plain Trainer keyword arguments of ``cfg.trainer`` (OmegaConf → Python)."""
+    from omegaconf import OmegaConf
+
+    kw = OmegaConf.to_container(cfg_trainer, resolve=True) if cfg_trainer is not None else {}
+    return {str(k): v for k, v in dict(kw).items()}
+
+
+def format_table(metrics: dict[str, float]) -> str:
+    """A two-column text table of validation metrics."""
+    if not metrics:
+        return "(no validation metrics)"
+    width = max(len(k) for k in metrics)
+    rows = [f"{k:<{width}}  {v:8.4f}" for k, v in metrics.items()]
+    return "\n".join(rows)
+
+
+def run(cfg: Any) -> int:
+    """Train the stage ``cfg.stage.name`` with the composed config; 0 on success."""
+    stage = str(cfg.stage.name)
+    if stage not in ("fm", "ppo"):
+        raise UserError(f"unknown stage {stage!r}; expected stage=fm or stage=ppo")
+    if not cfg.get("run_dir"):
+        raise UserError("run_dir is not set (the CLI makes it; pass run_dir=DIR)")
+
+    import lightning as L
+    from lightning.pytorch.callbacks import LearningRateMonitor
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+    from rfmpose.registry import RegistryError, build
+    from rfmpose.training.fm import FlowMatchingModule
+    from rfmpose.training.ppo import PPOModule
+
+    run_dir = Path(str(cfg.run_dir))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+    try:
+        datamodule = build("datamodule", cfg.data)
+    except (RegistryError, TypeError) as exc:
+        raise UserError(f"data: {exc}") from None
+    module_class = FlowMatchingModule if stage == "fm" else PPOModule
+    try:
+        module = module_class.from_config(cfg)
+    except (RegistryError, ValueError) as exc:
+        raise UserError(f"stage={stage}: {exc}") from None
+
+    ckpt_dir = run_dir / "checkpoints"
+    checkpoint = _atomic_checkpoint_class()(
+        dirpath=str(ckpt_dir), filename="best-step{step}", monitor=MONITOR, mode="max",
+        save_top_k=1, save_last=True, auto_insert_metric_name=False,
+    )
+    loggers = [
+        CSVLogger(str(run_dir), name="csv", version=""),
+        TensorBoardLogger(str(run_dir), name="tb", version="", default_hp_metric=False),
+    ]
+    kwargs = trainer_kwargs(cfg.get("trainer"))
+    kwargs.setdefault("default_root_dir", str(run_dir))
+    trainer = L.Trainer(logger=loggers, callbacks=[checkpoint, LearningRateMonitor("step")],
+                        **kwargs)
+    resume = cfg.stage.get("resume")
+    if resume and not Path(str(resume)).is_file():
+        raise UserError(f"stage.resume={resume}: no such checkpoint file")
+    trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
+
+    if not trainer.is_global_zero:
+        return 0
+    metrics = {k: float(v) for k, v in sorted(trainer.callback_metrics.items())
+               if k.startswith("val/")}
+    last = ckpt_dir / "last.ckpt"
+    print(f"checkpoint: {last if last.exists() else '(none written)'}")
+    if checkpoint.best_model_path:
+        print(f"best ({MONITOR}): {checkpoint.best_model_path}")
+    print(format_table(metrics))
+    return 0

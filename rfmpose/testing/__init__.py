@@ -1,0 +1,1 @@
+"""Testing helpers for rfmpose and its plugins: contract checks, fixtures, tiny data."""

@@ -1,0 +1,160 @@
+"""Contract checks every registered component must pass, built-in or plugin.
+
+Plugin authors call them from their own tests (the ``rfmpose_contract`` pytest fixture gives
+:func:`check_component`)::
+
+    def test_my_encoder(rfmpose_contract):
+        rfmpose_contract("encoder", "my_encoder")
+
+Each check builds the component from its name (with optional keyword arguments), exercises
+the interface of its kind with small random inputs and raises ``AssertionError`` with a
+message saying which promise was broken.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import torch
+
+from rfmpose import registry
+from rfmpose.categories import CATEGORIES
+from rfmpose.geometry import rotations as rot
+
+
+def fake_object_batch(batch_size: int = 4, num_points: int = 128, seed: int = 0) -> dict[str, Any]:
+    """A batch of object samples (the data contract) with points on random boxes."""
+    g = torch.Generator().manual_seed(seed)
+    R = rot.random_rotation(batch_size, generator=g)
+    t = torch.tensor([0.0, 0.0, 0.7]) + 0.1 * torch.randn(batch_size, 3, generator=g)
+    size = 0.05 + 0.2 * torch.rand(batch_size, 3, generator=g)
+    local = (torch.rand(batch_size, num_points, 3, generator=g) - 0.5) * size[:, None]
+    points = local @ R.transpose(1, 2) + t[:, None]
+    return {
+        "points": points,
+        "R": R,
+        "t": t,
+        "size": size,
+        "scale": size.norm(dim=-1),
+        "category": torch.arange(batch_size) % len(CATEGORIES),
+        "handle_visible": torch.ones(batch_size, dtype=torch.bool),
+        "frame_id": [f"fake/{i:04d}" for i in range(batch_size)],
+        "instance_id": torch.arange(batch_size) + 1,
+        "score": torch.ones(batch_size),
+    }
+
+
+def check_pose(obj: Any) -> None:
+    """Encode/decode round trip; any vector decodes to a proper rotation."""
+    R = rot.random_rotation(8, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    t = torch.randn(8, 3, dtype=torch.float64)
+    x = obj.encode(R, t, torch.zeros(8, 3, dtype=torch.float64))
+    assert x.shape == (8, obj.dim), f"encode gave {tuple(x.shape)}, expected (8, {obj.dim})"
+    R2, t2 = obj.decode(x, torch.zeros(8, 3, dtype=torch.float64))
+    assert torch.allclose(R2, R, atol=1e-6), "decode(encode(R)) != R"
+    assert torch.allclose(t2, t, atol=1e-9), "decode(encode(t)) != t"
+    R3, _ = obj.decode(torch.randn(8, obj.dim, dtype=torch.float64), torch.zeros(8, 3, dtype=torch.float64))
+    det = torch.linalg.det(R3)
+    assert torch.allclose(det, torch.ones_like(det), atol=1e-6), "decode of a random vector is no rotation"
+
+
+def check_integrator(obj: Any) -> None:
+    """Exact on a constant field; keeps shapes; the path has H + 1 states."""
+    x0 = torch.randn(5, 3, 9, dtype=torch.float64)
+    v = torch.randn(9, dtype=torch.float64)
+    x1 = obj(lambda x, t: v.expand_as(x), x0, 0.0, 1.0, steps=4)
+    assert x1.shape == x0.shape, "integration changed the shape"
+    assert torch.allclose(x1, x0 + v), "not exact on a constant velocity field"
+    path = obj(lambda x, t: v.expand_as(x), x0, 0.3, 1.0, steps=7, return_path=True)
+    assert path.shape == (8, *x0.shape), f"path shape {tuple(path.shape)}, expected (8, ...)"
+    assert torch.allclose(path[-1], x0 + 0.7 * v), "partial interval [t0, 1] integrated wrongly"
+
+
+def check_ranker(obj: Any) -> None:
+    """Masks of shape (B, K), values in {0, 1}, ceil(ρK) ones per row."""
+    from rfmpose.inference.rankers import keep_count
+
+    scores = torch.randn(3, 10)
+    for ratio in (0.2, 0.6, 1.0):
+        rk, tk = obj(scores, -scores, ratio, num_candidates=10)
+        for mask in (rk, tk):
+            assert mask.shape == (3, 10), f"mask shape {tuple(mask.shape)}"
+            assert set(mask.unique().tolist()) <= {0.0, 1.0}, "mask values outside {0, 1}"
+            counts = mask.sum(-1)
+            expected = 10 if type(obj).__name__ == "KeepAllRanker" else keep_count(10, ratio)
+            assert (counts == expected).all(), f"kept {counts.tolist()} at ρ={ratio}, expected {expected}"
+
+
+def check_aggregator(obj: Any) -> None:
+    """Identical candidates aggregate to themselves; outputs are rotations of shape (B, 3, 3)."""
+    R = rot.random_rotation(4, generator=torch.Generator().manual_seed(1))
+    t = torch.randn(4, 3)
+    Rk, tk = R[:, None].expand(4, 6, 3, 3), t[:, None].expand(4, 6, 3)
+    Ra, ta = obj(Rk, tk, None, None)
+    assert Ra.shape == (4, 3, 3) and ta.shape == (4, 3), "wrong output shapes"
+    assert torch.allclose(Ra, R, atol=1e-4), "identical rotations did not aggregate to themselves"
+    assert torch.allclose(ta, t, atol=1e-5), "identical translations did not aggregate to themselves"
+    Rr = rot.random_rotation(4, 6, generator=torch.Generator().manual_seed(2))
+    Ra, _ = obj(Rr, torch.randn(4, 6, 3), torch.rand(4, 6), torch.rand(4, 6))
+    det = torch.linalg.det(Ra)
+    assert torch.allclose(det, torch.ones_like(det), atol=1e-4), "aggregate is not a rotation"
+
+
+def check_encoder(obj: Any) -> None:
+    """(B, N, 3) → (B, feature_dim), finite, permutation invariant, gradients reach the weights."""
+    obj.eval()
+    dim = getattr(obj, "feature_dim", None)
+    assert isinstance(dim, int) and dim > 0, "encoder needs an int attribute feature_dim"
+    pts = fake_object_batch(2, 1024)["points"]
+    with torch.no_grad():
+        f = obj(pts)
+        perm = torch.randperm(1024, generator=torch.Generator().manual_seed(0))
+        f_perm = obj(pts[:, perm])
+    assert f.shape == (2, dim), f"feature shape {tuple(f.shape)}, expected (2, {dim})"
+    assert torch.isfinite(f).all(), "non-finite features"
+    scale = f.abs().max().clamp_min(1e-6)
+    assert ((f - f_perm).abs().max() / scale) < 0.2, "features change a lot under point permutation"
+    obj.train()
+    params = [p for p in obj.parameters() if p.requires_grad]
+    if params:
+        obj(pts).square().mean().backward()
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in params), "no gradient"
+        obj.zero_grad(set_to_none=True)
+
+
+def check_estimator(obj: Any) -> None:
+    """``estimate(batch)`` gives rotations (B, 3, 3) and translations (B, 3)."""
+    batch = fake_object_batch(3, 128)
+    out = obj.estimate(batch)
+    assert out["R"].shape == (3, 3, 3) and out["t"].shape == (3, 3), "wrong estimate shapes"
+    det = torch.linalg.det(out["R"].double())
+    assert torch.allclose(det, torch.ones_like(det), atol=1e-4), "estimated R is not a rotation"
+
+
+def check_datamodule(obj: Any) -> None:
+    """A LightningDataModule."""
+    import lightning as L
+
+    assert isinstance(obj, L.LightningDataModule), f"{type(obj).__name__} is no LightningDataModule"
+
+
+CHECKS: dict[str, Callable[[Any], None]] = {
+    "pose": check_pose,
+    "integrator": check_integrator,
+    "ranker": check_ranker,
+    "aggregator": check_aggregator,
+    "encoder": check_encoder,
+    "estimator": check_estimator,
+    "datamodule": check_datamodule,
+}
+
+
+def check_component(kind: str, name: str, **kwargs: Any) -> Any:
+    """Build ``name`` of ``kind`` through the registry and run the contract check of its kind.
+
+    Returns:
+        The built component.
+    """
+    obj = registry.build(kind, {"name": name, **kwargs})
+    CHECKS[kind](obj)
+    return obj

@@ -1,0 +1,609 @@
+"""Stage 2: PPO refinement of the flow with a two-headed critic (``rfmpose fit stage=ppo``).
+
+Flow sampling is an MDP (method.md, Stage 2): the state is ``s_h = (O, x_h, t_h)``, the action
+``a_h ~ N(μ_h, σ² I)`` with ``μ_h = πθ(s_h)`` (the velocity network, initialised from a
+stage-1 checkpoint) and the transition ``x_{h+1} = x_h + a_h / H``. Every step is rewarded, for
+rotation and translation separately, by how close the end-point estimate
+``x̂ = x_{h+1} + (1 − t_{h+1}) a_h`` is to the ground truth:
+
+    r_rot = exp(−ΔR/τ_R) + b·1[ΔR < τ_R],   r_trans = exp(−ΔT/τ_T) + b·1[ΔT < τ_T]
+
+with the symmetry-aware rotation error. A critic with two heads ``V_rot``, ``V_trans`` on
+``(point feature, x_h, t_h)`` gives per-head GAE advantages (γ = 1, λ); their mean, normalised
+per minibatch, drives a clipped PPO surrogate. Log-probabilities are means over the pose
+dimensions in float32, and the first minibatch of every update must give ratio = 1 exactly
+(asserted). At inference the policy mean runs deterministically and the critic, evaluated at
+``s_{H−1}``, ranks the candidates before aggregation.
+
+One Lightning ``training_step`` is one PPO update on a batch of objects: a rollout of
+``rollouts_per_object`` trajectories each, then ``ppo_epochs`` passes over its transitions in
+minibatches, with separate actor and critic optimisers (manual optimisation), gradient
+clipping inside the step, an approximate-KL early stop, a critic warm-up and an optional
+penalty towards the frozen stage-1 policy's mean action.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+import rfmpose
+from rfmpose.errors import UserError
+from rfmpose.geometry import rotations as rot
+from rfmpose.inference.pipeline import rank_and_aggregate
+from rfmpose.metrics.errors import symmetric_mask
+from rfmpose.models.velocity import GaussianFourierProjection
+from rfmpose.training.fm import FlowMatchingModule, _plain
+
+VALUE_TARGETS = ("return", "advantage")
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+class Critic(nn.Module):
+    """Two value heads ``V_rot`` and ``V_trans`` on ``(point feature, x_h, t_h)``.
+
+    A critic that saw only the cloud could not tell the steps of one chain apart, so it gets the
+    state ``x_h`` and the time ``t_h`` as well.
+
+    Args:
+        feature_dim: Size of the encoder feature.
+        pose_dim: Length of the pose vector.
+        hidden_dim: Width of the trunk.
+        time_embed_dim: Fourier features of t.
+    """
+
+    def __init__(self, feature_dim: int, pose_dim: int, hidden_dim: int = 256, time_embed_dim: int = 64) -> None:
+        super().__init__()
+        self.feature_proj = nn.Linear(feature_dim, hidden_dim)
+        self.time_embed = GaussianFourierProjection(time_embed_dim, scale=4.0)
+        self.state = nn.Sequential(nn.Linear(pose_dim + time_embed_dim, hidden_dim), nn.SiLU())
+        self.trunk = nn.Sequential(
+            nn.SiLU(), nn.Linear(hidden_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim), nn.SiLU()
+        )
+        self.heads = nn.Linear(hidden_dim, 2)
+
+    def condition(self, feature: Tensor) -> Tensor:
+        """Per-object part of the first layer, ``(B, hidden)``."""
+        return self.feature_proj(feature)
+
+    def forward(self, x: Tensor, t: Tensor, cond: Tensor) -> Tensor:
+        """Values ``(..., 2)`` = ``[V_rot, V_trans]`` of states ``x (..., D)`` at times ``t (...)``.
+
+        ``cond`` is :meth:`condition` of the objects' features, broadcastable to ``x``'s batch
+        shape after a singleton candidate axis is added (``(B, hidden)`` with ``x (B, K, D)``,
+        or ``(M, hidden)`` with ``x (M, D)``).
+        """
+        t = torch.as_tensor(t, dtype=x.dtype, device=x.device).expand(x.shape[:-1])
+        s = self.state(torch.cat([x, self.time_embed(t)], dim=-1))
+        c = cond if x.dim() == 2 else cond.view(cond.shape[0], *([1] * (x.dim() - 2)), -1)
+        return self.heads(self.trunk(s + c))
+
+
+def gaussian_log_prob(action: Tensor, mean: Tensor, sigma: float) -> Tensor:
+    """Mean over the last dimension of the log-density of ``N(mean, σ² I)``, in float32."""
+    z = (action.float() - mean.float()) / sigma
+    return (-0.5 * z.square() - math.log(sigma) - _LOG_SQRT_2PI).mean(-1)
+
+
+def step_rewards(
+    rot_err_deg: Tensor, trans_err_cm: Tensor, tau_rot_deg: float, tau_trans_cm: float, bonus: float
+) -> tuple[Tensor, Tensor]:
+    """Per-step rewards ``exp(−e/τ) + b·1[e < τ]`` for rotation and translation errors."""
+    r_rot = torch.exp(-rot_err_deg / tau_rot_deg) + bonus * (rot_err_deg < tau_rot_deg).to(rot_err_deg.dtype)
+    r_trans = torch.exp(-trans_err_cm / tau_trans_cm) + bonus * (trans_err_cm < tau_trans_cm).to(trans_err_cm.dtype)
+    return r_rot, r_trans
+
+
+def gae(rewards: Tensor, values: Tensor, lam: float) -> tuple[Tensor, Tensor]:
+    """Generalised advantage estimation with no discount (γ = 1) and ``V(s_H) = 0``.
+
+    Args:
+        rewards: ``(..., H)`` reward of each step.
+        values: ``(..., H)`` critic values ``V(s_h)`` of the states the steps start from.
+        lam: λ.
+
+    Returns:
+        ``(advantages, returns)``, each ``(..., H)``, with ``returns = advantages + values``.
+    """
+    h = rewards.shape[-1]
+    next_values = torch.cat([values[..., 1:], torch.zeros_like(values[..., :1])], dim=-1)
+    deltas = rewards + next_values - values
+    adv = torch.zeros_like(rewards)
+    running = torch.zeros_like(rewards[..., 0])
+    for i in reversed(range(h)):
+        running = deltas[..., i] + lam * running
+        adv[..., i] = running
+    return adv, adv + values
+
+
+def explained_variance(pred: Tensor, target: Tensor) -> float:
+    """``1 − Var(target − pred) / Var(target)`` (NaN when the target is constant)."""
+    var = target.var()
+    if var <= 0:
+        return float("nan")
+    return float(1.0 - (target - pred).var() / var)
+
+
+class PPOModule(FlowMatchingModule):
+    """PPO refinement of a :class:`FlowMatchingModule` policy, with a two-headed critic.
+
+    The stage-1 architecture is rebuilt from its hyper-parameters (``fm``), so
+    ``PPOModule.load_from_checkpoint(path)`` needs neither Hydra nor the stage-1 file; the
+    weights of a stage-1 checkpoint are loaded by :meth:`from_fm_checkpoint`.
+
+    Args:
+        fm: Hyper-parameters of the stage-1 module (its ``hparams``).
+        sigma: Standard deviation σ of the Gaussian actions (fixed).
+        rollout_steps: Integration steps H of the rollouts.
+        rollouts_per_object: Trajectories K' per training object and update.
+        ppo_epochs: Passes over each rollout's transitions.
+        minibatch_size: Transitions per gradient step.
+        clip_range: ε of the clipped surrogate.
+        gae_lambda: λ of GAE (γ = 1).
+        target_kl: Stop an update's epochs once the approximate KL exceeds this (0: never).
+        actor_lr: Learning rate of the policy.
+        critic_lr: Learning rate of the critic.
+        critic_warmup_updates: Updates in which only the critic learns.
+        anchor_coef: Weight of ``mean ‖μθ − μ_ref‖²`` towards the frozen stage-1 policy.
+        value_target: ``return`` (``Â + V_old``, default) or ``advantage`` (the paper's form).
+        value_coef: Weight of the value loss.
+        tau_rot_deg: τ_R of the rotation reward (degrees).
+        tau_trans_cm: τ_T of the translation reward (cm).
+        reward_bonus: b, the bonus inside the threshold.
+        train_encoder: Also fine-tune the point encoder (costly on a CPU).
+        actor_clip_grad_norm: Gradient-norm clip of the actor.
+        critic_clip_grad_norm: Gradient-norm clip of the critic.
+        critic_hidden_dim: Width of the critic.
+        max_ratio: Stop training with an error if a ratio leaves ``[1/max_ratio, max_ratio]``
+            (a numerical guard).
+    """
+
+    def __init__(
+        self,
+        fm: Mapping[str, Any],
+        sigma: float = 0.2,
+        rollout_steps: int = 20,
+        rollouts_per_object: int = 8,
+        ppo_epochs: int = 5,
+        minibatch_size: int = 1024,
+        clip_range: float = 0.1,
+        gae_lambda: float = 0.95,
+        target_kl: float = 0.02,
+        actor_lr: float = 3e-5,
+        critic_lr: float = 1e-3,
+        critic_warmup_updates: int = 10,
+        anchor_coef: float = 0.1,
+        value_target: str = "return",
+        value_coef: float = 1.0,
+        tau_rot_deg: float = 5.0,
+        tau_trans_cm: float = 2.0,
+        reward_bonus: float = 1.0,
+        train_encoder: bool = False,
+        actor_clip_grad_norm: float = 1.0,
+        critic_clip_grad_norm: float = 1.0,
+        critic_hidden_dim: int = 256,
+        max_ratio: float = 100.0,
+    ) -> None:
+        fm = dict(_plain(fm))
+        # The policy is trained by PPO directly: no EMA copy in this stage.
+        super().__init__(**{**fm, "ema_decay": 0.0})
+        if value_target not in VALUE_TARGETS:
+            raise ValueError(f"value_target must be one of {VALUE_TARGETS}, got {value_target!r}")
+        if sigma <= 0:
+            raise ValueError(f"sigma must be > 0, got {sigma}")
+        self.save_hyperparameters(
+            {
+                **fm,
+                "ema_decay": 0.0,
+                "fm": fm,
+                "sigma": sigma,
+                "rollout_steps": rollout_steps,
+                "rollouts_per_object": rollouts_per_object,
+                "ppo_epochs": ppo_epochs,
+                "minibatch_size": minibatch_size,
+                "clip_range": clip_range,
+                "gae_lambda": gae_lambda,
+                "target_kl": target_kl,
+                "actor_lr": actor_lr,
+                "critic_lr": critic_lr,
+                "critic_warmup_updates": critic_warmup_updates,
+                "anchor_coef": anchor_coef,
+                "value_target": value_target,
+                "value_coef": value_coef,
+                "tau_rot_deg": tau_rot_deg,
+                "tau_trans_cm": tau_trans_cm,
+                "reward_bonus": reward_bonus,
+                "train_encoder": train_encoder,
+                "actor_clip_grad_norm": actor_clip_grad_norm,
+                "critic_clip_grad_norm": critic_clip_grad_norm,
+                "critic_hidden_dim": critic_hidden_dim,
+                "max_ratio": max_ratio,
+            }
+        )
+        self.automatic_optimization = False
+        self.ema_net = None
+        feature_dim = self.net["encoder"].feature_dim
+        self.critic = Critic(feature_dim, self.pose.dim, hidden_dim=critic_hidden_dim)
+        # The frozen stage-1 policy: the anchor of the optional penalty.
+        self.reference = copy.deepcopy(self.net).requires_grad_(False)
+        self.register_buffer("updates", torch.zeros((), dtype=torch.long))
+
+    # -- construction ----------------------------------------------------------------------------
+    @classmethod
+    def from_fm_checkpoint(cls, path: str, **ppo_kwargs: Any) -> "PPOModule":
+        """A PPO module whose policy and frozen reference are the stage-1 checkpoint's EMA weights."""
+        from pathlib import Path
+
+        from rfmpose.inference.loading import read_checkpoint
+
+        ckpt, _ = read_checkpoint(Path(path).expanduser())
+        stage = (ckpt.get("rfmpose") or {}).get("stage")
+        if stage != "fm":
+            raise UserError(f"init_from={path}: expected a stage=fm checkpoint, got stage {stage!r}")
+        fm_hparams = dict(ckpt["hyper_parameters"])
+        module = cls(fm=fm_hparams, **ppo_kwargs)
+        state = ckpt["state_dict"]
+        prefix = "ema_net." if any(k.startswith("ema_net.") for k in state) else "net."
+        weights = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        module.net.load_state_dict(weights)
+        module.reference.load_state_dict(weights)
+        return module
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> "PPOModule":
+        """The module of a composed config with ``stage=ppo`` and ``init_from`` set."""
+        c = _plain(cfg)
+        init_from = c.get("init_from")
+        if not init_from:
+            raise UserError("stage=ppo needs init_from=PATH, a stage=fm checkpoint (e.g. RUN/checkpoints/last.ckpt)")
+        ppo = dict(c.get("ppo") or {})
+        try:
+            module = cls.from_fm_checkpoint(str(init_from), **ppo)
+        except TypeError as exc:
+            raise UserError(f"stage=ppo settings: {exc}") from None
+        sampling = c.get("sampling") or {}
+        module.hparams.val_num_candidates = int(sampling.get("num_candidates", module.hparams.val_num_candidates))
+        module.hparams.val_steps = int(sampling.get("steps", module.hparams.val_steps))
+        module.hparams.keep_ratio = float(sampling.get("keep_ratio", module.hparams.keep_ratio))
+        return module
+
+    # -- the MDP ---------------------------------------------------------------------------------
+    def _features(self, points: Tensor) -> Tensor:
+        grad = bool(self.hparams.train_encoder) and torch.is_grad_enabled()
+        with torch.set_grad_enabled(grad):
+            return self.net["encoder"](points)
+
+    @staticmethod
+    def _symmetric_for(batch: Mapping[str, Any]) -> Tensor:
+        """Per-object flag: measure rotation about y only (symmetric class or hidden handle)."""
+        category = torch.as_tensor(batch["category"])
+        handle = batch.get("handle_visible", torch.ones_like(category, dtype=torch.bool))
+        return symmetric_mask(category, handle).to(batch["points"].device)
+
+    def _errors(self, x: Tensor, centroid: Tensor, gt_R: Tensor, gt_t: Tensor, symmetric: Tensor) -> tuple[Tensor, Tensor]:
+        """Rotation (°) and translation (cm) errors of pose vectors ``x (B, K, D)``."""
+        R, t = self.pose.decode(x, centroid[:, None])
+        k = x.shape[1]
+        rot_err = torch.rad2deg(rot.rotation_error(R, gt_R[:, None].expand(-1, k, 3, 3), symmetric[:, None].expand(-1, k)))
+        trans_err = (t - gt_t[:, None]).norm(dim=-1) * 100.0
+        return rot_err, trans_err
+
+    @torch.no_grad()
+    def rollout(self, batch: Mapping[str, Any], generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """Sample ``rollouts_per_object`` stochastic trajectories per object of ``batch``.
+
+        Returns a dict of per-step tensors shaped ``(B, K', H, ...)``: states ``x``, times
+        ``t``, actions ``a``, log-probs ``logp``, reference means ``mu_ref``, rewards
+        ``r_rot``/``r_trans``, values ``v_rot``/``v_trans``, and per-object ``feature``, plus the
+        final rotation and translation errors ``final_rot_err``/``final_trans_err`` ``(B, K')``.
+        """
+        hp = self.hparams
+        points = batch["points"]
+        b, k, h, d = points.shape[0], int(hp.rollouts_per_object), int(hp.rollout_steps), self.pose.dim
+        feature = self.net["encoder"](points)
+        centroid = points.mean(1)
+        cond = self.net["velocity"].condition(feature)
+        ref_cond = self.reference["velocity"].condition(self.reference["encoder"](points)) if hp.anchor_coef > 0 else None
+        critic_cond = self.critic.condition(feature)
+        symmetric = self._symmetric_for(batch)
+        x = torch.randn(b, k, d, generator=generator, dtype=points.dtype).to(points.device)
+        xs, ts, acts, logps, mus_ref, rr, rt, vals = [], [], [], [], [], [], [], []
+        for step in range(h):
+            t_h = step / h
+            mu = self.net["velocity"].velocity(x, t_h, cond)
+            noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)
+            a = mu + hp.sigma * noise
+            xs.append(x)
+            ts.append(torch.full((b, k), t_h, dtype=x.dtype, device=x.device))
+            acts.append(a)
+            logps.append(gaussian_log_prob(a, mu, hp.sigma))
+            if ref_cond is not None:
+                mus_ref.append(self.reference["velocity"].velocity(x, t_h, ref_cond))
+            vals.append(self.critic(x, ts[-1], critic_cond))
+            x_next = x + a / h
+            t_next = (step + 1) / h
+            x_hat = x_next + (1.0 - t_next) * a
+            e_rot, e_trans = self._errors(x_hat, centroid, batch["R"], batch["t"], symmetric)
+            r1, r2 = step_rewards(e_rot, e_trans, hp.tau_rot_deg, hp.tau_trans_cm, hp.reward_bonus)
+            rr.append(r1)
+            rt.append(r2)
+            x = x_next
+        values = torch.stack(vals, 2)
+        out = {
+            "x": torch.stack(xs, 2),
+            "t": torch.stack(ts, 2),
+            "a": torch.stack(acts, 2),
+            "logp": torch.stack(logps, 2),
+            "r_rot": torch.stack(rr, 2),
+            "r_trans": torch.stack(rt, 2),
+            "v_rot": values[..., 0],
+            "v_trans": values[..., 1],
+            "feature": feature,
+            "final_rot_err": e_rot,
+            "final_trans_err": e_trans,
+        }
+        if ref_cond is not None:
+            out["mu_ref"] = torch.stack(mus_ref, 2)
+        return out
+
+    # -- the update ------------------------------------------------------------------------------
+    def configure_optimizers(self):
+        """Separate Adam optimisers for the actor (policy) and the critic."""
+        actor = list(self.net["velocity"].parameters())
+        if self.hparams.train_encoder:
+            actor += list(self.net["encoder"].parameters())
+        return [
+            torch.optim.Adam(actor, lr=float(self.hparams.actor_lr)),
+            torch.optim.Adam(self.critic.parameters(), lr=float(self.hparams.critic_lr)),
+        ]
+
+    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+        """One PPO update: rollout, GAE, ``ppo_epochs`` passes of clipped-surrogate minibatches."""
+        stats = self.ppo_update(batch)
+        b = batch["points"].shape[0]
+        for key, value in stats.items():
+            self.log(f"train/{key}", value, batch_size=b, prog_bar=key in ("reward_rot", "approx_kl"))
+
+    def ppo_update(self, batch: Mapping[str, Any]) -> dict[str, float]:
+        """Run one update on ``batch`` and return its statistics (also usable without a Trainer)."""
+        hp = self.hparams
+        actor_opt, critic_opt = self._optimizers()
+        roll = self.rollout(batch)
+        b, k, h = roll["r_rot"].shape
+        adv_rot, ret_rot = gae(roll["r_rot"], roll["v_rot"], hp.gae_lambda)
+        adv_trans, ret_trans = gae(roll["r_trans"], roll["v_trans"], hp.gae_lambda)
+        if hp.value_target == "return":
+            tgt_rot, tgt_trans = ret_rot, ret_trans
+        else:  # the paper's equation regresses V on the advantage
+            tgt_rot, tgt_trans = adv_rot, adv_trans
+
+        n = b * k * h
+        obj = torch.arange(b, device=roll["x"].device)[:, None, None].expand(b, k, h).reshape(n)
+        flat = {
+            "x": roll["x"].reshape(n, -1),
+            "t": roll["t"].reshape(n),
+            "a": roll["a"].reshape(n, -1),
+            "logp": roll["logp"].reshape(n),
+            "adv": (0.5 * (adv_rot + adv_trans)).reshape(n),
+            "tgt_rot": tgt_rot.reshape(n),
+            "tgt_trans": tgt_trans.reshape(n),
+        }
+        if "mu_ref" in roll:
+            flat["mu_ref"] = roll["mu_ref"].reshape(n, -1)
+        points = batch["points"]
+        feature = roll["feature"]
+        train_actor = int(self.updates) >= int(hp.critic_warmup_updates)
+        mb = max(1, min(int(hp.minibatch_size), n))
+
+        ratios, clip_fracs, kls, vlosses, plosses, anchors = [], [], [], [], [], []
+        stopped_early = False
+        for epoch in range(int(hp.ppo_epochs)):
+            perm = torch.randperm(n, device=flat["x"].device)
+            for start in range(0, n, mb):
+                idx = perm[start : start + mb]
+                o = obj[idx]
+                feat = self._features(points)[o] if hp.train_encoder else feature[o]
+                # critic
+                values = self.critic(flat["x"][idx], flat["t"][idx], self.critic.condition(feature[o]))
+                vloss = (values[:, 0] - flat["tgt_rot"][idx]).square().mean() + (
+                    values[:, 1] - flat["tgt_trans"][idx]
+                ).square().mean()
+                critic_opt.zero_grad(set_to_none=True)
+                self.manual_backward(hp.value_coef * vloss)
+                self._clip(critic_opt, hp.critic_clip_grad_norm)
+                critic_opt.step()
+                vlosses.append(float(vloss.detach()))
+                if not train_actor:
+                    continue
+                # actor
+                mu = self.net["velocity"].velocity(flat["x"][idx], flat["t"][idx], self.net["velocity"].condition(feat))
+                logp = gaussian_log_prob(flat["a"][idx], mu, hp.sigma)
+                log_ratio = logp - flat["logp"][idx]
+                ratio = log_ratio.exp()
+                if epoch == 0 and start == 0:
+                    # Same weights, same inputs: anything but 1 is a bug in the recomputation.
+                    # (Tolerance: float32 rounding of differently batched matmuls, ~1e-6.)
+                    dev = float((ratio - 1).abs().max())
+                    assert dev < 1e-3, f"PPO ratio on the first minibatch is not 1 (max |ratio − 1| = {dev:.3g})"
+                worst = float(log_ratio.abs().max())
+                if not math.isfinite(worst) or worst > math.log(hp.max_ratio):
+                    raise FloatingPointError(
+                        f"PPO ratio exploded (ratios in [{float(ratio.min()):.3g}, {float(ratio.max()):.3g}], "
+                        f"allowed [1/{hp.max_ratio:g}, {hp.max_ratio:g}]); lower actor_lr or clip_range. "
+                        "No checkpoint was written for this update."
+                    )
+                adv = flat["adv"][idx]
+                adv = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv * 0
+                surrogate = torch.min(ratio * adv, ratio.clamp(1 - hp.clip_range, 1 + hp.clip_range) * adv)
+                ploss = -surrogate.mean()
+                loss = ploss
+                if "mu_ref" in flat:
+                    anchor = (mu - flat["mu_ref"][idx]).square().mean()
+                    loss = loss + hp.anchor_coef * anchor
+                    anchors.append(float(anchor.detach()))
+                if not torch.isfinite(loss):
+                    raise FloatingPointError("PPO loss is not finite; no checkpoint was written for this update")
+                actor_opt.zero_grad(set_to_none=True)
+                self.manual_backward(loss)
+                self._clip(actor_opt, hp.actor_clip_grad_norm)
+                actor_opt.step()
+                with torch.no_grad():
+                    approx_kl = float(((ratio - 1) - log_ratio).mean())
+                ratios.append(ratio.detach())
+                clip_fracs.append(float(((ratio - 1).abs() > hp.clip_range).float().mean()))
+                kls.append(approx_kl)
+                plosses.append(float(ploss.detach()))
+                if hp.target_kl and approx_kl > hp.target_kl:
+                    stopped_early = True
+                    break
+            if stopped_early:
+                break
+        self.updates += 1
+
+        with torch.no_grad():
+            v_all = torch.stack([roll["v_rot"], roll["v_trans"]], -1)
+            stats = {
+                "reward_rot": float(roll["r_rot"].mean()),
+                "reward_trans": float(roll["r_trans"].mean()),
+                "final_reward_rot": float(roll["r_rot"][..., -1].mean()),
+                "final_reward_trans": float(roll["r_trans"][..., -1].mean()),
+                "final_rot_err_deg": float(roll["final_rot_err"].median()),
+                "final_trans_err_cm": float(roll["final_trans_err"].median()),
+                "value_loss": sum(vlosses) / max(len(vlosses), 1),
+                "explained_var_rot": explained_variance(v_all[..., 0].flatten(), tgt_rot.flatten()),
+                "explained_var_trans": explained_variance(v_all[..., 1].flatten(), tgt_trans.flatten()),
+                "actor_active": float(train_actor),
+                "early_stop": float(stopped_early),
+            }
+            if ratios:
+                r = torch.cat(ratios)
+                stats.update(
+                    ratio_mean=float(r.mean()),
+                    ratio_max=float(r.max()),
+                    ratio_min=float(r.min()),
+                    clip_frac=sum(clip_fracs) / len(clip_fracs),
+                    approx_kl=sum(kls) / len(kls),
+                    policy_loss=sum(plosses) / len(plosses),
+                )
+            if anchors:
+                stats["anchor"] = sum(anchors) / len(anchors)
+        return stats
+
+    def _optimizers(self):
+        if self._trainer is not None:
+            return self.optimizers()
+        if not hasattr(self, "_standalone_opts"):
+            self._standalone_opts = self.configure_optimizers()
+        return self._standalone_opts
+
+    def _clip(self, optimizer, max_norm: float | None) -> None:
+        if not max_norm:
+            return
+        if self._trainer is not None:
+            # Lightning refuses trainer-level clipping under manual optimisation.
+            self.clip_gradients(optimizer, gradient_clip_val=float(max_norm), gradient_clip_algorithm="norm")
+        else:
+            params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
+            torch.nn.utils.clip_grad_norm_(params, float(max_norm))
+
+    def manual_backward(self, loss: Tensor, *args: Any, **kwargs: Any) -> None:
+        """Lightning's manual backward inside a Trainer, plain ``backward`` outside one."""
+        if self._trainer is not None:
+            super().manual_backward(loss, *args, **kwargs)
+        else:
+            loss.backward(*args, **kwargs)
+
+    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+        """No EMA in this stage."""
+
+    def configure_gradient_clipping(self, *args: Any, **kwargs: Any) -> None:
+        """Clipping happens inside :meth:`training_step`."""
+
+    # -- inference -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample_with_values(
+        self, points: Tensor, num_candidates: int = 50, steps: int = 20, generator: torch.Generator | None = None
+    ) -> dict[str, Tensor]:
+        """K deterministic policy-mean trajectories per object and the critic's values at ``s_{H−1}``.
+
+        Returns:
+            ``{"R": (B, K, 3, 3), "t": (B, K, 3), "x": (B, K, D), "v_rot": (B, K),
+            "v_trans": (B, K)}``.
+        """
+        feature = self.net["encoder"](points)
+        cond = self.net["velocity"].condition(feature)
+        centroid = points.mean(1)
+        b, k, d = points.shape[0], int(num_candidates), self.pose.dim
+        x = torch.randn(b, k, d, generator=generator, dtype=points.dtype).to(points.device)
+        path = self.integrator(lambda xx, tt: self.net["velocity"].velocity(xx, tt, cond), x, 0.0, 1.0, steps=int(steps), return_path=True)
+        t_last = (int(steps) - 1) / int(steps)
+        values = self.critic(path[-2], torch.full((b, k), t_last, dtype=x.dtype, device=x.device), self.critic.condition(feature))
+        R, t = self.pose.decode(path[-1], centroid[:, None])
+        return {"R": R, "t": t, "x": path[-1], "v_rot": values[..., 0], "v_trans": values[..., 1]}
+
+    @torch.no_grad()
+    def estimate(
+        self,
+        batch: Mapping[str, Any],
+        num_candidates: int = 50,
+        steps: int = 20,
+        aggregator: Any = None,
+        ranker: Any = None,
+        keep_ratio: float | None = None,
+        return_candidates: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Tensor]:
+        """Poses of a batch: K policy-mean candidates, ranked (by the critic by default), aggregated.
+
+        Args:
+            batch: Object samples (``points``; ground truth too for the ``oracle`` ranker).
+            num_candidates: K.
+            steps: H.
+            aggregator: Aggregator spec or callable (default: ``markley``, this module's).
+            ranker: Ranker spec or callable (default: ``value``).
+            keep_ratio: ρ (default: this module's).
+            return_candidates: Also return the candidates and their values.
+            generator: Torch generator of the prior draws.
+
+        Returns:
+            ``{"R": (B, 3, 3), "t": (B, 3)}`` (+ ``candidates_R``, ``candidates_t``,
+            ``candidates_v_rot``, ``candidates_v_trans``).
+        """
+        points = batch["points"].to(self.device)
+        agg = self._component("aggregator", aggregator, self.aggregator)
+        rank = self._component("ranker", ranker, self._value_ranker())
+        rho = float(self.hparams.keep_ratio if keep_ratio is None else keep_ratio)
+        cands = self.sample_with_values(points, num_candidates, steps, generator=generator)
+        rotation, translation = rank_and_aggregate(
+            cands["R"], cands["t"], rank, agg, rho, cands["v_rot"], cands["v_trans"], batch
+        )
+        out = {"R": rotation, "t": translation}
+        if return_candidates:
+            out.update(
+                candidates_R=cands["R"], candidates_t=cands["t"],
+                candidates_v_rot=cands["v_rot"], candidates_v_trans=cands["v_trans"],
+            )
+        return out
+
+    def _value_ranker(self):
+        if not hasattr(self, "_default_value_ranker"):
+            from rfmpose.registry import build
+
+            self._default_value_ranker = build("ranker", "value")
+        return self._default_value_ranker
+
+    def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+        """Accuracy of the policy mean with value ranking + Markley averaging."""
+        out = self.estimate(batch, num_candidates=int(self.hparams.val_num_candidates), steps=int(self.hparams.val_steps))
+        self.val_accuracy.update(out, batch)
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Mark the checkpoint as an rfmpose stage-2 checkpoint."""
+        checkpoint["rfmpose"] = {"stage": "ppo", "version": rfmpose.__version__}

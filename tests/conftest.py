@@ -1,0 +1,30 @@
+"""Session fixtures shared by every test folder."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from rfmpose.testing.fixtures import make_tiny_world
+
+
+@pytest.fixture(scope="session", autouse=True)
+def data_home(tmp_path_factory):
+    """Point ``RFMPOSE_DATA`` at a session folder, so runs on the configs' default data roots
+    (``debug=fast`` uses the tiny world) write there and share one generated world."""
+    home = tmp_path_factory.mktemp("rfmpose_data")
+    old = os.environ.get("RFMPOSE_DATA")
+    os.environ["RFMPOSE_DATA"] = str(home)
+    yield home
+    if old is None:
+        os.environ.pop("RFMPOSE_DATA", None)
+    else:
+        os.environ["RFMPOSE_DATA"] = old
+
+
+@pytest.fixture(scope="session")
+def tiny_world(data_home):
+    """Root of the tiny synthetic world (train/test/seq splits), generated once per session
+    where ``data=synth_tiny`` (and so ``debug=fast``) looks for it."""
+    return make_tiny_world(data_home / "synth" / "tiny", seed=0)

@@ -1,0 +1,167 @@
+"""The PPO stage: GAE, rewards, ratio = 1, the update's mechanics and value-guided inference."""
+
+import math
+
+import pytest
+import torch
+
+from rfmpose.categories import CATEGORIES
+from rfmpose.geometry import rotations as rot
+from rfmpose.training.fm import FlowMatchingModule
+from rfmpose.training.ppo import PPOModule, explained_variance, gae, gaussian_log_prob, step_rewards
+
+
+def test_gae_matches_a_hand_computed_example():
+    rewards = torch.tensor([[1.0, 0.0, 2.0]])
+    values = torch.tensor([[0.5, 1.0, 1.5]])
+    lam = 0.5
+    # deltas with V(s_3) = 0 and gamma = 1
+    d = [1.0 + 1.0 - 0.5, 0.0 + 1.5 - 1.0, 2.0 + 0.0 - 1.5]  # 1.5, 0.5, 0.5
+    a2 = d[2]
+    a1 = d[1] + lam * a2
+    a0 = d[0] + lam * a1
+    adv, ret = gae(rewards, values, lam)
+    assert torch.allclose(adv, torch.tensor([[a0, a1, a2]]))
+    assert torch.allclose(ret, adv + values)
+    # lambda = 1: the advantage is the undiscounted return minus the value
+    adv1, ret1 = gae(rewards, values, 1.0)
+    assert torch.allclose(ret1, torch.tensor([[3.0, 2.0, 2.0]]))
+
+
+def test_rewards_and_bonus():
+    r_rot, r_trans = step_rewards(torch.tensor([0.0, 5.0, 10.0]), torch.tensor([1.0, 2.0, 4.0]), 5.0, 2.0, 1.0)
+    assert torch.allclose(r_rot, torch.tensor([2.0, math.exp(-1), math.exp(-2)]))
+    assert torch.allclose(r_trans, torch.tensor([math.exp(-0.5) + 1, math.exp(-1), math.exp(-2)]))
+
+
+def test_log_prob_is_a_mean_over_dimensions():
+    mu = torch.zeros(2, 9)
+    a = torch.full((2, 9), 0.2)
+    lp = gaussian_log_prob(a, mu, 0.2)
+    expected = -0.5 - math.log(0.2) - 0.5 * math.log(2 * math.pi)
+    assert torch.allclose(lp, torch.full((2,), expected))
+    assert lp.dtype == torch.float32
+
+
+def test_explained_variance():
+    t = torch.tensor([1.0, 2.0, 3.0])
+    assert explained_variance(t, t) == pytest.approx(1.0)
+    assert explained_variance(torch.zeros(3), t) == pytest.approx(0.0)
+
+
+def _tiny_fm(tmp_path):
+    fm = FlowMatchingModule(encoder={"name": "pointnet"}, repeats=2, ema_decay=0.9)
+    path = tmp_path / "fm.ckpt"
+    torch.save({"hyper_parameters": dict(fm.hparams), "state_dict": fm.state_dict(), "rfmpose": {"stage": "fm"}}, path)
+    return fm, path
+
+
+def _batch(categories, handle=None, n=64, seed=0):
+    from rfmpose.testing.contracts import fake_object_batch
+
+    b = fake_object_batch(len(categories), n, seed=seed)
+    b["category"] = torch.tensor([CATEGORIES.index(c) for c in categories])
+    if handle is not None:
+        b["handle_visible"] = torch.tensor(handle)
+    return b
+
+
+def test_policy_and_reference_start_as_the_fm_ema_weights(tmp_path):
+    fm, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path), rollouts_per_object=2, rollout_steps=3)
+    for a, b, c in zip(fm.ema_net.parameters(), ppo.net.parameters(), ppo.reference.parameters()):
+        assert torch.equal(a, b) and torch.equal(a, c)
+    assert ppo.ema_net is None
+
+
+def test_foreign_checkpoint_is_refused(tmp_path):
+    from rfmpose.errors import UserError
+
+    path = tmp_path / "x.ckpt"
+    torch.save({"rfmpose": {"stage": "ppo"}, "state_dict": {}, "hyper_parameters": {}}, path)
+    with pytest.raises(UserError, match="expected a stage=fm checkpoint"):
+        PPOModule.from_fm_checkpoint(str(path))
+
+
+def test_rewards_use_the_symmetric_error_for_symmetric_objects(tmp_path):
+    """A pose off only by a spin about y is perfect for a can and a hidden-handle mug, and
+    wrong for a camera and a mug with a visible handle."""
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path))
+    batch = _batch(["can", "mug", "camera", "mug"], handle=[True, False, True, True])
+    spin = rot.rotation_about_y(torch.full((4,), 1.0))
+    R_off = batch["R"] @ spin
+    centroid = batch["points"].mean(1)
+    x = ppo.pose.encode(R_off, batch["t"], centroid)[:, None]
+    sym = ppo._symmetric_for(batch)
+    rot_err, trans_err = ppo._errors(x, centroid, batch["R"], batch["t"], sym)
+    assert rot_err[0, 0] < 1e-3 and rot_err[1, 0] < 1e-3
+    assert rot_err[2, 0] == pytest.approx(math.degrees(1.0), abs=1e-3)
+    assert rot_err[3, 0] == pytest.approx(math.degrees(1.0), abs=1e-3)
+    assert (trans_err < 1e-4).all()
+
+
+def test_update_mechanics_and_first_ratio_is_one(tmp_path):
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(
+        str(path), rollouts_per_object=3, rollout_steps=4, minibatch_size=16, ppo_epochs=2,
+        critic_warmup_updates=1, target_kl=0.0,
+    )
+    batch = _batch(["camera", "laptop", "bowl", "mug"])
+    before = [p.detach().clone() for p in ppo.net["velocity"].parameters()]
+    warm = ppo.ppo_update(batch)
+    assert warm["actor_active"] == 0.0 and "ratio_mean" not in warm
+    assert all(torch.equal(a, b) for a, b in zip(before, ppo.net["velocity"].parameters()))
+    stats = ppo.ppo_update(batch)
+    assert stats["actor_active"] == 1.0
+    for key in ("reward_rot", "reward_trans", "ratio_mean", "clip_frac", "approx_kl", "value_loss", "explained_var_rot"):
+        assert key in stats and math.isfinite(stats[key]) or key.startswith("explained")
+    assert any(not torch.equal(a, b) for a, b in zip(before, ppo.net["velocity"].parameters()))
+    # the frozen reference did not move
+    ref = PPOModule.from_fm_checkpoint(str(path)).reference
+    assert all(torch.equal(a, b) for a, b in zip(ref.parameters(), ppo.reference.parameters()))
+
+
+def test_ratio_assertion_catches_a_mismatched_recomputation(tmp_path, monkeypatch):
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path), rollouts_per_object=2, rollout_steps=3, critic_warmup_updates=0)
+    original = ppo.rollout
+
+    def shifted(batch, generator=None):
+        out = original(batch, generator)
+        out["logp"] = out["logp"] - 0.1  # as if the rollout had used other inputs
+        return out
+
+    monkeypatch.setattr(ppo, "rollout", shifted)
+    with pytest.raises(AssertionError, match="ratio on the first minibatch is not 1"):
+        ppo.ppo_update(_batch(["camera", "laptop"]))
+
+
+def test_exploding_ratio_stops_with_a_clear_message(tmp_path, monkeypatch):
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path), rollouts_per_object=2, rollout_steps=3, critic_warmup_updates=0,
+                                       minibatch_size=2, max_ratio=1.5, ppo_epochs=3, target_kl=0.0,
+                                       actor_lr=10.0, actor_clip_grad_norm=0.0)
+    with pytest.raises(FloatingPointError, match="ratio exploded|not finite"):
+        ppo.ppo_update(_batch(["camera", "laptop"]))
+
+
+def test_value_guided_estimate_and_candidates(tmp_path):
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path))
+    batch = _batch(["camera", "bowl", "mug"])
+    out = ppo.estimate(batch, num_candidates=6, steps=3, return_candidates=True)
+    assert out["R"].shape == (3, 3, 3) and out["t"].shape == (3, 3)
+    assert out["candidates_v_rot"].shape == (3, 6) and out["candidates_R"].shape == (3, 6, 3, 3)
+    for ranker in ("value", "none", "random", "oracle", "auto"):
+        o = ppo.estimate(batch, num_candidates=6, steps=3, ranker=ranker)
+        assert torch.allclose(torch.linalg.det(o["R"]), torch.ones(3), atol=1e-4)
+
+
+def test_policy_mean_is_deterministic_given_the_noise(tmp_path):
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path))
+    batch = _batch(["camera", "laptop"])
+    a = ppo.estimate(batch, 4, 3, generator=torch.Generator().manual_seed(1))
+    b = ppo.estimate(batch, 4, 3, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a["R"], b["R"]) and torch.equal(a["t"], b["t"])
