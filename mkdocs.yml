@@ -10,7 +10,13 @@ theme:
 nav:
   - Home: index.md
   - Quick start: quickstart.md
+  - Concepts: concepts.md
   - Data: data.md
+  - Training: training.md
+  - Evaluation: evaluation.md
+  - Tracking: tracking.md
+  - Python API and predict: api.md
+  - Results: results.md
   - Writing a plugin: plugins.md
   - Configuration: configuration.md
   - Components: components.md

@@ -1,6 +1,7 @@
 # Primary config of every rfmpose task. Each group below has one file per option, named after
 # the registered component it selects (configs/<group>/<name>.yaml).
 defaults:
+  - _self_             # first, so that groups (stage, debug, experiment) override these keys
   - data: synth
   - encoder: pointnet
   - pose: rot6d
@@ -11,11 +12,12 @@ defaults:
   - stage: fm
   - debug: null
   - experiment: null
-  - _self_
 
 # Filled in by the CLI: the subcommand being run.
 task: fit
 seed: 0
+# torch intra-op threads for this run (null: torch's default, the number of cores).
+torch_threads: null
 # Run folder; null = <output_root>/<task>/<timestamp>, made by the CLI.
 run_dir: null
 output_root: outputs
@@ -35,8 +37,13 @@ track:
   seq: null
   init: gt_noise       # gt_noise (CAPTRA protocol) | detect (full single-frame estimate)
   start_time: 0.7      # t0 of the warm-started flow
-  num_candidates: 10
-  min_points: 50
+  num_candidates: 10   # K of a tracked frame
+  steps: null          # H' of a tracked frame; null: round((1 - start_time) * sampling.steps)
+  min_points: 50       # fewer valid points: the instance counts as absent (keeps its last pose)
+  min_pixels: 50       # mask pixels of a tracked instance (CAPTRA)
+  rot_noise_deg: 5.0   # gt_noise: |N(0,1)| * this about a random axis
+  trans_noise_cm: 3.0  # gt_noise: N(0,1) * this in a random direction
+  device: cpu
 
 # rfmpose predict: filled from its --flags.
 predict:

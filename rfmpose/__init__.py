@@ -6,3 +6,14 @@ Importing ``rfmpose`` is cheap: torch and the models load only when a component 
 from __future__ import annotations
 
 __version__ = "0.1.0"
+
+__all__ = ["PoseEstimator", "__version__"]
+
+
+def __getattr__(name: str):
+    """Lazy exports: ``rfmpose.PoseEstimator`` imports :mod:`rfmpose.api` on first use."""
+    if name == "PoseEstimator":
+        from rfmpose.api import PoseEstimator
+
+        return PoseEstimator
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

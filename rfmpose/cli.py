@@ -118,6 +118,8 @@ def _task_parser(name: str) -> argparse.ArgumentParser:
         parser.add_argument("--mask", help="instance mask PNG")
         parser.add_argument("--intrinsics", help="fx,fy,cx,cy or a .txt/.json file")
         parser.add_argument("--output", help="output JSON file")
+        parser.add_argument("--instance", help="instance id in --mask when it holds several instances")
+        parser.add_argument("--device", help="torch device of the model (default: cpu)")
     parser.add_argument("--cfg", action="store_true", help="print the composed config and exit")
     parser.add_argument("--verbose", action="store_true", help="full stack traces on errors")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help=OVERRIDES_HELP)
@@ -174,7 +176,10 @@ def make_run_dir(cfg) -> str:
     """Create the run folder of ``cfg`` (reusing the parent's under DDP) and store it in cfg."""
     from datetime import datetime
 
-    run_dir = cfg.get("run_dir") or os.environ.get(RUN_DIR_ENV)
+    run_dir = cfg.get("run_dir")
+    if not run_dir and os.environ.get("LOCAL_RANK", "0") != "0":
+        # A DDP child that Lightning re-launched from sys.argv: the parent's folder.
+        run_dir = os.environ.get(RUN_DIR_ENV)
     if not run_dir:
         stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
         base = os.path.join(str(cfg.output_root), str(cfg.task), stamp)
@@ -186,6 +191,21 @@ def make_run_dir(cfg) -> str:
     os.environ[RUN_DIR_ENV] = run_dir
     cfg.run_dir = run_dir
     return run_dir
+
+
+def save_config(cfg) -> str:
+    """Write the composed config to ``<run_dir>/config.yaml`` (atomically); returns its path."""
+    from omegaconf import OmegaConf
+
+    from rfmpose.fileio import write_text
+
+    try:
+        text = OmegaConf.to_yaml(cfg, resolve=True)
+    except Exception:  # an interpolation that only resolves later (e.g. a missing env var)
+        text = OmegaConf.to_yaml(cfg)
+    path = os.path.join(str(cfg.run_dir), "config.yaml")
+    write_text(path, text)
+    return path
 
 
 def _hydra_errors() -> tuple[type[BaseException], ...]:
@@ -274,6 +294,12 @@ def _run(name: str, opts: argparse.Namespace) -> int:
             for key in ("ckpt", "input", "category", "depth", "mask", "intrinsics", "output")
             if (value := getattr(opts, key)) is not None
         ]
+        # Keys outside configs/config.yaml's predict section: ++ adds or overrides them.
+        overrides += [
+            f"++predict.{key}={_quote(value)}"
+            for key in ("instance", "device")
+            if (value := getattr(opts, key)) is not None
+        ]
     cfg = compose_config(name, overrides)
     if opts.cfg:
         from omegaconf import OmegaConf
@@ -282,6 +308,7 @@ def _run(name: str, opts: argparse.Namespace) -> int:
         return 0
     if name in ("fit", "eval", "track"):
         make_run_dir(cfg)
+        save_config(cfg)
     return int(module.run(cfg) or 0)
 
 

@@ -7,7 +7,7 @@ Trains RFM-Pose on the default synthetic world (generated on first use) and eval
 3. ``rfmpose eval`` of the centroid baseline and of both checkpoints on the test split.
 
 Extra arguments are Hydra overrides passed to every step (e.g. ``debug=fast`` for a
-seconds-long smoke run). Everything goes into one folder, ``outputs/demo/<timestamp>``.
+seconds-long smoke run); ``ppo.*`` overrides go to the PPO step only. Everything goes into one folder, ``outputs/demo/<timestamp>``.
 """
 
 from __future__ import annotations
@@ -34,8 +34,13 @@ def run(overrides: list[str], root: str | None = None) -> dict[str, str]:
     fm_dir, ppo_dir = os.path.join(root, "fm"), os.path.join(root, "ppo")
     fm_ckpt = os.path.join(fm_dir, "checkpoints", "last.ckpt")
     ppo_ckpt = os.path.join(ppo_dir, "checkpoints", "last.ckpt")
-    _step("1/3 flow-matching pretraining", ["fit", "stage=fm", f"run_dir={fm_dir}", *overrides])
-    _step("2/3 PPO refinement", ["fit", "stage=ppo", f"init_from={fm_ckpt}", f"run_dir={ppo_dir}", *overrides])
+    # ppo.* keys exist only under stage=ppo; everything else applies to every step.
+    ppo_only = [o for o in overrides if o.lstrip("+~").startswith("ppo.")]
+    common = [o for o in overrides if o not in ppo_only]
+    overrides = common
+    _step("1/3 flow-matching pretraining", ["fit", "stage=fm", f"run_dir={fm_dir}", *common])
+    _step("2/3 PPO refinement",
+          ["fit", "stage=ppo", f"init_from={fm_ckpt}", f"run_dir={ppo_dir}", *common, *ppo_only])
     rows = {}
     for name, ckpt in (("baseline", "baseline:centroid"), ("fm", fm_ckpt), ("ppo", ppo_ckpt)):
         out = os.path.join(root, f"eval_{name}")

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any, Callable
 
+from rfmpose.config import to_plain as _plain
+
 #: Component kinds and the modules holding their built-in implementations.
 BUILTIN_MODULES: dict[str, tuple[str, ...]] = {
     "encoder": ("rfmpose.models.encoders",),
@@ -310,16 +312,6 @@ def split_spec(spec: str | Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
         return name, kwargs
     raise TypeError(f"component spec must be a name or a mapping with 'name', got {spec!r}")
 
-
-def _plain(value: Any) -> Any:
-    """OmegaConf containers to plain Python, leaving everything else alone."""
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-    except ImportError:  # pragma: no cover - omegaconf is a dependency
-        return value
-    if isinstance(value, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(value, resolve=True)
-    return value
 
 
 def _check_kwargs(kind: str, name: str, factory: Any, kwargs: Mapping[str, Any]) -> None:

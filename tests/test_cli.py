@@ -76,8 +76,12 @@ def test_run_dir_is_made_and_shared_with_children(tmp_path, monkeypatch):
     run_dir = make_run_dir(cfg)
     assert os.path.isdir(run_dir) and run_dir.startswith(str(tmp_path))
     assert os.environ["RFMPOSE_RUN_DIR"] == run_dir
-    again = make_run_dir(compose_config("eval", [f"output_root={tmp_path}"]))
-    assert again == run_dir  # a DDP child re-launched from sys.argv lands in the same folder
+    other = make_run_dir(compose_config("eval", [f"output_root={tmp_path}"]))
+    assert other != run_dir  # a later run in the same process gets its own folder
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    monkeypatch.setenv("RFMPOSE_RUN_DIR", run_dir)
+    child = make_run_dir(compose_config("eval", [f"output_root={tmp_path}"]))
+    assert child == run_dir  # a DDP child re-launched from sys.argv lands in the parent's folder
 
 
 def test_verbose_shows_the_traceback():

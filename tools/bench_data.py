@@ -22,14 +22,9 @@ import numpy as np
 def machine() -> str:
     import torch
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from rfmpose.machine import cpu_model
+
+    cpu = cpu_model()
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return (f"{cpu}, {n} usable cores, torch {torch.__version__} ({torch.get_num_threads()} "
             f"threads), python {platform.python_version()}")

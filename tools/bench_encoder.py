@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import time
 
@@ -24,20 +23,9 @@ from rfmpose import registry
 
 
 def _machine(device: str) -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    text = (f"{cpu}; {os.cpu_count()} logical cores; torch {torch.__version__}; "
-            f"threads {torch.get_num_threads()}; device {device}")
-    if device.startswith("cuda"):
-        text += f" ({torch.cuda.get_device_name(device)})"
-    return text
+    from rfmpose.machine import describe
+
+    return describe(device)
 
 
 def _sync(device: str) -> None:

@@ -8,6 +8,7 @@ trainer:
   limit_train_batches: 5
   limit_val_batches: 1
   val_check_interval: 1.0
+  check_val_every_n_epoch: 1
   log_every_n_steps: 1
   enable_progress_bar: false
 data:

@@ -32,3 +32,6 @@ optim:
   ema_warmup: true         # decay min(ema_decay, (1+n)/(10+n)) at update n
 val:
   aggregator: mean         # chordal mean of the K validation candidates
+trainer:
+  max_epochs: 25           # ~2,100 steps on the default synthetic world (~35 min on 2 CPU cores)
+  check_val_every_n_epoch: 5

@@ -4,6 +4,7 @@
 # One training step is one PPO update on a batch of objects (data.batch_size of them).
 stage:
   name: ppo
+  resume: null               # a PPO checkpoint (RUN/checkpoints/last.ckpt) to continue from
 ppo:
   sigma: 0.2                 # std of the Gaussian actions (fixed)
   rollout_steps: ${sampling.steps}  # H of the rollouts (the same H as at inference)
@@ -13,7 +14,7 @@ ppo:
   clip_range: 0.1            # epsilon of the clipped surrogate (log-probs are means over dims)
   gae_lambda: 0.95           # GAE lambda, gamma = 1
   target_kl: 0.02            # approximate-KL early stop of an update (0: off)
-  actor_lr: 3.0e-5
+  actor_lr: 1.0e-4
   critic_lr: 1.0e-3
   critic_warmup_updates: 10  # updates in which only the critic learns
   anchor_coef: 0.1           # penalty towards the frozen stage-1 policy's mean action
@@ -28,4 +29,4 @@ ppo:
   critic_hidden_dim: 256
   max_ratio: 100.0           # numerical guard: stop if a ratio exceeds this
 trainer:
-  max_epochs: 10
+  max_epochs: 2             # 2 x 84 updates on the default world (~10 min on 2 CPU cores)

@@ -12,6 +12,7 @@ from typing import Any
 import lightning as L
 from torch.utils.data import ConcatDataset, DataLoader
 
+from rfmpose.config import to_plain as _plain
 from rfmpose.data.augment import build_augment
 from rfmpose.data.nocs import ObjectDataset, build_cropset
 from rfmpose.errors import UserError
@@ -23,16 +24,6 @@ def _nonempty(cs, path) -> None:
         raise UserError(f"{path}: no object crops with at least the minimum number of points "
                         f"({cs.frames} frames read, {cs.skipped} instances too small)")
 
-
-def _plain(x: Any) -> Any:
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(x, (DictConfig, ListConfig)):
-            return OmegaConf.to_container(x, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return x
 
 
 class _ObjectDataModule(L.LightningDataModule):

@@ -45,6 +45,7 @@ class Intrinsics:
     height: int = 480
 
     def matrix(self) -> np.ndarray:
+        """The ``(3, 3)`` camera matrix ``K``."""
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
 
@@ -322,9 +323,11 @@ class CropSet:
         return len(self.offsets) - 1
 
     def cloud(self, i: int) -> np.ndarray:
+        """The stored ``(n_i, 3)`` cloud of crop ``i``."""
         return self.points[self.offsets[i]: self.offsets[i + 1]]
 
     def summary(self, name: str) -> str:
+        """One line: objects, frames read and instances skipped, prefixed by ``name``."""
         return (f"{name}: {len(self)} objects from {self.frames} frames; skipped {self.skipped} "
                 f"instances with fewer than the minimum number of points")
 

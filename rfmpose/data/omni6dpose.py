@@ -66,6 +66,8 @@ def write_exr(path: str | Path, image: np.ndarray) -> None:
 
 
 def read_meta_json(path: str | Path) -> dict[str, Any]:
+    """Read a frame's ``meta.json``; a missing file or one without ``camera.intrinsics`` and
+    ``objects`` raises ``UserError`` naming its path."""
     path = Path(path)
     if not path.exists():
         raise UserError(f"missing file {path}")

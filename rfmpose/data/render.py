@@ -57,6 +57,7 @@ class SceneObject:
     color: tuple[float, float, float] = (0.5, 0.5, 0.5)
 
     def world_vertices(self) -> np.ndarray:
+        """The mesh's vertices in the world frame, ``(V, 3)``."""
         return self.mesh.vertices @ self.R.T + self.t
 
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from rfmpose.config import to_plain as _plain
 from rfmpose.errors import UserError
 
 BASELINE_PREFIX = "baseline:"
@@ -70,15 +71,6 @@ class ModuleEstimator:
 
     __call__ = estimate
 
-
-def _plain(value: Any) -> Any:
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-    except ImportError:  # pragma: no cover
-        return value
-    if isinstance(value, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(value, resolve=True)
-    return value
 
 
 def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:

@@ -81,6 +81,10 @@ def run(cfg: Any) -> int:
     run_dir = Path(str(cfg.run_dir))
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+    if cfg.get("torch_threads"):
+        import torch
+
+        torch.set_num_threads(int(cfg.torch_threads))
     try:
         datamodule = build("datamodule", cfg.data)
     except (RegistryError, TypeError) as exc:
@@ -107,7 +111,11 @@ def run(cfg: Any) -> int:
     resume = cfg.stage.get("resume")
     if resume and not Path(str(resume)).is_file():
         raise UserError(f"stage.resume={resume}: no such checkpoint file")
-    trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
+    try:
+        trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
+    except FloatingPointError as exc:
+        # The PPO stage's numerical guards: stop before a poisoned checkpoint is written.
+        raise UserError(f"stage={stage} stopped: {exc}") from None
 
     if not trainer.is_global_zero:
         return 0

@@ -1,17 +1,275 @@
-"""``rfmpose predict``: poses of point clouds read from files (the Python API of issue 8)."""
+"""``rfmpose predict``: poses of point clouds read from files, written as JSON.
+
+Inputs (``cfg.predict.*``, set by the CLI flags):
+
+- ``--input F.npz`` holding ``points`` ``(M, N, 3)`` and ``category`` ``(M,)`` strings (or
+  ``--category NAME`` for all of them when the file has no ``category``);
+- ``--input F.npy`` (``(N, 3)``, or ``(M, N, 3)``) or ``--input F.ply`` with ``--category NAME``;
+- ``--depth D.png --mask M.png --intrinsics fx,fy,cx,cy|FILE --category NAME [--instance ID]``:
+  the cloud is the back-projection of the mask ∧ depth > 0 pixels (depth in millimetres). A
+  binary mask (values in {0, 1} or {0, 255}) selects its non-zero pixels; an instance mask
+  (NOCS style, 255 = background) selects ``--instance ID``, which may be left out when the mask
+  holds one instance only.
+
+Output (``--output F.json``, written atomically): a list with one entry per object in input
+order, ``{"index", "category", "R" (3×3), "t" (3)}`` plus ``"size"`` when the model predicts
+one. Every bad input raises :class:`rfmpose.errors.UserError` before the output is touched.
+"""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
 from rfmpose.errors import UserError
 
+POINT_SUFFIXES = (".npz", ".npy", ".ply")
 
-def run(cfg) -> int:
-    """Estimate poses for ``cfg.predict.input``.
+
+def _get(cfg: Any, key: str, default: Any = None) -> Any:
+    section = cfg.get("predict") if hasattr(cfg, "get") else None
+    value = section.get(key) if section is not None and hasattr(section, "get") else None
+    return default if value is None else value
+
+
+def parse_intrinsics(value: str) -> Any:
+    """Pinhole intrinsics from ``"fx,fy,cx,cy"`` or a file.
+
+    A file is JSON (``{"fx", "fy", "cx", "cy"}`` or ``{"K": 3×3}``) or text holding four numbers
+    ``fx fy cx cy`` or a 3×3 matrix.
 
     Raises:
-        UserError: Prediction from files is not part of this release yet; the message says so.
+        UserError: Unreadable, or not four positive focal lengths / finite centres.
     """
-    raise UserError(
-        "prediction from files is not available in this release yet; use `rfmpose eval "
-        "ckpt=PATH` on a data set"
+    from rfmpose.data.nocs import Intrinsics
+
+    text = str(value).strip()
+    path = Path(text).expanduser()
+    source = f"--intrinsics {text}"
+    numbers: list[float] | None = None
+    if path.is_file():
+        try:
+            content = path.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise UserError(f"{source}: cannot read the file ({type(exc).__name__}: {exc})") from None
+        if path.suffix.lower() == ".json":
+            try:
+                obj = json.loads(content)
+                if isinstance(obj, dict) and "K" in obj:
+                    k = np.asarray(obj["K"], dtype=float).reshape(3, 3)
+                    numbers = [k[0, 0], k[1, 1], k[0, 2], k[1, 2]]
+                elif isinstance(obj, dict):
+                    numbers = [float(obj[key]) for key in ("fx", "fy", "cx", "cy")]
+                else:
+                    numbers = [float(v) for v in obj]
+            except (ValueError, KeyError, TypeError) as exc:
+                raise UserError(f"{source}: expected JSON with fx, fy, cx, cy or a 3x3 K "
+                                f"({type(exc).__name__}: {exc})") from None
+        else:
+            try:
+                flat = [float(v) for v in content.replace(",", " ").split()]
+            except ValueError:
+                raise UserError(f"{source}: expected 4 numbers (fx fy cx cy) or a 3x3 matrix") from None
+            if len(flat) == 9:
+                numbers = [flat[0], flat[4], flat[2], flat[5]]
+            else:
+                numbers = flat
+    else:
+        try:
+            numbers = [float(v) for v in text.split(",")]
+        except ValueError:
+            raise UserError(f"{source}: expected fx,fy,cx,cy (four numbers) or an existing "
+                            f".txt/.json file") from None
+    if numbers is None or len(numbers) != 4:
+        raise UserError(f"{source}: expected 4 values fx,fy,cx,cy, got {0 if numbers is None else len(numbers)}")
+    fx, fy, cx, cy = numbers
+    if not all(np.isfinite(numbers)) or fx <= 0 or fy <= 0:
+        raise UserError(f"{source}: fx and fy must be positive and all values finite, got {numbers}")
+    return Intrinsics(fx, fy, cx, cy)
+
+
+def _load_npz(path: Path, category: str | None) -> tuple[list[np.ndarray], list[Any]]:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            keys = set(data.files)
+            if "points" not in keys:
+                raise UserError(f"--input {path}: no 'points' array (found: {', '.join(sorted(keys)) or 'none'}); "
+                                f"expected points (M, N, 3) and category (M,)")
+            points = np.asarray(data["points"])
+            cats = np.asarray(data["category"]) if "category" in keys else None
+    except UserError:
+        raise
+    except Exception as exc:  # zipfile, pickle refusal, truncated file, ...
+        raise UserError(f"--input {path}: cannot read the .npz ({type(exc).__name__}: "
+                        f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    if points.ndim == 2:
+        points = points[None]
+    if points.ndim != 3:
+        raise UserError(f"--input {path}: points has shape {tuple(points.shape)}; expected (M, N, 3)")
+    if cats is None:
+        if category is None:
+            raise UserError(f"--input {path}: no 'category' array; add one (M strings) or pass --category NAME")
+        names: list[Any] = [category] * len(points)
+    else:
+        if category is not None:
+            raise UserError(f"--input {path} holds a 'category' array; drop --category")
+        if cats.dtype.kind not in "US":
+            raise UserError(f"--input {path}: category has dtype {cats.dtype}; expected M strings")
+        names = [c.decode("utf-8", "replace") if isinstance(c, bytes) else str(c)
+                 for c in np.atleast_1d(cats).reshape(-1).tolist()]
+        if len(names) != len(points):
+            raise UserError(f"--input {path}: {len(points)} clouds but {len(names)} categories")
+    return list(points), names
+
+
+def _load_npy(path: Path) -> list[np.ndarray]:
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except Exception as exc:
+        raise UserError(f"--input {path}: cannot read the .npy ({type(exc).__name__}: "
+                        f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    if not isinstance(arr, np.ndarray):
+        raise UserError(f"--input {path}: not a single array; use .npz for several arrays")
+    if arr.ndim == 3:
+        return list(arr)
+    return [arr]
+
+
+def _load_ply(path: Path) -> list[np.ndarray]:
+    try:
+        import open3d as o3d
+    except ImportError:
+        raise UserError("reading .ply needs open3d (pip install open3d); or save the cloud as .npy") from None
+    try:
+        cloud = o3d.io.read_point_cloud(str(path))
+    except Exception as exc:
+        raise UserError(f"--input {path}: cannot read the .ply ({type(exc).__name__}: {exc})") from None
+    pts = np.asarray(cloud.points)
+    if pts.size == 0:
+        raise UserError(f"--input {path}: no points could be read from the .ply")
+    return [pts]
+
+
+def _load_depth_mask(cfg: Any) -> np.ndarray:
+    from rfmpose.data.nocs import backproject, read_depth, read_mask
+
+    depth_path, mask_path = _get(cfg, "depth"), _get(cfg, "mask")
+    intr_text = _get(cfg, "intrinsics")
+    missing = [flag for flag, v in (("--depth", depth_path), ("--mask", mask_path),
+                                    ("--intrinsics", intr_text)) if v is None]
+    if missing:
+        raise UserError(f"a depth input needs --depth, --mask and --intrinsics; missing {', '.join(missing)}")
+    intr = parse_intrinsics(str(intr_text))
+    depth = read_depth(Path(str(depth_path)).expanduser())
+    mask = read_mask(Path(str(mask_path)).expanduser())
+    if depth.shape != mask.shape:
+        raise UserError(f"--depth {depth_path} is {depth.shape[1]}x{depth.shape[0]} but --mask {mask_path} "
+                        f"is {mask.shape[1]}x{mask.shape[0]}; they must match")
+    values = set(np.unique(mask).tolist())
+    instance = _get(cfg, "instance")
+    if instance is not None:
+        try:
+            inst = int(str(instance))
+        except ValueError:
+            raise UserError(f"--instance {instance!r}: expected an integer instance id") from None
+        if inst not in values:
+            raise UserError(f"--instance {inst} does not occur in --mask {mask_path} "
+                            f"(values: {', '.join(str(v) for v in sorted(values))})")
+        select = mask == inst
+    elif values <= {0, 1} or values <= {0, 255}:
+        select = mask > 0
+    else:
+        ids = sorted(values - {255})
+        if len(ids) != 1:
+            raise UserError(f"--mask {mask_path} holds instances {', '.join(str(v) for v in ids)} "
+                            f"(255 = background); choose one with --instance ID")
+        select = mask == ids[0]
+    points = backproject(depth, select, intr)
+    if len(points) == 0:
+        raise UserError(f"--mask {mask_path}: the selected pixels have no valid depth (> 0) in {depth_path}")
+    return points
+
+
+def load_inputs(cfg: Any) -> tuple[list[np.ndarray], list[Any]]:
+    """Clouds and categories named by ``cfg.predict`` (not yet validated).
+
+    Raises:
+        UserError: Missing or conflicting flags, or an unreadable file.
+    """
+    input_path, depth = _get(cfg, "input"), _get(cfg, "depth")
+    category = _get(cfg, "category")
+    category = None if category is None else str(category)
+    if input_path is not None and depth is not None:
+        raise UserError("give either --input FILE or --depth/--mask/--intrinsics, not both")
+    if input_path is None and depth is None and _get(cfg, "mask") is None:
+        raise UserError("no input: give --input FILE (.npz/.npy/.ply) or --depth D.png --mask M.png "
+                        "--intrinsics fx,fy,cx,cy --category NAME")
+    if input_path is None:
+        if category is None:
+            raise UserError("a depth input needs --category NAME")
+        return [_load_depth_mask(cfg)], [category]
+    path = Path(str(input_path)).expanduser()
+    if not path.is_file():
+        raise UserError(f"--input {path} does not exist or is not a file")
+    suffix = path.suffix.lower()
+    if suffix not in POINT_SUFFIXES:
+        raise UserError(f"--input {path}: unsupported file type {suffix or '(none)'}; expected "
+                        f"{', '.join(POINT_SUFFIXES)}")
+    if suffix == ".npz":
+        return _load_npz(path, category)
+    clouds = _load_npy(path) if suffix == ".npy" else _load_ply(path)
+    if category is None:
+        raise UserError(f"--input {path}: a {suffix} cloud needs --category NAME")
+    return clouds, [category] * len(clouds)
+
+
+def _as_list(value: Any) -> Any:
+    return np.asarray(value, dtype=float).round(8).tolist()
+
+
+def records(poses: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The JSON entries of :meth:`rfmpose.api.PoseEstimator.estimate_batch` results."""
+    out = []
+    for p in poses:
+        rec = {"index": int(p["index"]), "category": p["category"], "R": _as_list(p["R"]), "t": _as_list(p["t"])}
+        if "size" in p:
+            rec["size"] = _as_list(p["size"])
+        out.append(rec)
+    return out
+
+
+def run(cfg: Any) -> int:
+    """Estimate poses for ``cfg.predict`` and write them to ``cfg.predict.output``.
+
+    Raises:
+        UserError: Bad flags, input, category or checkpoint; nothing is written then.
+    """
+    from rfmpose.api import PoseEstimator, validate_inputs
+    from rfmpose.fileio import write_json
+
+    output = _get(cfg, "output")
+    if output is None:
+        raise UserError("no --output FILE.json given")
+    output = Path(str(output)).expanduser()
+    if output.is_dir():
+        raise UserError(f"--output {output} is a folder; expected a .json file path")
+    clouds, categories = load_inputs(cfg)
+    clouds, categories = validate_inputs(clouds, categories)
+    if cfg.get("torch_threads"):
+        import torch
+
+        torch.set_num_threads(int(cfg.torch_threads))
+    sampling = cfg.get("sampling") or {}
+    ckpt = _get(cfg, "ckpt", cfg.get("ckpt"))
+    estimator = PoseEstimator.from_checkpoint(
+        ckpt, device=str(_get(cfg, "device", "cpu")),
+        num_candidates=int(sampling.get("num_candidates", 50)), steps=int(sampling.get("steps", 20)),
+        keep_ratio=float(sampling.get("keep_ratio", 0.6)), seed=int(cfg.get("seed", 0) or 0),
     )
+    poses = estimator.estimate_batch(clouds, categories)
+    write_json(output, records(poses))
+    print(f"rfmpose predict: {len(poses)} pose(s) -> {output}")
+    return 0

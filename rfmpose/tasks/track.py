@@ -1,17 +1,70 @@
-"""``rfmpose track --seq PATH``: per-frame pose tracking (the streaming callback of issue 7)."""
+"""``rfmpose track --seq PATH ckpt=CKPT [overrides]``: follow every instance of a sequence.
+
+PATH is a REAL275-layout scene folder (``NNNN_depth.png``, ``_mask.png``, ``_meta.txt``,
+``_label.pkl``) or a synthetic world's sequence (``<world>/seq/scene_N``, the same layout);
+:class:`rfmpose.data.sequences.FrameSource` reads both. CKPT is a ``stage=fm`` or ``stage=ppo``
+checkpoint of ``rfmpose fit``. Writes into ``cfg.run_dir``: ``track.jsonl`` (one line per frame
+and instance, streamed) and ``summary.json`` (atomically), and prints the summary table.
+
+Settings (``configs/config.yaml``, ``track:``): ``init`` (``gt_noise`` | ``detect``),
+``start_time`` (t0), ``num_candidates`` (K of a tracked frame), ``steps`` (H' of a tracked
+frame; null: ``round((1 − t0)·sampling.steps)``), ``min_points`` (an instance with fewer valid
+points counts as absent), ``min_pixels`` (mask pixels, CAPTRA's 50), ``rot_noise_deg`` /
+``trans_noise_cm`` (the ``gt_noise`` perturbation), ``device``. A full single-frame estimate
+(``init=detect``) uses ``sampling.num_candidates`` / ``sampling.steps``; ``sampling.keep_ratio``,
+``ranker`` and ``aggregator`` apply to both.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+
+from rfmpose.config import to_plain as _plain
 from rfmpose.errors import UserError
 
 
+
 def run(cfg) -> int:
-    """Track every instance of ``cfg.track.seq``.
+    """Track every instance of ``cfg.track.seq`` with ``cfg.ckpt``; returns 0.
 
     Raises:
-        UserError: Tracking is not part of this release yet; the message says so.
+        UserError: No / missing / empty sequence folder, no or a bad checkpoint, a baseline
+            instead of a trained model, or bad ``track`` settings.
     """
-    raise UserError(
-        "tracking is not available in this release yet (planned: the streaming tracking "
-        "callback); use `rfmpose eval` for single-frame estimates"
-    )
+    from rfmpose.data.sequences import FrameSource
+    from rfmpose.inference.loading import load_estimator
+    from rfmpose.tracking import SUMMARY_FILE, TRACK_FILE, format_summary, settings_from_config, track_sequence
+
+    seq = cfg.track.get("seq")
+    if seq is None or str(seq).strip() == "":
+        raise UserError("no sequence given: use `rfmpose track --seq PATH ckpt=CKPT` with PATH a "
+                        "scene folder (NNNN_meta.txt, _depth.png, _mask.png, _label.pkl)")
+    seq_path = Path(str(seq)).expanduser()
+    if not seq_path.exists():
+        raise UserError(f"sequence folder {seq_path} does not exist")
+    if not seq_path.is_dir():
+        raise UserError(f"sequence {seq_path} is not a folder; expected a scene folder of NNNN_* frames")
+    try:
+        settings = settings_from_config(cfg)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    device = str(cfg.track.get("device") or "cpu")
+    source = FrameSource(seq_path, num_points=int(cfg.data.num_points),
+                         min_pixels=int(cfg.track.get("min_pixels", 50)),
+                         min_points=int(cfg.track.min_points), seed=int(cfg.get("seed", 0)))
+    estimator = load_estimator(cfg.get("ckpt"), device=device, cfg=cfg)
+    model = getattr(estimator, "module", None)
+    if model is None or not hasattr(model, "sample_candidates"):
+        raise UserError(f"ckpt={cfg.get('ckpt')}: tracking needs a trained stage=fm or stage=ppo "
+                        "checkpoint (a model that samples from a given pose), not a baseline")
+    run_dir = Path(str(cfg.run_dir))
+    info = {"sequence": str(seq_path), "checkpoint": str(cfg.get("ckpt")),
+            "model": getattr(estimator, "name", None),
+            "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__}}
+    callback = track_sequence(model, source, run_dir, settings, ranker=_plain(cfg.get("ranker")) or "auto",
+                              aggregator=_plain(cfg.get("aggregator")), device=device, info=info)
+    print(format_summary(callback.summary, title=f"tracking {seq_path.name} ({info['model']}, init={settings.init})"))
+    if source.skipped:
+        print(f"{source.skipped} instance-frames had fewer than {int(cfg.track.min_points)} points (counted absent)")
+    print(f"wrote {run_dir / TRACK_FILE} and {run_dir / SUMMARY_FILE}")
+    return 0

@@ -28,6 +28,7 @@ import torch
 from torch import Tensor, nn
 
 import rfmpose
+from rfmpose.config import to_plain as _plain
 from rfmpose.errors import UserError
 from rfmpose.inference.pipeline import rank_and_aggregate
 from rfmpose.models import encoders as _encoders  # noqa: F401  (registers the encoders)
@@ -96,21 +97,6 @@ def lr_factor(step: int, warmup_steps: int = 0, schedule: str = "exponential",
     raise ValueError(f"unknown lr schedule {schedule!r}; expected one of {_SCHEDULES}")
 
 
-def _plain(value: Any) -> Any:
-    """OmegaConf containers (and tuples) to plain dicts/lists, so hparams pickle safely."""
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(value, (DictConfig, ListConfig)):
-            return OmegaConf.to_container(value, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-
 
 class FlowMatchingModule(L.LightningModule):
     """Flow-matching pretraining of Γθ and sampling of pose candidates.
@@ -146,6 +132,7 @@ class FlowMatchingModule(L.LightningModule):
         val_num_candidates: K of validation.
         val_steps: H of validation.
         keep_ratio: Default ρ of :meth:`estimate`.
+        num_points: Points per cloud of the training data (the Python API resamples to it).
     """
 
     def __init__(
@@ -177,6 +164,7 @@ class FlowMatchingModule(L.LightningModule):
         val_num_candidates: int = 50,
         val_steps: int = 20,
         keep_ratio: float = 0.6,
+        num_points: int | None = None,
     ) -> None:
         super().__init__()
         # Everything stored is plain Python, so checkpoints also load with weights_only=True.
@@ -189,7 +177,7 @@ class FlowMatchingModule(L.LightningModule):
             decay_rate=decay_rate, decay_steps=decay_steps, min_lr_ratio=min_lr_ratio,
             total_steps=total_steps, clip_grad_norm=clip_grad_norm, ema_decay=ema_decay,
             ema_warmup=ema_warmup, val_num_candidates=val_num_candidates, val_steps=val_steps,
-            keep_ratio=keep_ratio).items()})
+            keep_ratio=keep_ratio, num_points=num_points).items()})
         if time_sampling not in _TIME_SAMPLINGS:
             raise ValueError(f"unknown time_sampling {time_sampling!r}; expected one of {_TIME_SAMPLINGS}")
         if schedule not in _SCHEDULES:
@@ -234,6 +222,7 @@ class FlowMatchingModule(L.LightningModule):
             ranker=c.get("ranker", "none"),
             val_num_candidates=sampling.get("num_candidates", 50),
             val_steps=sampling.get("steps", 20), keep_ratio=sampling.get("keep_ratio", 0.6),
+            num_points=(c.get("data") or {}).get("num_points"),
         )
         if "aggregator" in val:
             kwargs["val_aggregator"] = val["aggregator"]

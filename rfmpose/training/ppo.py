@@ -175,7 +175,7 @@ class PPOModule(FlowMatchingModule):
         clip_range: float = 0.1,
         gae_lambda: float = 0.95,
         target_kl: float = 0.02,
-        actor_lr: float = 3e-5,
+        actor_lr: float = 1e-4,
         critic_lr: float = 1e-3,
         critic_warmup_updates: int = 10,
         anchor_coef: float = 0.1,
@@ -429,9 +429,9 @@ class PPOModule(FlowMatchingModule):
                 if epoch == 0 and start == 0:
                     # Same weights, same inputs: anything but 1 is a bug in the recomputation.
                     # (Tolerance: float32 rounding of differently batched matmuls, ~1e-6.)
-                    dev = float((ratio - 1).abs().max())
+                    dev = float((ratio.detach() - 1).abs().max())
                     assert dev < 1e-3, f"PPO ratio on the first minibatch is not 1 (max |ratio − 1| = {dev:.3g})"
-                worst = float(log_ratio.abs().max())
+                worst = float(log_ratio.detach().abs().max())
                 if not math.isfinite(worst) or worst > math.log(hp.max_ratio):
                     raise FloatingPointError(
                         f"PPO ratio exploded (ratios in [{float(ratio.min()):.3g}, {float(ratio.max()):.3g}], "

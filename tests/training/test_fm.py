@@ -199,12 +199,12 @@ def test_fit_resumes_from_last_checkpoint(tmp_path):
         fit.run(cfg3)
 
 
-def test_fit_refuses_ppo_for_now(tmp_path):
+def test_fit_refuses_an_unknown_stage(tmp_path):
     from rfmpose.tasks import fit
 
     cfg = _compose(tmp_path)
-    cfg.stage.name = "ppo"
-    with pytest.raises(UserError, match="issue 6"):
+    cfg.stage.name = "sft"
+    with pytest.raises(UserError, match="unknown stage 'sft'"):
         fit.run(cfg)
 
 

@@ -165,3 +165,52 @@ def test_policy_mean_is_deterministic_given_the_noise(tmp_path):
     a = ppo.estimate(batch, 4, 3, generator=torch.Generator().manual_seed(1))
     b = ppo.estimate(batch, 4, 3, generator=torch.Generator().manual_seed(1))
     assert torch.equal(a["R"], b["R"]) and torch.equal(a["t"], b["t"])
+
+
+def _fast_cfg(tmp_path, name, *overrides):
+    from omegaconf import OmegaConf
+
+    from rfmpose.cli import compose_config
+
+    cfg = compose_config("fit", ["debug=fast", "sampling.num_candidates=3", "sampling.steps=2",
+                                 "encoder.widths=[16,32]", *overrides])
+    cfg.data = OmegaConf.create({"name": "fake", "num_points": 64, "batch_size": 4, "train_size": 16, "val_size": 8})
+    cfg.run_dir = str(tmp_path / name)
+    return cfg
+
+
+def test_fit_stage_ppo_debug_fast_from_an_fm_checkpoint(tmp_path, capsys):
+    from rfmpose.inference.loading import load_estimator
+    from rfmpose.tasks import fit
+
+    assert fit.run(_fast_cfg(tmp_path, "fm")) == 0
+    fm_ckpt = tmp_path / "fm" / "checkpoints" / "last.ckpt"
+    cfg = _fast_cfg(tmp_path, "ppo", "stage=ppo", f"init_from={fm_ckpt}", "ppo.critic_warmup_updates=1",
+                    "ppo.rollouts_per_object=2")
+    assert fit.run(cfg) == 0
+    out = capsys.readouterr().out
+    last = tmp_path / "ppo" / "checkpoints" / "last.ckpt"
+    assert f"checkpoint: {last}" in out and "val/5deg2cm" in out
+    ckpt = torch.load(last, weights_only=True)
+    assert ckpt["rfmpose"]["stage"] == "ppo"
+    assert any(k.startswith("critic.") for k in ckpt["state_dict"])
+    assert any(k.startswith("net.velocity.") for k in ckpt["state_dict"])
+    # loads without Hydra or the FM file, and ranks by value by default
+    loaded = PPOModule.load_from_checkpoint(str(last), map_location="cpu")
+    assert loaded.hparams.rollouts_per_object == 2
+    est = load_estimator(str(last), cfg=cfg)
+    from rfmpose.testing.contracts import fake_object_batch
+
+    res = est.estimate(fake_object_batch(2, 64))
+    assert res["R"].shape == (2, 3, 3)
+    csv = (tmp_path / "ppo" / "csv" / "metrics.csv").read_text()
+    for key in ("train/reward_rot", "train/reward_trans", "train/value_loss", "train/explained_var_rot"):
+        assert key in csv
+
+
+def test_fit_stage_ppo_needs_init_from(tmp_path):
+    from rfmpose.errors import UserError
+    from rfmpose.tasks import fit
+
+    with pytest.raises(UserError, match="init_from"):
+        fit.run(_fast_cfg(tmp_path, "ppo", "stage=ppo"))

@@ -1,0 +1,320 @@
+"""The Python API: poses of object point clouds in two lines.
+
+    from rfmpose import PoseEstimator
+    pose = PoseEstimator.from_checkpoint().estimate(points, "mug")   # pose["R"], pose["t"]
+
+:class:`PoseEstimator` wraps a trained flow-matching (``stage=fm``) or PPO (``stage=ppo``)
+checkpoint. Clouds are metres in the camera frame, any number N ≥ 50 of finite points; each is
+resampled to the model's number of points (without replacement when there are more, with
+replacement when fewer, as the evaluation protocol's crops do) by a seeded sampler, so the same
+call on the same input gives the same poses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rfmpose.categories import CATEGORIES, category_index
+from rfmpose.errors import UserError
+
+#: The bundled default model (trained by the maintainers, shipped with the package).
+DEFAULT_MODEL = Path(__file__).resolve().parent / "assets" / "default_model.ckpt"
+
+#: Fewest points an object cloud may have (the protocol drops instances below this).
+MIN_POINTS = 50
+
+#: Points per object when the checkpoint does not say how many the model was trained with.
+DEFAULT_NUM_POINTS = 512
+
+
+class InputError(UserError, ValueError):
+    """A bad point cloud or category; the message names the object index and the problem."""
+
+
+def _object(i: int | None) -> str:
+    return "points" if i is None else f"object {i}"
+
+
+def validate_points(points: Any, index: int | None = None) -> np.ndarray:
+    """A cloud as a float32 ``(N, 3)`` array, checked.
+
+    Args:
+        points: Array-like ``(N, 3)`` of real numbers (metres, camera frame).
+        index: Object index, named in the error message.
+
+    Raises:
+        InputError: Not array-like, not real numbers, not ``(N, 3)``, NaN/Inf, or N < 50.
+    """
+    who = _object(index)
+    if hasattr(points, "detach") and hasattr(points, "cpu"):  # a torch tensor
+        points = points.detach().cpu().numpy()
+    try:
+        arr = np.asarray(points)
+    except Exception as exc:  # ragged nested lists and other non-arrays
+        raise InputError(f"{who}: cannot be read as an array ({type(exc).__name__}: {exc})") from None
+    if arr.dtype.kind not in "fiu":
+        raise InputError(f"{who}: dtype {arr.dtype} is not a real number type; expected float (N, 3) "
+                         f"points in metres")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InputError(f"{who}: shape {tuple(arr.shape)}; expected (N, 3) points with N >= {MIN_POINTS}")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise InputError(f"{who}: {int(bad.sum())} of {len(arr)} points are NaN or Inf (first at row "
+                         f"{int(np.argmax(bad))}); remove invalid depth before estimating")
+    if len(arr) < MIN_POINTS:
+        raise InputError(f"{who}: {len(arr)} points; at least {MIN_POINTS} are needed")
+    return arr.astype(np.float32, copy=False)
+
+
+def validate_category(category: Any, index: int | None = None) -> int:
+    """Index of a category name in :data:`rfmpose.categories.CATEGORIES`.
+
+    Raises:
+        InputError: Not a string, or an unknown name (the known ones are listed).
+    """
+    who = "category" if index is None else f"object {index}"
+    if isinstance(category, bytes):
+        category = category.decode("utf-8", "replace")
+    if isinstance(category, np.ndarray) and category.ndim == 0:
+        category = category.item()
+    if not isinstance(category, str):
+        raise InputError(f"{who}: category {category!r} is not a string; expected one of: "
+                         f"{', '.join(CATEGORIES)}")
+    try:
+        return category_index(category)
+    except ValueError as exc:
+        raise InputError(f"{who}: {exc}") from None
+
+
+def validate_inputs(points_list: Sequence[Any], categories: Sequence[Any] | str) -> tuple[list[np.ndarray], list[str]]:
+    """Checked clouds and category names of a batch (one category string applies to all).
+
+    Raises:
+        InputError: An empty batch, a count mismatch, or a bad cloud or category (naming its index).
+    """
+    if isinstance(points_list, np.ndarray) and points_list.ndim == 3:
+        points_list = list(points_list)
+    if isinstance(points_list, (str, bytes)) or not isinstance(points_list, Sequence):
+        raise InputError(f"points: expected a list of (N, 3) clouds, got {type(points_list).__name__}")
+    if len(points_list) == 0:
+        raise InputError("points: no objects given")
+    if isinstance(categories, (str, bytes)):
+        categories = [categories] * len(points_list)
+    categories = list(categories)
+    if len(categories) != len(points_list):
+        raise InputError(f"{len(points_list)} clouds but {len(categories)} categories; give one "
+                         f"category per cloud")
+    clouds = [validate_points(p, i) for i, p in enumerate(points_list)]
+    names = [CATEGORIES[validate_category(c, i)] for i, c in enumerate(categories)]
+    return clouds, names
+
+
+def checkpoint_num_points(ckpt: Mapping[str, Any]) -> int | None:
+    """Points per object a checkpoint's model was trained with, if the checkpoint stores it.
+
+    Looked up in ``ckpt["rfmpose"]["num_points"]``, the hyper-parameters (``num_points`` or
+    ``data.num_points``) and Lightning's ``datamodule_hyper_parameters``.
+    """
+    places: list[Any] = [ckpt.get("rfmpose"), ckpt.get("hyper_parameters"),
+                         (ckpt.get("hyper_parameters") or {}).get("data")
+                         if isinstance(ckpt.get("hyper_parameters"), Mapping) else None,
+                         ckpt.get("datamodule_hyper_parameters")]
+    for place in places:
+        if isinstance(place, Mapping) and place.get("num_points") is not None:
+            try:
+                n = int(place["num_points"])
+            except (TypeError, ValueError):
+                continue
+            if n > 0:
+                return n
+    return None
+
+
+def _device(device: Any) -> Any:
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise UserError(f"device {device!r} is not a torch device ({exc}); use cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"device {device!r}: CUDA is not available on this machine; use device='cpu'")
+    return dev
+
+
+class PoseEstimator:
+    """6D poses of object point clouds with a trained RFM-Pose model.
+
+    Build it with :meth:`from_checkpoint`. Outputs are NumPy arrays: ``R`` ``(3, 3)``
+    (object → camera), ``t`` ``(3,)`` metres, ``size`` ``(3,)`` when the model predicts one.
+
+    Args:
+        module: A loaded ``FlowMatchingModule`` or ``PPOModule`` (in eval mode, on ``device``).
+        device: Torch device of the module.
+        num_candidates: K, candidates per object.
+        steps: H, integration steps.
+        keep_ratio: ρ, fraction of candidates the ranker keeps (PPO: by critic value).
+        num_points: Points each cloud is resampled to.
+        seed: Seed of the point resampling and of the prior draws.
+        max_batch: Objects per forward pass of :meth:`estimate_batch` (larger inputs are split).
+        ranker: Ranker spec overriding the model's default (e.g. ``"none"``, ``"random"``).
+        aggregator: Aggregator spec overriding the model's default (e.g. ``"mean"``).
+        stage: ``"fm"`` or ``"ppo"``.
+        source: Where the model came from (a path), for messages.
+    """
+
+    def __init__(self, module: Any, device: Any = "cpu", num_candidates: int = 50, steps: int = 20,
+                 keep_ratio: float = 0.6, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
+                 max_batch: int = 64, ranker: Any = None, aggregator: Any = None,
+                 stage: str = "fm", source: str = "") -> None:
+        if int(num_candidates) < 1:
+            raise UserError(f"num_candidates={num_candidates}; expected an integer >= 1")
+        if int(steps) < 1:
+            raise UserError(f"steps={steps}; expected an integer >= 1")
+        if not 0.0 < float(keep_ratio) <= 1.0:
+            raise UserError(f"keep_ratio={keep_ratio}; expected a fraction in (0, 1]")
+        if int(num_points) < 1 or int(max_batch) < 1:
+            raise UserError(f"num_points={num_points}, max_batch={max_batch}; expected integers >= 1")
+        self.module = module
+        self.device = _device(device)
+        self.num_candidates, self.steps = int(num_candidates), int(steps)
+        self.keep_ratio, self.num_points = float(keep_ratio), int(num_points)
+        self.seed, self.max_batch = int(seed), int(max_batch)
+        self.ranker, self.aggregator = ranker, aggregator
+        self.stage, self.source = stage, source
+
+    # -- construction ------------------------------------------------------------------------
+    @classmethod
+    def from_checkpoint(cls, path: str | Path | None = None, device: Any = "cpu", num_candidates: int = 50,
+                        steps: int = 20, keep_ratio: float = 0.6, num_points: int | None = None,
+                        seed: int = 0, max_batch: int = 64, ranker: Any = None,
+                        aggregator: Any = None) -> "PoseEstimator":
+        """An estimator from a checkpoint of ``rfmpose fit`` (stage ``fm`` or ``ppo``).
+
+        Args:
+            path: The ``.ckpt`` file; None loads the bundled default model.
+            device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...
+            num_candidates: K.
+            steps: H.
+            keep_ratio: ρ.
+            num_points: Points per resampled cloud (None: the checkpoint's, else 512).
+            seed: Seed of resampling and sampling.
+            max_batch: Objects per forward pass.
+            ranker: Ranker spec (None: the model's default; ``value`` for PPO).
+            aggregator: Aggregator spec (None: the model's default, Markley's mean).
+
+        Raises:
+            UserError: The bundled model is not installed, or the checkpoint is missing,
+                unreadable, corrupt or not an rfmpose checkpoint, or a setting is invalid.
+        """
+        from rfmpose.inference.loading import load_estimator, read_checkpoint
+
+        if path is None:
+            if not DEFAULT_MODEL.is_file():
+                raise UserError(
+                    f"the bundled default model is missing ({DEFAULT_MODEL} is not installed in "
+                    f"this copy of rfmpose); pass a checkpoint instead: "
+                    f"PoseEstimator.from_checkpoint('RUN/checkpoints/last.ckpt') or "
+                    f"`rfmpose predict --ckpt PATH`"
+                )
+            path = DEFAULT_MODEL
+        path = Path(str(path)).expanduser()
+        dev = _device(device)
+        ckpt, _ = read_checkpoint(path)
+        stage = str(ckpt["rfmpose"].get("stage"))
+        n = int(num_points) if num_points is not None else (checkpoint_num_points(ckpt) or DEFAULT_NUM_POINTS)
+        del ckpt
+        est = load_estimator(str(path), device=str(dev), cfg=None)
+        module = est.module
+        if not hasattr(module, "estimate"):
+            raise UserError(f"checkpoint {path} did not load a model with an estimate() method")
+        return cls(module, device=dev, num_candidates=num_candidates, steps=steps, keep_ratio=keep_ratio,
+                   num_points=n, seed=seed, max_batch=max_batch, ranker=ranker, aggregator=aggregator,
+                   stage=stage, source=str(path))
+
+    # -- estimation ----------------------------------------------------------------------------
+    def estimate(self, points: Any, category: str, return_candidates: bool = False) -> dict[str, Any]:
+        """The pose of one object.
+
+        Args:
+            points: ``(N, 3)`` points, metres, camera frame, N ≥ 50, all finite.
+            category: One of :data:`rfmpose.categories.CATEGORIES`.
+            return_candidates: Also return the K candidates (``candidates_R (K, 3, 3)``,
+                ``candidates_t (K, 3)``; PPO models add ``candidates_v_rot``,
+                ``candidates_v_trans (K,)``, the critic's values).
+
+        Returns:
+            ``{"category", "R" (3, 3), "t" (3,)}`` (+ ``"size"`` if predicted, + candidates).
+
+        Raises:
+            InputError: A bad cloud or category.
+        """
+        cloud = validate_points(points, None)
+        validate_category(category, None)
+        out = self.estimate_batch([cloud], [category], return_candidates=return_candidates)[0]
+        out.pop("index", None)
+        return out
+
+    def estimate_batch(self, points_list: Sequence[Any], categories: Sequence[str] | str,
+                       return_candidates: bool = False) -> list[dict[str, Any]]:
+        """Poses of many objects, batched (clouds may have different sizes).
+
+        Args:
+            points_list: ``(N_i, 3)`` clouds (or one ``(M, N, 3)`` array).
+            categories: One category per cloud (or one name for all).
+            return_candidates: As in :meth:`estimate`.
+
+        Returns:
+            One dict per object, in input order, as :meth:`estimate` returns plus ``"index"``.
+
+        Raises:
+            InputError: A bad cloud or category, naming the object index.
+        """
+        import torch
+
+        from rfmpose.data.nocs import sample_points
+
+        clouds, names = validate_inputs(points_list, categories)
+        rng = np.random.default_rng(self.seed)
+        gen = torch.Generator().manual_seed(self.seed)
+        sampled = np.stack([sample_points(c, self.num_points, rng) for c in clouds])
+        cats = np.array([category_index(c) for c in names], dtype=np.int64)
+        results: list[dict[str, Any]] = []
+        for start in range(0, len(clouds), self.max_batch):
+            chunk = slice(start, start + self.max_batch)
+            batch = {"points": torch.from_numpy(sampled[chunk]).to(self.device),
+                     "category": torch.from_numpy(cats[chunk]).to(self.device)}
+            out = self._forward(batch, return_candidates, gen)
+            arrays = {k: v.detach().float().cpu().numpy() for k, v in out.items() if isinstance(v, torch.Tensor)}
+            for j in range(batch["points"].shape[0]):
+                i = start + j
+                item: dict[str, Any] = {"index": i, "category": names[i],
+                                        "R": arrays["R"][j], "t": arrays["t"][j]}
+                if "size" in arrays:
+                    item["size"] = arrays["size"][j]
+                if return_candidates:
+                    for key, value in arrays.items():
+                        if key.startswith("candidates_"):
+                            item[key] = value[j]
+                results.append(item)
+        return results
+
+    __call__ = estimate
+
+    def _forward(self, batch: dict[str, Any], return_candidates: bool, generator: Any) -> dict[str, Any]:
+        import torch
+
+        with torch.no_grad():
+            return self.module.estimate(batch, num_candidates=self.num_candidates, steps=self.steps,
+                                        aggregator=self.aggregator, ranker=self.ranker,
+                                        keep_ratio=self.keep_ratio, return_candidates=return_candidates,
+                                        generator=generator)
+
+    def __repr__(self) -> str:
+        return (f"PoseEstimator(stage={self.stage!r}, source={self.source!r}, device={str(self.device)!r}, "
+                f"K={self.num_candidates}, H={self.steps}, keep_ratio={self.keep_ratio}, "
+                f"num_points={self.num_points})")

@@ -1,0 +1,221 @@
+"""The network side of tracking: a frame dataset and a thin LightningModule around the estimator.
+
+One code path: :class:`TrackingModule` wraps the *same* trained module that ``rfmpose eval``
+uses (a :class:`~rfmpose.training.fm.FlowMatchingModule` or a
+:class:`~rfmpose.training.ppo.PPOModule`, as loaded by
+:func:`rfmpose.inference.loading.load_estimator`) and calls only its public sampling API:
+
+- a tracked instance: ``sample_candidates(points, K, H', x_init=encode_pose(seed), t0=t0)``,
+  then :func:`rfmpose.inference.pipeline.rank_and_aggregate` with the configured ranker and
+  aggregator; a PPO module's critic scores the candidates at ``s_{H'−1}`` exactly as
+  ``PPOModule.sample_with_values`` does for single frames;
+- ``track.init=detect`` (first appearance / re-appearance): the module's own ``estimate``,
+  i.e. the full single-frame estimate;
+- ``track.init=gt_noise``: no network, the seed (perturbed ground truth) is the pose.
+
+The wrapper is needed because ``predict_step`` of the stage modules is owned elsewhere and a
+frame is not a plain batch of object samples: it carries, per instance, what to do and the seed.
+The per-instance state (previous pose, lost/seen) lives in
+:class:`rfmpose.tracking.callback.TrackingCallback`, which writes that plan into the batch in
+``on_predict_batch_start`` (key ``"track"``) and reads the poses back in
+``on_predict_batch_end``; the wrapper itself is stateless apart from its random generator.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset
+
+from rfmpose.inference.pipeline import rank_and_aggregate
+from rfmpose.registry import build
+
+#: Per-instance modes of a frame's plan.
+TRACK, GT_NOISE, DETECT = "track", "gt_noise", "detect"
+INIT_MODES = (GT_NOISE, DETECT)
+
+
+@dataclass
+class TrackSettings:
+    """Sampling settings of tracking.
+
+    Attributes:
+        init: ``gt_noise`` or ``detect``: how an instance starts (and restarts after a gap).
+        start_time: t0 of the warm-started flow.
+        num_candidates: K of a tracked frame.
+        steps: H' of a tracked frame (integration steps from t0 to 1).
+        detect_candidates: K of a full single-frame estimate (``init=detect``).
+        detect_steps: H of a full single-frame estimate.
+        keep_ratio: ρ of the ranker.
+        rot_noise_deg: CAPTRA rotation perturbation: |N(0,1)|·this, random axis.
+        trans_noise_cm: CAPTRA translation perturbation: N(0,1)·this, random direction.
+        seed: Seed of the perturbations and the prior draws.
+    """
+
+    init: str = GT_NOISE
+    start_time: float = 0.7
+    num_candidates: int = 10
+    steps: int = 6
+    detect_candidates: int = 50
+    detect_steps: int = 20
+    keep_ratio: float = 0.6
+    rot_noise_deg: float = 5.0
+    trans_noise_cm: float = 3.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.init not in INIT_MODES:
+            raise ValueError(f"track.init must be one of {', '.join(INIT_MODES)}, got {self.init!r}")
+        if not 0.0 <= float(self.start_time) < 1.0:
+            raise ValueError(f"track.start_time must be in [0, 1), got {self.start_time}")
+        if int(self.num_candidates) < 1 or int(self.steps) < 1:
+            raise ValueError("track.num_candidates and track.steps must be >= 1")
+
+
+def collate_frame(frame: Any) -> dict[str, Any]:
+    """The batch of one :class:`~rfmpose.data.sequences.SequenceFrame`: its instances' samples
+    collated (contract dicts), plus ``keys`` (instance keys), ``frame_index``, ``frame_id``."""
+    keys = list(frame.samples)
+    if keys:
+        batch = torch.utils.data.default_collate([frame.samples[k] for k in keys])
+    else:
+        batch = {"points": torch.zeros(0, 0, 3)}
+    batch["keys"] = keys
+    batch["frame_index"] = int(frame.index)
+    batch["frame_id"] = str(frame.frame_id)
+    return batch
+
+
+class FrameDataset(Dataset):
+    """Frames of a sequence as batches (one frame = one batch), in order, with data timing.
+
+    Args:
+        frames: A :class:`~rfmpose.data.sequences.FrameSource` or any indexable sequence of
+            ``SequenceFrame``.
+
+    Each item is :func:`collate_frame` of the frame plus ``data_time`` (seconds spent reading,
+    cropping, sampling and collating it). Use with ``DataLoader(batch_size=None)``.
+    """
+
+    def __init__(self, frames: Sequence[Any]) -> None:
+        self.frames = frames
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        start = time.perf_counter()
+        batch = collate_frame(self.frames[index])
+        batch["data_time"] = time.perf_counter() - start
+        return batch
+
+
+def _sub(batch: Mapping[str, Any], idx: list[int], n: int) -> dict[str, Any]:
+    """Rows ``idx`` of the per-instance entries of a frame batch."""
+    out: dict[str, Any] = {}
+    index = torch.as_tensor(idx, dtype=torch.long)
+    for key, value in batch.items():
+        if isinstance(value, Tensor) and value.dim() > 0 and value.shape[0] == n:
+            out[key] = value[index.to(value.device)]
+        elif isinstance(value, list) and len(value) == n:
+            out[key] = [value[i] for i in idx]
+    return out
+
+
+class TrackingModule(L.LightningModule):
+    """``predict_step`` of one frame for a trained FM or PPO module (see the module docstring).
+
+    Args:
+        model: The stage module (``sample_candidates``, ``encode_pose``, ``estimate``).
+        settings: :class:`TrackSettings`.
+        ranker: Ranker spec or instance (default ``auto``: critic values if the model has a
+            critic, keep all otherwise).
+        aggregator: Aggregator spec or instance (default: the model's).
+    """
+
+    def __init__(self, model: Any, settings: TrackSettings, ranker: Any = "auto",
+                 aggregator: Any = None) -> None:
+        super().__init__()
+        self.model = model
+        self.settings = settings
+        self.ranker = build("ranker", ranker) if isinstance(ranker, (str, Mapping)) or hasattr(ranker, "items") else ranker
+        if aggregator is None:
+            aggregator = model.aggregator
+        self.aggregator = build("aggregator", aggregator) if isinstance(aggregator, (str, Mapping)) or hasattr(aggregator, "items") else aggregator
+        self.generator = torch.Generator().manual_seed(int(settings.seed) + 1)
+
+    @property
+    def has_critic(self) -> bool:
+        """Whether the wrapped module has a critic (stage ``ppo``)."""
+        return getattr(self.model, "critic", None) is not None
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    @torch.no_grad()
+    def track(self, batch: Mapping[str, Any], seed_R: Tensor, seed_t: Tensor) -> tuple[Tensor, Tensor]:
+        """Poses of tracked instances from their seeds ``(B, 3, 3)``, ``(B, 3)`` (already
+        re-centred on this frame's centroids): the warm-started flow, ranked and aggregated."""
+        s, model = self.settings, self.model
+        points = batch["points"]
+        x_init = model.encode_pose(seed_R.to(points), seed_t.to(points), points)
+        out = model.sample_candidates(points, int(s.num_candidates), int(s.steps), x_init=x_init,
+                                      t0=float(s.start_time), generator=self.generator,
+                                      return_path=self.has_critic)
+        rot_scores = trans_scores = None
+        if self.has_critic:
+            # The critic at s_{H'−1}, as PPOModule.sample_with_values scores single frames.
+            feature = model.net["encoder"](points)
+            b, k = out["x"].shape[:2]
+            t_last = 1.0 - (1.0 - float(s.start_time)) / int(s.steps)
+            t = torch.full((b, k), t_last, dtype=points.dtype, device=points.device)
+            values = model.critic(out["path"][-2], t, model.critic.condition(feature))
+            rot_scores, trans_scores = values[..., 0], values[..., 1]
+        return rank_and_aggregate(out["R"], out["t"], self.ranker, self.aggregator,
+                                  float(s.keep_ratio), rot_scores, trans_scores, batch=batch)
+
+    @torch.no_grad()
+    def detect(self, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor]:
+        """Full single-frame estimates (the module's ``estimate``, as ``rfmpose eval`` runs it)."""
+        s = self.settings
+        out = self.model.estimate(batch, num_candidates=int(s.detect_candidates),
+                                  steps=int(s.detect_steps), ranker=self.ranker,
+                                  aggregator=self.aggregator, keep_ratio=float(s.keep_ratio),
+                                  generator=self.generator)
+        return out["R"], out["t"]
+
+    def predict_step(self, batch: Mapping[str, Any], batch_idx: int = 0) -> dict[str, Any]:
+        """Poses of a frame's instances following ``batch["track"]`` (the callback's plan:
+        ``mode`` per instance, ``seed_R (B,3,3)``, ``seed_t (B,3)``).
+
+        Returns ``{"R": (B,3,3), "t": (B,3), "net_time": seconds, "ran_network": bool}`` on the
+        CPU.
+        """
+        plan = batch["track"]
+        modes: list[str] = plan["mode"]
+        n = len(modes)
+        R = plan["seed_R"].detach().to("cpu", torch.float32).clone()
+        t = plan["seed_t"].detach().to("cpu", torch.float32).clone()
+        tracked = [i for i, m in enumerate(modes) if m == TRACK]
+        detected = [i for i, m in enumerate(modes) if m == DETECT]
+        self._sync()
+        start = time.perf_counter()
+        if tracked:
+            sub = _sub(batch, tracked, n)
+            r, tt = self.track(sub, plan["seed_R"][tracked].to(self.device),
+                               plan["seed_t"][tracked].to(self.device))
+            R[tracked], t[tracked] = r.float().cpu(), tt.float().cpu()
+        if detected:
+            sub = _sub(batch, detected, n)
+            r, tt = self.detect(sub)
+            R[detected], t[detected] = r.float().cpu(), tt.float().cpu()
+        self._sync()
+        elapsed = time.perf_counter() - start
+        return {"R": R, "t": t, "net_time": elapsed, "ran_network": bool(tracked or detected)}

@@ -1,0 +1,89 @@
+"""Run tracking over a sequence: ``trainer.predict`` with the wrapper and the callback.
+
+:func:`track_sequence` is what ``rfmpose track`` calls and what tests drive directly.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+from torch.utils.data import DataLoader
+
+from rfmpose.tracking.callback import TrackingCallback
+from rfmpose.tracking.module import FrameDataset, TrackingModule, TrackSettings
+
+
+def settings_from_config(cfg: Any) -> TrackSettings:
+    """:class:`TrackSettings` of a composed config (``cfg.track``, ``cfg.sampling``, ``seed``).
+
+    ``track.steps: null`` keeps the single-frame step size: ``round((1 − t0)·sampling.steps)``.
+    """
+    tr, sampling = cfg.track, cfg.sampling
+    t0 = float(tr.start_time)
+    steps = tr.get("steps")
+    if steps is None:
+        steps = max(1, round((1.0 - t0) * int(sampling.steps)))
+    return TrackSettings(
+        init=str(tr.init), start_time=t0, num_candidates=int(tr.num_candidates), steps=int(steps),
+        detect_candidates=int(sampling.num_candidates), detect_steps=int(sampling.steps),
+        keep_ratio=float(sampling.keep_ratio), rot_noise_deg=float(tr.get("rot_noise_deg", 5.0)),
+        trans_noise_cm=float(tr.get("trans_noise_cm", 3.0)), seed=int(cfg.get("seed", 0)),
+    )
+
+
+def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, settings: TrackSettings,
+                   ranker: Any = "auto", aggregator: Any = None, device: str = "cpu",
+                   info: dict[str, Any] | None = None, callbacks: Sequence[L.Callback] = ()) -> TrackingCallback:
+    """Track every instance of ``frames`` with ``model`` (an FM or PPO module).
+
+    Args:
+        model: The stage module.
+        frames: A :class:`~rfmpose.data.sequences.FrameSource` or a list of ``SequenceFrame``.
+        run_dir: Where ``track.jsonl`` and ``summary.json`` go.
+        settings: Sampling and initialisation settings.
+        ranker: Ranker spec (default ``auto``).
+        aggregator: Aggregator spec (default: the model's).
+        device: ``cpu`` or ``cuda``.
+        info: Extra entries of ``summary.json``.
+        callbacks: More Lightning callbacks (run after the tracking callback).
+
+    Returns:
+        The :class:`TrackingCallback` (``records``, ``summary``, ``states``).
+
+    Raises:
+        KeyboardInterrupt: On Ctrl-C (after ``track.jsonl`` got every finished frame; no
+            ``summary.json``), with the SIGINT handler restored.
+    """
+    module = TrackingModule(model, settings, ranker=ranker, aggregator=aggregator)
+    module.eval()
+    callback = TrackingCallback(run_dir, settings, info=info)
+    loader = DataLoader(FrameDataset(frames), batch_size=None, shuffle=False, num_workers=0)
+    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    trainer = L.Trainer(
+        accelerator="gpu" if str(device).startswith("cuda") else "cpu", devices=1, logger=False,
+        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+        callbacks=[callback, *callbacks], default_root_dir=str(run_dir),
+    )
+    handler = signal.getsignal(signal.SIGINT)
+    try:
+        trainer.predict(module, dataloaders=loader, return_predictions=False)
+    except SystemExit:
+        # Lightning turns Ctrl-C into sys.exit(1) after its callbacks ran; give the caller the
+        # KeyboardInterrupt back (the CLI prints "interrupted", exit code 130).
+        if not callback.interrupted:
+            raise
+        frames_done = len({r["frame"] for r in callback.records})
+        print(f"tracking interrupted after {frames_done} frames; {callback.track_path} keeps them",
+              file=sys.stderr)
+        raise KeyboardInterrupt from None
+    finally:
+        if signal.getsignal(signal.SIGINT) != handler and handler is not None:
+            signal.signal(signal.SIGINT, handler)
+    return callback

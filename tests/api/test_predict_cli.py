@@ -1,0 +1,209 @@
+"""``rfmpose predict``: every input form, and every bad input exits 2 with no output written."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import assert_rotation, cloud
+
+from rfmpose import PoseEstimator
+from rfmpose.cli import main
+
+SAMPLING = ["sampling.num_candidates=8", "sampling.steps=4"]
+
+
+def predict(*args):
+    return main(["predict", *map(str, args), *SAMPLING])
+
+
+def read(path):
+    return json.loads(path.read_text())
+
+
+def test_npz_matches_the_api(tmp_path, fm_ckpt, capsys):
+    clouds = np.stack([cloud(300, (0, 0, 0.7), seed=0), cloud(300, (0.4, 0.1, 1.2), seed=1),
+                       cloud(300, (-0.3, 0, 2.0), seed=2)])
+    cats = np.array(["mug", "bottle", "laptop"])
+    np.savez(tmp_path / "objs.npz", points=clouds, category=cats)
+    out = tmp_path / "poses.json"
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "objs.npz", "--output", out) == 0
+    assert "3 pose(s)" in capsys.readouterr().out
+    recs = read(out)
+    assert [r["index"] for r in recs] == [0, 1, 2]
+    assert [r["category"] for r in recs] == ["mug", "bottle", "laptop"]
+    assert all(set(r) == {"index", "category", "R", "t"} for r in recs)
+    api = PoseEstimator.from_checkpoint(fm_ckpt, num_candidates=8, steps=4).estimate_batch(list(clouds), list(cats))
+    for r, a in zip(recs, api):
+        assert_rotation(r["R"])
+        assert np.allclose(r["R"], a["R"], atol=1e-6) and np.allclose(r["t"], a["t"], atol=1e-6)
+
+
+def test_npz_with_category_flag(tmp_path, fm_ckpt):
+    np.savez(tmp_path / "o.npz", points=np.stack([cloud(80), cloud(80, seed=1)]))
+    out = tmp_path / "p.json"
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "o.npz", "--category", "can", "--output", out) == 0
+    assert [r["category"] for r in read(out)] == ["can", "can"]
+    # byte-string categories (np.array([b"mug"]), as some writers store them) read as names
+    np.savez(tmp_path / "b.npz", points=cloud(80)[None], category=np.array([b"bowl"]))
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "b.npz", "--output", out) == 0
+    assert read(out)[0]["category"] == "bowl"
+
+
+def test_npy_cloud(tmp_path, fm_ckpt):
+    pts = cloud(500, (0.2, -0.1, 0.9))
+    np.save(tmp_path / "c.npy", pts.astype(np.float64))
+    out = tmp_path / "p.json"
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.npy", "--category", "camera", "--output", out) == 0
+    (rec,) = read(out)
+    assert rec["index"] == 0 and rec["category"] == "camera"
+    assert_rotation(rec["R"])
+    assert np.linalg.norm(np.asarray(rec["t"]) - pts.mean(0)) < 0.2
+
+
+def test_ply_cloud(tmp_path, fm_ckpt):
+    o3d = pytest.importorskip("open3d")
+    pts = cloud(400, (-0.2, 0.1, 1.1))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
+    assert o3d.io.write_point_cloud(str(tmp_path / "c.ply"), pcd)
+    out = tmp_path / "p.json"
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.ply", "--category", "bowl", "--output", out) == 0
+    (rec,) = read(out)
+    api = PoseEstimator.from_checkpoint(fm_ckpt, num_candidates=8, steps=4).estimate(pts, "bowl")
+    assert np.allclose(rec["t"], api["t"], atol=1e-5)
+
+
+def _depth_and_mask(tmp_path):
+    """A 64×48 frame: instance 1 on a plane at 0.8 m, instance 2 at 1.5 m, 255 background."""
+    from PIL import Image
+
+    depth = np.full((48, 64), 2000, np.uint16)
+    mask = np.full((48, 64), 255, np.uint8)
+    mask[5:20, 5:25], depth[5:20, 5:25] = 1, 800
+    mask[25:45, 30:60], depth[25:45, 30:60] = 2, 1500
+    depth[30, 40] = 0  # a hole: not back-projected
+    Image.fromarray(depth).save(tmp_path / "depth.png")
+    Image.fromarray(mask).save(tmp_path / "mask.png")
+    return depth, mask
+
+
+def _expected_centroid(depth, select, fx, fy, cx, cy):
+    v, u = np.nonzero(select & (depth > 0))
+    z = depth[v, u] / 1000.0
+    return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], 1).mean(0)
+
+
+def test_depth_mask_intrinsics(tmp_path, fm_ckpt, capsys):
+    depth, mask = _depth_and_mask(tmp_path)
+    intr = (60.0, 62.0, 32.0, 24.0)
+    out = tmp_path / "p.json"
+    base = ["--ckpt", fm_ckpt, "--depth", tmp_path / "depth.png", "--mask", tmp_path / "mask.png",
+            "--category", "mug", "--output", out]
+    # two instances and no --instance: refused, naming them
+    assert predict(*base, "--intrinsics", "60,62,32,24") == 2
+    assert "holds instances 1, 2" in capsys.readouterr().err
+    assert not out.exists()
+    assert predict(*base, "--intrinsics", "60,62,32,24", "--instance", "2") == 0
+    (rec,) = read(out)
+    centroid = _expected_centroid(depth, mask == 2, *intr)
+    assert centroid[2] == pytest.approx(1.5)
+    assert np.linalg.norm(np.asarray(rec["t"]) - centroid) < 0.2
+    # the same from a JSON intrinsics file, and a binary mask needs no --instance
+    (tmp_path / "K.json").write_text(json.dumps({"K": [[60, 0, 32], [0, 62, 24], [0, 0, 1]]}))
+    assert predict(*base, "--intrinsics", tmp_path / "K.json", "--instance", "2") == 0
+    assert np.allclose(read(out)[0]["t"], rec["t"])
+    from PIL import Image
+
+    Image.fromarray(np.where(mask == 1, 255, 0).astype(np.uint8)).save(tmp_path / "binary.png")
+    base[5] = tmp_path / "binary.png"
+    assert predict(*base, "--intrinsics", "60,62,32,24") == 0
+    assert np.linalg.norm(np.asarray(read(out)[0]["t"]) - _expected_centroid(depth, mask == 1, *intr)) < 0.2
+
+
+def _npz(tmp_path, points, category=("mug",)):
+    path = tmp_path / f"in{len(list(tmp_path.glob('in*.npz')))}.npz"
+    np.savez(path, points=points, category=np.array(category))
+    return path
+
+
+def _bad_cases(tmp_path, fm_ckpt):
+    nan = np.stack([cloud(100), cloud(100, seed=1)])
+    nan[1, 3, 0] = np.inf
+    garbage = tmp_path / "garbage.ckpt"
+    garbage.write_bytes(b"PK\x03\x04 truncated")
+    foreign = tmp_path / "foreign.ckpt"
+    import torch
+
+    torch.save({"weights": torch.ones(3)}, foreign)
+    np.save(tmp_path / "ok.npy", cloud(100))
+    np.save(tmp_path / "few.npy", cloud(49))
+    (tmp_path / "broken.npz").write_bytes(b"not a zip")
+    ck = ["--ckpt", fm_ckpt]
+    return {
+        "too few points": (ck + ["--input", _npz(tmp_path, cloud(49)[None])], "object 0: 49 points; at least 50"),
+        "too few in npy": (ck + ["--input", tmp_path / "few.npy", "--category", "mug"], "49 points"),
+        "nan/inf": (ck + ["--input", _npz(tmp_path, nan, ("mug", "can"))], "object 1: 1 of 100 points are NaN or Inf"),
+        "wrong shape": (ck + ["--input", _npz(tmp_path, cloud(100)[None, :, :2])], "object 0: shape (100, 2)"),
+        "4-d points": (ck + ["--input", _npz(tmp_path, np.zeros((1, 2, 60, 3)))], "expected (M, N, 3)"),
+        "unknown category": (ck + ["--input", _npz(tmp_path, cloud(100)[None], ("plane",))], "unknown category 'plane'"),
+        "no category": (ck + ["--input", tmp_path / "ok.npy"], "needs --category NAME"),
+        "corrupt npz": (ck + ["--input", tmp_path / "broken.npz"], "cannot read the .npz"),
+        "missing input": (ck + ["--input", tmp_path / "none.npy", "--category", "mug"], "does not exist"),
+        "unreadable ckpt": (["--ckpt", garbage, "--input", tmp_path / "ok.npy", "--category", "mug"], "cannot be read"),
+        "foreign ckpt": (["--ckpt", foreign, "--input", tmp_path / "ok.npy", "--category", "mug"], "not an rfmpose checkpoint"),
+        "missing ckpt": (["--ckpt", tmp_path / "x.ckpt", "--input", tmp_path / "ok.npy", "--category", "mug"], "does not exist"),
+        "bad intrinsics": (ck + ["--depth", tmp_path / "depth.png", "--mask", tmp_path / "mask.png", "--instance", "1",
+                                 "--intrinsics", "60,62,32", "--category", "mug"], "expected 4 values"),
+        "unknown instance": (ck + ["--depth", tmp_path / "depth.png", "--mask", tmp_path / "mask.png", "--instance", "7",
+                                   "--intrinsics", "60,62,32,24", "--category", "mug"], "--instance 7 does not occur"),
+    }
+
+
+CASES = ["too few points", "too few in npy", "nan/inf", "wrong shape", "4-d points", "unknown category",
+         "no category", "corrupt npz", "missing input", "unreadable ckpt", "foreign ckpt", "missing ckpt",
+         "bad intrinsics", "unknown instance"]
+
+
+@pytest.mark.parametrize("previous", [False, True], ids=["no-output", "previous-output"])
+def test_bad_inputs_exit_2_and_write_nothing(tmp_path, fm_ckpt, capsys, previous):
+    _depth_and_mask(tmp_path)
+    cases = _bad_cases(tmp_path, fm_ckpt)
+    assert sorted(cases) == sorted(CASES)
+    for name in CASES:
+        args, message = cases[name]
+        out = tmp_path / "out" / "poses.json"
+        if previous:
+            out.parent.mkdir(exist_ok=True)
+            out.write_text("previous run\n")
+        code = predict(*args, "--output", out)
+        err = capsys.readouterr().err
+        assert code == 2, name
+        assert message in err, (name, err)
+        assert err.startswith("rfmpose predict: error: ") and err.count("\n") == 1, (name, err)
+        if previous:
+            assert out.read_text() == "previous run\n", name
+            assert sorted(p.name for p in out.parent.iterdir()) == ["poses.json"], name  # no temp file left
+        else:
+            assert not out.exists(), name
+
+
+def test_bundled_model_missing_from_the_cli(tmp_path, monkeypatch, capsys):
+    import rfmpose.api as api
+
+    monkeypatch.setattr(api, "DEFAULT_MODEL", tmp_path / "default_model.ckpt")
+    np.save(tmp_path / "c.npy", cloud(100))
+    out = tmp_path / "p.json"
+    assert predict("--input", tmp_path / "c.npy", "--category", "mug", "--output", out) == 2
+    err = capsys.readouterr().err
+    assert "bundled default model is missing" in err and "--ckpt PATH" in err
+    assert not out.exists()
+
+
+def test_missing_output_and_input_flags(tmp_path, fm_ckpt, capsys):
+    np.save(tmp_path / "c.npy", cloud(100))
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.npy", "--category", "mug") == 2
+    assert "no --output" in capsys.readouterr().err
+    assert predict("--ckpt", fm_ckpt, "--output", tmp_path / "p.json") == 2
+    assert "no input" in capsys.readouterr().err
+    assert not (tmp_path / "p.json").exists()

@@ -1,0 +1,83 @@
+"""``rfmpose track --seq PATH ckpt=...`` in-process: synthetic and REAL275-layout folders, and
+one-line errors for a missing sequence or checkpoint."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from rfmpose.cli import main
+from rfmpose.tracking import SUMMARY_FILE, TRACK_FILE
+
+FAST = ["data.num_points=64", "track.num_candidates=3", "track.steps=2", "sampling.num_candidates=3",
+        "sampling.steps=3"]
+
+
+def _track(seq, ckpt, run_dir, *extra):
+    return main(["track", "--seq", str(seq), f"ckpt={ckpt}", f"run_dir={run_dir}", *FAST, *extra])
+
+
+def test_track_a_synthetic_sequence(seq_dir, fm_ckpt, tmp_path, capsys):
+    assert _track(seq_dir, fm_ckpt, tmp_path) == 0
+    out = capsys.readouterr().out
+    print(out)  # the example table of the report
+    lines = [json.loads(x) for x in (tmp_path / TRACK_FILE).read_text().splitlines()]
+    summary = json.loads((tmp_path / SUMMARY_FILE).read_text())
+    assert summary["frames"] == 6 and summary["lines"] == len(lines) == 6 * 4
+    assert summary["sequence"] == str(seq_dir) and summary["settings"]["steps"] == 2
+    assert lines[0]["frame_id"].startswith("synth/seq/scene_1/")
+    assert "| mean       |    20 |" in out  # 5 tracked frames × 4 instances scored
+    assert "FPS  network" in out and f"wrote {tmp_path / TRACK_FILE}" in out
+    for cat in summary["metrics"]["per_category"]:
+        assert f"| {cat:<10} |" in out
+
+
+def test_track_a_real275_layout_scene(seq_dir, fm_ckpt, tmp_path, capsys):
+    scene = tmp_path / "NOCS" / "Real" / "test" / "scene_1"
+    shutil.copytree(seq_dir, scene)
+    run = tmp_path / "run"
+    assert _track(scene, fm_ckpt, run, "track.init=detect", "track.steps=null") == 0
+    capsys.readouterr()
+    lines = [json.loads(x) for x in (run / TRACK_FILE).read_text().splitlines()]
+    assert {r["frame_id"].rsplit("/", 1)[0] for r in lines} == {"Real/test/scene_1"}
+    assert [r["init"] for r in lines if r["frame"] == 0] == ["detect"] * 4
+    summary = json.loads((run / SUMMARY_FILE).read_text())
+    assert summary["scored"] == 24 and summary["settings"]["steps"] == 1  # round(0.3 · 3)
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "no_seq", "file"])
+def test_bad_sequence_is_a_one_line_error(case, fm_ckpt, tmp_path, capsys):
+    seq = {"missing": tmp_path / "nope", "empty": tmp_path / "empty", "file": tmp_path / "f.txt"}.get(case)
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "f.txt").write_text("x")
+    args = ["track", f"ckpt={fm_ckpt}", f"run_dir={tmp_path / 'run'}"]
+    if seq is not None:
+        args[1:1] = ["--seq", str(seq)]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert (str(seq) if seq is not None else "--seq PATH") in err
+    assert not (tmp_path / "run" / TRACK_FILE).exists()
+
+
+@pytest.mark.parametrize("ckpt", ["missing", "none", "baseline:centroid"])
+def test_bad_checkpoint_is_a_one_line_error(ckpt, seq_dir, tmp_path, capsys):
+    path = tmp_path / "missing.ckpt"
+    args = ["track", "--seq", str(seq_dir), f"run_dir={tmp_path / 'run'}"]
+    if ckpt == "missing":
+        args.append(f"ckpt={path}")
+    elif ckpt != "none":
+        args.append(f"ckpt={ckpt}")
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert {"missing": str(path), "none": "ckpt=PATH", "baseline:centroid": "baseline"}[ckpt] in err
+
+
+@pytest.mark.parametrize("override, named", [("track.init=noisy", "noisy"), ("track.start_time=1.0", "start_time")])
+def test_bad_track_settings_are_one_line_errors(override, named, seq_dir, fm_ckpt, tmp_path, capsys):
+    assert _track(seq_dir, fm_ckpt, tmp_path, override) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and named in err

@@ -1,0 +1,268 @@
+"""Tracking over the same modules: state carry-over, re-initialisation after a gap, the
+streamed output surviving an interrupt, and the summary metrics."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+
+import lightning as L
+import pytest
+import torch
+
+from rfmpose.data.sequences import SequenceFrame
+from rfmpose.geometry.rotations import geodesic_angle
+from rfmpose.metrics.errors import pose_errors
+from rfmpose.registry import build
+from rfmpose.tracking import (
+    SUMMARY_FILE, TRACK_FILE, TrackSettings, format_summary, summarize, track_sequence,
+)
+from rfmpose.training.ppo import PPOModule
+
+FAST = dict(num_candidates=3, steps=2, detect_candidates=3, detect_steps=3)
+
+
+def _lines(run_dir):
+    return [json.loads(line) for line in (run_dir / TRACK_FILE).read_text().splitlines()]
+
+
+def _by(lines, frame, key):
+    (rec,) = [r for r in lines if r["frame"] == frame and r["instance"] == key]
+    return rec
+
+
+class _Spy:
+    """Wraps a module method and records its calls (keyword arguments and the points)."""
+
+    def __init__(self, monkeypatch, obj, name):
+        self.calls = []
+        original = getattr(obj, name)
+
+        def wrapper(*args, **kwargs):
+            self.calls.append((args, kwargs))
+            return original(*args, **kwargs)
+
+        monkeypatch.setattr(obj, name, wrapper)
+
+
+def test_each_frame_starts_from_the_previous_estimate(fm, frames, tmp_path, monkeypatch):
+    spy = _Spy(monkeypatch, fm, "sample_candidates")
+    settings = TrackSettings(start_time=0.7, **FAST)
+    cb = track_sequence(fm, frames, tmp_path, settings)
+    lines = _lines(tmp_path)
+    keys = list(frames[0].samples)
+    assert all(set(f.samples) == set(keys) for f in frames)  # no gaps in this sequence
+    # Frame 0 is the perturbed ground truth (no network); frames 1..5 each sample once.
+    assert [r["status"] for r in lines if r["frame"] == 0] == ["init"] * len(keys)
+    assert len(spy.calls) == len(frames) - 1
+    for k, (args, kwargs) in enumerate(spy.calls, start=1):
+        points = args[0]
+        assert torch.equal(points, torch.stack([frames[k].samples[key]["points"] for key in keys]))
+        assert kwargs["t0"] == 0.7 and args[1] == 3 and args[2] == 2
+        prev = [_by(lines, k - 1, key) for key in keys]
+        R_prev = torch.tensor([r["R"] for r in prev])
+        t_prev = torch.tensor([r["t"] for r in prev])
+        c_prev = torch.stack([frames[k - 1].samples[key]["points"].mean(0) for key in keys])
+        c_new = points.mean(1)
+        # Re-centred: the previous offset from the observed centroid, kept.
+        expected = fm.encode_pose(R_prev, t_prev - c_prev + c_new, points)
+        torch.testing.assert_close(kwargs["x_init"], expected, atol=1e-5, rtol=1e-5)
+        assert all(_by(lines, k, key)["status"] == "track" for key in keys)
+    # The frame-0 seed is the ground truth perturbed (errors > 0, small) and is not scored.
+    first = [r for r in lines if r["frame"] == 0]
+    assert all(not r["scored"] and 0 < r["rot_err"] < 30 and r["trans_err"] < 15 for r in first)
+    assert cb.states[keys[0]].last_frame == len(frames) - 1
+
+
+def test_gt_noise_initialisation_is_seeded(fm, frames, tmp_path):
+    runs = []
+    for seed, sub in ((3, "a"), (3, "b"), (4, "c")):
+        track_sequence(fm, frames[:1], tmp_path / sub, TrackSettings(seed=seed, **FAST))
+        runs.append([r["R"] for r in _lines(tmp_path / sub)])
+    assert runs[0] == runs[1] and runs[0] != runs[2]
+
+
+def _with_gap(frames, key, gap):
+    out = []
+    for f in frames:
+        samples = {k: v for k, v in f.samples.items() if not (k == key and f.index in gap)}
+        out.append(SequenceFrame(f.index, f.frame_id, samples))
+    return out
+
+
+@pytest.mark.parametrize("init", ["gt_noise", "detect"])
+def test_an_instance_back_after_a_gap_is_reinitialised(fm, frames, tmp_path, monkeypatch, init):
+    key = list(frames[0].samples)[1]
+    seq = _with_gap(frames, key, gap={2, 3})
+    est = _Spy(monkeypatch, fm, "estimate")
+    track_sequence(fm, seq, tmp_path, TrackSettings(init=init, **FAST))
+    lines = _lines(tmp_path)
+    last = _by(lines, 1, key)
+    for k in (2, 3):  # absent: keeps its last pose, not scored
+        lost = _by(lines, k, key)
+        assert lost["status"] == "lost" and not lost["scored"] and lost["last_frame"] == 1
+        assert lost["R"] == last["R"] and lost["t"] == last["t"] and "rot_err" not in lost
+    back = _by(lines, 4, key)
+    assert back["status"] == "init" and back["init"] == init and back["reinit"]
+    assert back["scored"] == (init == "detect")
+    assert _by(lines, 5, key)["status"] == "track"
+    others = [k for k in frames[0].samples if k != key]
+    assert all(_by(lines, 4, k)["status"] == "track" for k in others)
+    if init == "detect":
+        # A full single-frame estimate for every instance at frame 0, for the returning one at 4.
+        sizes = [args[0]["points"].shape[0] for args, _ in est.calls]
+        assert sizes == [len(frames[0].samples), 1]
+        torch.testing.assert_close(est.calls[1][0][0]["points"][0], frames[4].samples[key]["points"])
+        assert est.calls[1][1]["num_candidates"] == 3 and est.calls[1][1]["steps"] == 3
+    else:
+        assert est.calls == []
+        # The re-initialisation is the frame-4 ground truth perturbed, not the old pose.
+        gt = frames[4].samples[key]
+        angle = math.degrees(float(geodesic_angle(torch.tensor(back["R"]), gt["R"])))
+        assert angle < 30 and back["R"] != last["R"]
+
+
+class _StopAt(L.Callback):
+    """Raises at the start of frame ``n``; first reads the stream as another process would
+    (before the tracking callback closes its file), so the test sees what was flushed."""
+
+    def __init__(self, n, path):
+        self.n, self.path, self.seen = n, path, None
+
+    def on_predict_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0):
+        if batch_idx == self.n:
+            self.seen = self.path.read_text()
+            raise RuntimeError(f"stop at frame {self.n}")
+
+
+def test_streamed_lines_survive_an_interrupt(fm, frames, tmp_path):
+    n = 3
+    stop = _StopAt(n, tmp_path / TRACK_FILE)
+    with pytest.raises(RuntimeError, match="stop at frame 3"):
+        track_sequence(fm, frames, tmp_path, TrackSettings(**FAST), callbacks=[stop])
+    text = (tmp_path / TRACK_FILE).read_text()
+    assert stop.seen == text  # flushed frame by frame, nothing left for the close
+    assert text.endswith("\n")
+    lines = [json.loads(line) for line in text.splitlines()]
+    per_frame = len(frames[0].samples)
+    assert len(lines) == n * per_frame
+    assert sorted({r["frame"] for r in lines}) == list(range(n))
+    assert all(len(r["R"]) == 3 and len(r["t"]) == 3 for r in lines)
+    assert not (tmp_path / SUMMARY_FILE).exists()
+
+
+class _CtrlC(L.Callback):
+    def on_predict_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0):
+        if batch_idx == 2:
+            raise KeyboardInterrupt
+
+
+def test_ctrl_c_keeps_the_finished_frames_and_raises_keyboard_interrupt(fm, frames, tmp_path, capsys):
+    handler = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        track_sequence(fm, frames, tmp_path, TrackSettings(**FAST), callbacks=[_CtrlC()])
+    assert signal.getsignal(signal.SIGINT) == handler
+    assert "interrupted after 2 frames" in capsys.readouterr().err
+    assert {r["frame"] for r in _lines(tmp_path)} == {0, 1}
+    assert not (tmp_path / SUMMARY_FILE).exists()
+
+
+def test_summary_against_hand_computed_values():
+    def rec(cat, rot, trans, scored=True, status="track"):
+        return {"category": cat, "rot_err": rot, "trans_err": trans, "scored": scored, "status": status}
+
+    records = [
+        rec("bottle", 2.0, 1.0), rec("bottle", 4.0, 6.0), rec("bottle", 8.0, 3.0),
+        rec("mug", 1.0, 1.0), rec("mug", 3.0, 4.9),
+        rec("mug", 90.0, 90.0, scored=False, status="init"),   # gt_noise init: not scored
+        {"category": "can", "scored": False, "status": "lost"},  # lost: no errors
+    ]
+    timing = {"frames": 10, "network_frames": 8, "network_s": 2.0, "data_s": 0.5, "wall_s": 4.0}
+    s = summarize(records, timing)
+    assert s["frames"] == 10 and s["lines"] == 7 and s["scored"] == 5
+    assert s["timing"]["fps_network"] == pytest.approx(4.0)
+    assert s["timing"]["fps_data"] == pytest.approx(20.0)
+    assert s["timing"]["fps_end_to_end"] == pytest.approx(2.5)
+    per = s["metrics"]["per_category"]
+    assert set(per) == {"bottle", "mug"}
+    assert per["bottle"]["rot_err"] == pytest.approx(14 / 3)
+    assert per["bottle"]["trans_err"] == pytest.approx(10 / 3)
+    assert per["bottle"]["5deg5cm"] == pytest.approx(1 / 3)
+    assert per["bottle"]["count"] == 3
+    assert per["mug"]["rot_err"] == pytest.approx(2.0)
+    assert per["mug"]["trans_err"] == pytest.approx(2.95)
+    assert per["mug"]["5deg5cm"] == pytest.approx(1.0)
+    mean = s["metrics"]["mean"]
+    assert mean["rot_err"] == pytest.approx((14 / 3 + 2) / 2)
+    assert mean["trans_err"] == pytest.approx((10 / 3 + 2.95) / 2)
+    assert mean["5deg5cm"] == pytest.approx((1 / 3 + 1) / 2)
+    table = format_summary(s)
+    assert "| bottle     |     3 |      4.67 |       3.33 |      33.3 |" in table
+    assert "| mean       |     5 |      3.33 |       3.14 |      66.7 |" in table
+    assert summarize([], {"frames": 0})["metrics"] is None
+
+
+def test_run_errors_and_summary_match_the_stream(fm, frames, tmp_path):
+    cb = track_sequence(fm, frames, tmp_path, TrackSettings(init="detect", **FAST))
+    lines = _lines(tmp_path)
+    saved = json.loads((tmp_path / SUMMARY_FILE).read_text())
+    assert saved["scored"] == cb.summary["scored"] == len(lines)  # detect: every line predicted
+    # Errors of each line against the frame's ground truth.
+    for r in lines:
+        gt = frames[r["frame"]].samples[r["instance"]]
+        rot_err, trans_err = pose_errors(torch.tensor([r["R"]]), torch.tensor([r["t"]]), gt["R"][None],
+                                         gt["t"][None], gt["category"][None], gt["handle_visible"][None])
+        assert r["rot_err"] == pytest.approx(float(rot_err[0]), abs=1e-3)
+        assert r["trans_err"] == pytest.approx(float(trans_err[0]), abs=1e-3)
+    for cat, v in saved["metrics"]["per_category"].items():
+        mine = [r for r in lines if r["category"] == cat]
+        assert v["count"] == len(mine)
+        assert v["rot_err"] == pytest.approx(sum(r["rot_err"] for r in mine) / len(mine), abs=1e-4)
+        acc = sum(r["rot_err"] <= 5 and r["trans_err"] <= 5 for r in mine) / len(mine)
+        assert v["5deg5cm"] == pytest.approx(acc)
+    t = saved["timing"]
+    assert t["frames"] == t["network_frames"] == len(frames)
+    assert t["network_s"] > 0 and t["data_s"] > 0 and t["wall_s"] >= t["network_s"]
+    assert t["fps_end_to_end"] == pytest.approx(len(frames) / t["wall_s"])
+
+
+def test_ppo_ranks_tracked_candidates_by_its_critic(fm_ckpt, frames, tmp_path, monkeypatch):
+    ppo = PPOModule.from_fm_checkpoint(str(fm_ckpt)).eval()
+    seen = []
+    original = ppo.critic.forward
+
+    def forward(x, t, cond):
+        seen.append((tuple(x.shape), float(t.reshape(-1)[0])))
+        return original(x, t, cond)
+
+    monkeypatch.setattr(ppo.critic, "forward", forward)
+    ranked = []
+    auto = build("ranker", "auto")
+
+    def ranker(rot, trans, rho, num_candidates=None, batch_size=None):
+        ranked.append(rot is not None and trans is not None)
+        return auto(rot, trans, rho, num_candidates, batch_size)
+
+    track_sequence(ppo, frames[:3], tmp_path, TrackSettings(start_time=0.5, num_candidates=4, steps=2),
+                   ranker=ranker)
+    b = len(frames[0].samples)
+    # Two tracked frames, each: critic at s_{H'-1} on (B, K, D) states, t = 1 - (1 - t0)/H'.
+    assert seen == [((b, 4, ppo.pose.dim), 0.75)] * 2
+    assert ranked == [True, True]
+    assert all(r["status"] == "track" for r in _lines(tmp_path) if r["frame"] > 0)
+
+
+def test_without_ground_truth(fm, frames, tmp_path):
+    from rfmpose.errors import UserError
+
+    bare = [SequenceFrame(f.index, f.frame_id,
+                          {k: {n: v for n, v in s.items() if n not in ("R", "t")} for k, s in f.samples.items()})
+            for f in frames[:3]]
+    cb = track_sequence(fm, bare, tmp_path / "det", TrackSettings(init="detect", **FAST))
+    lines = _lines(tmp_path / "det")
+    assert len(lines) == 3 * len(frames[0].samples)
+    assert all("rot_err" not in r and not r["scored"] for r in lines)
+    assert cb.summary["metrics"] is None and "no ground truth" in format_summary(cb.summary)
+    with pytest.raises(UserError, match="track.init=gt_noise needs ground truth"):
+        track_sequence(fm, bare, tmp_path / "gt", TrackSettings(init="gt_noise", **FAST))

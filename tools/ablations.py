@@ -1,0 +1,155 @@
+"""Reproduce the paper's ablations (Flow vs RL, ranking, K × ρ, H) on a test split.
+
+Candidates are sampled once per model and step count H (K = 50 per object, the policy mean for
+the PPO model); every ranking and aggregation variant is then applied to the same candidates,
+so the tables differ only in what they vary. "Flow + value" scores the stage-1 candidates with
+the stage-2 critic: with ``ppo.train_encoder=false`` (the default) both stages share the
+encoder, so the critic sees exactly the features it was trained on.
+
+    python tools/ablations.py --fm RUN_FM/checkpoints/last.ckpt --ppo RUN_PPO/checkpoints/last.ckpt \
+        --output docs/results_ablations.md [data overrides, e.g. data=synth]
+
+Prints the tables (Markdown) and writes them to ``--output`` with the command and the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import torch
+
+from rfmpose.cli import compose_config
+from rfmpose.fileio import write_text
+from rfmpose.inference.pipeline import rank_and_aggregate
+from rfmpose.metrics.errors import pose_errors
+from rfmpose.metrics.pose_accuracy import PoseAccuracy
+from rfmpose.metrics.report import format_table
+from rfmpose.registry import build
+from rfmpose.training.fm import FlowMatchingModule
+from rfmpose.training.ppo import PPOModule
+
+K_MAX = 50
+
+
+@torch.no_grad()
+def sample(module, batch, steps: int, critic: PPOModule, seed: int):
+    """K_MAX candidates of ``module`` for ``batch`` and the critic's values at s_{H−1}."""
+    g = torch.Generator().manual_seed(seed)
+    points = batch["points"]
+    if isinstance(module, PPOModule):
+        out = module.sample_with_values(points, K_MAX, steps, generator=g)
+        return out["R"], out["t"], out["v_rot"], out["v_trans"]
+    cands = module.sample_candidates(points, K_MAX, steps, generator=g, return_path=True)
+    b = points.shape[0]
+    feature = critic.net["encoder"](points)
+    t_last = torch.full((b, K_MAX), (steps - 1) / steps)
+    values = critic.critic(cands["path"][-2], t_last, critic.critic.condition(feature))
+    return cands["R"], cands["t"], values[..., 0], values[..., 1]
+
+
+def accuracy(rows):
+    """Category-averaged accuracies of a list of (R, t, batch)."""
+    metric = PoseAccuracy()
+    for R, t, batch in rows:
+        metric.update({"R": R, "t": t}, batch)
+    return metric.summary()["mean"]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--fm", required=True, help="stage=fm checkpoint")
+    parser.add_argument("--ppo", required=True, help="stage=ppo checkpoint")
+    parser.add_argument("--steps", default="5,10,20", help="H values")
+    parser.add_argument("--max-batches", type=int, default=None)
+    parser.add_argument("--output", default=None, help="Markdown file to write")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides of the data (data=..., data.root=...)")
+    args = parser.parse_args(argv)
+
+    t_start = time.time()
+    cfg = compose_config("eval", args.overrides)
+    dm = build("datamodule", cfg.data)
+    dm.prepare_data()
+    batches = []
+    for i, batch in enumerate(dm.test_dataloader()):
+        if args.max_batches is not None and i >= args.max_batches:
+            break
+        batches.append(batch)
+    fm = FlowMatchingModule.load_from_checkpoint(args.fm, map_location="cpu").eval()
+    ppo = PPOModule.load_from_checkpoint(args.ppo, map_location="cpu").eval()
+    steps_list = [int(s) for s in args.steps.split(",")]
+    markley = build("aggregator", "markley")
+    rankers = {name: build("ranker", name) for name in ("none", "value", "random", "oracle")}
+
+    cands = {}  # (model, H) -> list of (R, t, v_rot, v_trans, batch)
+    for model_name, module in (("Flow", fm), ("RL", ppo)):
+        for h in steps_list:
+            cands[model_name, h] = [
+                (*sample(module, b, h, ppo, args.seed + i), b) for i, b in enumerate(batches)
+            ]
+
+    def variant(model: str, h: int, ranker: str, rho: float, k: int = K_MAX):
+        rows = []
+        for R, t, vr, vt, b in cands[model, h]:
+            rr, tt = rank_and_aggregate(
+                R[:, :k], t[:, :k], rankers[ranker], markley, rho, vr[:, :k], vt[:, :k], b
+            )
+            rows.append((rr, tt, b))
+        return accuracy(rows)
+
+    h_main = max(steps_list)
+    baseline = build("estimator", "centroid")
+    base = accuracy([(*(lambda o: (o["R"], o["t"]))(baseline.estimate(b)), b) for b in batches])
+    tables = []
+    t1 = [
+        ("baseline: centroid", base),
+        ("Flow + mean", variant("Flow", h_main, "none", 1.0)),
+        ("Flow + value", variant("Flow", h_main, "value", 0.6)),
+        ("RL + mean", variant("RL", h_main, "none", 1.0)),
+        ("RL + value", variant("RL", h_main, "value", 0.6)),
+    ]
+    tables.append(format_table(t1, title=f"### 1. Effect of RL refinement (K = {K_MAX}, H = {h_main}, ρ = 60%, accuracy %)"))
+    t2 = [
+        ("random single sample", variant("RL", h_main, "random", 1.0 / K_MAX)),
+        ("random + mean (ρ = 60%)", variant("RL", h_main, "random", 0.6)),
+        ("value + mean (ρ = 60%)", variant("RL", h_main, "value", 0.6)),
+        ("ground-truth oracle + mean (ρ = 60%)", variant("RL", h_main, "oracle", 0.6)),
+    ]
+    tables.append(format_table(t2, title=f"### 2. Ranking strategies (RL, K = {K_MAX}, H = {h_main}, accuracy %)"))
+    grid_rows = []
+    for k in (10, 30, 50):
+        row = {}
+        for rho in (0.2, 0.4, 0.6, 0.8, 1.0):
+            row[f"rho{int(rho * 100)}"] = variant("RL", h_main, "value", rho, k)["10deg5cm"]
+        grid_rows.append((f"K = {k}", row))
+    header = "| K | ρ = 20% | 40% | 60% | 80% | 100% |\n|:--|--:|--:|--:|--:|--:|"
+    lines = [f"| {name} | " + " | ".join(f"{100 * v:.1f}" for v in row.values()) + " |" for name, row in grid_rows]
+    tables.append(f"### 3. K × ρ (RL + value, H = {h_main}, accuracy % at 10°5cm)\n" + header + "\n" + "\n".join(lines))
+    t4 = []
+    for model in ("Flow", "RL"):
+        for h in steps_list:
+            t4.append((f"{model} + mean, H = {h}", variant(model, h, "none", 1.0)))
+        for h in steps_list:
+            t4.append((f"{model} + value, H = {h}", variant(model, h, "value", 0.6)))
+    tables.append(format_table(t4, title=f"### 4. Integration steps H (K = {K_MAX}, accuracy %)"))
+
+    n = sum(b["points"].shape[0] for b in batches)
+    from rfmpose.machine import describe
+
+    machine = describe("cpu")
+    cmd = "python tools/ablations.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    text = (
+        f"Test objects: {n}. Machine: {machine}. Wall time: {time.time() - t_start:.0f} s.\n\n"
+        f"Command: `{cmd}`\n\n" + "\n\n".join(tables) + "\n"
+    )
+    print(text)
+    if args.output:
+        write_text(args.output, text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
