@@ -29,4 +29,4 @@ ppo:
   critic_hidden_dim: 256
   max_ratio: 100.0           # numerical guard: stop if a ratio exceeds this
 trainer:
-  max_epochs: 2             # 2 x 84 updates on the default world (~10 min on 2 CPU cores)
+  max_epochs: 1             # 84 updates on the default world (~10 min on 2 CPU cores)
