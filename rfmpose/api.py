@@ -146,6 +146,23 @@ def _device(device: Any) -> Any:
     return dev
 
 
+def _build_option(kind: str, spec: Any) -> Any:
+    """A ranker/aggregator from a spec, built now so that a bad one is a one-line error."""
+    from collections.abc import Mapping
+
+    from rfmpose.registry import build
+
+    if spec is None or not isinstance(spec, (str, Mapping)):
+        return spec
+    try:
+        obj = build(kind, spec)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"{kind}: {exc}") from None
+    if getattr(obj, "needs_ground_truth", False):
+        raise UserError(f"{kind} {spec!r} reads ground truth; it is for `rfmpose eval` only")
+    return obj
+
+
 class PoseEstimator:
     """6D poses of object point clouds with a trained RFM-Pose model.
 
@@ -184,7 +201,7 @@ class PoseEstimator:
         self.num_candidates, self.steps = int(num_candidates), int(steps)
         self.keep_ratio, self.num_points = float(keep_ratio), int(num_points)
         self.seed, self.max_batch = int(seed), int(max_batch)
-        self.ranker, self.aggregator = ranker, aggregator
+        self.ranker, self.aggregator = _build_option("ranker", ranker), _build_option("aggregator", aggregator)
         self.stage, self.source = stage, source
 
     # -- construction ------------------------------------------------------------------------

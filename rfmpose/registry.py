@@ -150,10 +150,13 @@ class Registry:
             if owner.obj is None and owner.name == entry.name and owner.origin != BUILTIN_ORIGIN:
                 # The object of a discovered entry point is being registered by its own import.
                 owner.obj = entry.obj
+                owner.aliases = tuple(dict.fromkeys((*owner.aliases, *entry.aliases)))
+                for alias in entry.aliases:
+                    self._aliases[kind][alias] = owner.name
                 return
             raise RegistryError(
                 f"duplicate {kind} name {key!r}: registered by {owner.origin} "
-                f"({owner.qualname}) and again by {entry.origin} ({_describe(entry)})"
+                f"({owner.qualname}) and again by {entry.origin} ({entry.qualname})"
                 + ("; built-in names are reserved" if owner.origin == BUILTIN_ORIGIN else "")
             )
         existing = self._entries[kind].get(entry.name)
@@ -283,10 +286,6 @@ class Registry:
         del self._entries[kind][entry.name]
         for alias in entry.aliases:
             self._aliases[kind].pop(alias, None)
-
-
-def _describe(entry: Entry) -> str:
-    return entry.qualname
 
 
 def _entry_points(group: str) -> list[Any]:

@@ -164,7 +164,7 @@ def test_two_plugins_with_one_name(reg):
 
 def test_plugin_that_also_self_registers_is_not_a_duplicate(reg):
     def load():
-        @reg.register("ranker", "selfreg", origin="acme-pose 1.2.3")
+        @reg.register("ranker", "selfreg", aliases=("sr",), origin="acme-pose 1.2.3")
         class SelfReg:
             pass
 
@@ -175,6 +175,7 @@ def test_plugin_that_also_self_registers_is_not_a_duplicate(reg):
     reg.eps["rfmpose.rankers"] = [ep]
     cls = reg.get("ranker", "selfreg")
     assert cls.__name__ == "SelfReg"
+    assert reg.get("ranker", "sr") is cls  # the decorator's aliases survive
 
 
 def test_split_spec_errors():

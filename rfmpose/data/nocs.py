@@ -436,11 +436,11 @@ def build_cropset(
 
 def save_cropset(cs: CropSet, path: Path) -> None:
     """Write a crop set to ``path`` atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
-    np.savez(tmp, points=cs.points, offsets=cs.offsets, skipped=cs.skipped, frames=cs.frames,
-             **{f"f_{k}": v for k, v in cs.fields.items()})
-    os.replace(tmp, path)
+    from rfmpose.fileio import atomic_write
+
+    with atomic_write(path, "wb") as fh:
+        np.savez(fh, points=cs.points, offsets=cs.offsets, skipped=cs.skipped, frames=cs.frames,
+                 **{f"f_{k}": v for k, v in cs.fields.items()})
 
 
 def load_cropset(path: str | Path) -> CropSet:

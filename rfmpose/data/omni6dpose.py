@@ -107,12 +107,12 @@ def symmetry_string(sym: dict[str, Any] | None) -> str:
 
 
 def _quat_wxyz_to_matrix(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    """Rotation matrix of an Omni6DPose quaternion (w, x, y, z order)."""
+    import torch
+
+    from rfmpose.geometry.rotations import quat_to_matrix, quat_wxyz_to_xyzw
+
+    return quat_to_matrix(quat_wxyz_to_xyzw(torch.as_tensor(q, dtype=torch.float64))).numpy()
 
 
 def crop_omni_frame(prefix: Path, obj_meta: dict[str, Any], min_points: int = MIN_POINTS,

@@ -60,6 +60,23 @@ class ModuleEstimator:
             params, accepts_all = {}, False
         self.options = {k: v for k, v in (options or {}).items()
                         if v is not None and (accepts_all or k in params)}
+        # Build the ranker and aggregator now, so a bad setting is a one-line error before any
+        # work is done rather than a stack trace in the first batch.
+        from rfmpose.inference.rankers import keep_count
+        from rfmpose.registry import build
+
+        for kind in ("ranker", "aggregator"):
+            spec = self.options.get(kind)
+            if isinstance(spec, (str, Mapping)):
+                try:
+                    self.options[kind] = build(kind, spec)
+                except (TypeError, ValueError) as exc:
+                    raise UserError(f"{kind}: {exc}") from None
+        if "keep_ratio" in self.options:
+            try:
+                keep_count(self.num_candidates, float(self.options["keep_ratio"]))
+            except (TypeError, ValueError) as exc:
+                raise UserError(f"sampling.keep_ratio: {exc}") from None
 
     def estimate(self, batch: Mapping[str, Any]) -> dict[str, Any]:
         """Poses of a batch of object samples."""

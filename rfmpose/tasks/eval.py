@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +35,7 @@ import torch
 
 from rfmpose.categories import CATEGORIES
 from rfmpose.errors import UserError
+from rfmpose.fileio import write_text
 from rfmpose.metrics.errors import pose_errors
 from rfmpose.metrics.nocs_map import NocsMAP
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
@@ -204,21 +204,8 @@ def _json_safe(x: Any) -> Any:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    """Write ``text`` to ``path`` atomically (see :func:`rfmpose.fileio.write_text`)."""
+    write_text(path, text)
 
 
 def _resolved_config(cfg: Any) -> Any:

@@ -30,9 +30,13 @@ def _atomic_checkpoint_class():
 
         def _save_checkpoint(self, trainer: Any, filepath: str) -> None:
             tmp = f"{filepath}.tmp"
-            trainer.save_checkpoint(tmp, self.save_weights_only)
-            if trainer.is_global_zero and os.path.exists(tmp):
-                os.replace(tmp, filepath)
+            try:
+                trainer.save_checkpoint(tmp, self.save_weights_only)
+                if trainer.is_global_zero and os.path.exists(tmp):
+                    os.replace(tmp, filepath)
+            finally:
+                if trainer.is_global_zero and os.path.exists(tmp):
+                    os.unlink(tmp)  # a failed save leaves neither a truncated file nor litter
             trainer.strategy.barrier("atomic_checkpoint")
             self._last_global_step_saved = trainer.global_step
             self._last_checkpoint_saved = filepath

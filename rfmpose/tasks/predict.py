@@ -19,11 +19,13 @@ one. Every bad input raises :class:`rfmpose.errors.UserError` before the output 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from rfmpose.config import to_plain as _plain
 from rfmpose.errors import UserError
 
 POINT_SUFFIXES = (".npz", ".npy", ".ply")
@@ -264,12 +266,27 @@ def run(cfg: Any) -> int:
         torch.set_num_threads(int(cfg.torch_threads))
     sampling = cfg.get("sampling") or {}
     ckpt = _get(cfg, "ckpt", cfg.get("ckpt"))
+    try:
+        num_candidates = int(sampling.get("num_candidates", 50))
+        steps = int(sampling.get("steps", 20))
+        keep_ratio = float(sampling.get("keep_ratio", 0.6))
+        seed = int(cfg.get("seed", 0) or 0)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"sampling settings: {exc}") from None
+    existing = output.parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent  # the output's folders are created when it is written
+    if not existing.is_dir() or not os.access(existing, os.W_OK):
+        raise UserError(f"--output {output}: cannot create it under {existing} (not a writable folder)")
     estimator = PoseEstimator.from_checkpoint(
-        ckpt, device=str(_get(cfg, "device", "cpu")),
-        num_candidates=int(sampling.get("num_candidates", 50)), steps=int(sampling.get("steps", 20)),
-        keep_ratio=float(sampling.get("keep_ratio", 0.6)), seed=int(cfg.get("seed", 0) or 0),
+        ckpt, device=str(_get(cfg, "device", "cpu")), num_candidates=num_candidates, steps=steps,
+        keep_ratio=keep_ratio, seed=seed, ranker=_plain(cfg.get("ranker")),
+        aggregator=_plain(cfg.get("aggregator")),
     )
     poses = estimator.estimate_batch(clouds, categories)
-    write_json(output, records(poses))
+    try:
+        write_json(output, records(poses))
+    except OSError as exc:
+        raise UserError(f"--output {output}: cannot write ({exc.strerror or exc})") from None
     print(f"rfmpose predict: {len(poses)} pose(s) -> {output}")
     return 0

@@ -34,6 +34,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from rfmpose.inference.pipeline import rank_and_aggregate
+from rfmpose.errors import UserError
 from rfmpose.registry import build
 
 #: Per-instance modes of a frame's plan.
@@ -145,6 +146,8 @@ class TrackingModule(L.LightningModule):
         self.model = model
         self.settings = settings
         self.ranker = build("ranker", ranker) if isinstance(ranker, (str, Mapping)) or hasattr(ranker, "items") else ranker
+        if getattr(self.ranker, "needs_ground_truth", False):
+            raise UserError("the oracle ranker reads ground truth; tracking cannot use it (use ranker=auto)")
         if aggregator is None:
             aggregator = model.aggregator
         self.aggregator = build("aggregator", aggregator) if isinstance(aggregator, (str, Mapping)) or hasattr(aggregator, "items") else aggregator

@@ -200,6 +200,11 @@ class FlowMatchingModule(L.LightningModule):
         self.integrator = build("integrator", self.hparams.integrator)
         self.aggregator = build("aggregator", self.hparams.aggregator)
         self.ranker = build("ranker", self.hparams.ranker)
+        if getattr(self.ranker, "needs_ground_truth", False):
+            raise ValueError(
+                f"ranker {self.hparams.ranker!r} reads ground truth: it is for `rfmpose eval` "
+                "ablations only, not for training, validation or prediction"
+            )
         self.val_aggregator = build("aggregator", self.hparams.val_aggregator)
 
         from rfmpose.metrics.pose_accuracy import PoseAccuracy

@@ -38,6 +38,7 @@ from rfmpose.geometry import rotations as rot
 from rfmpose.inference.pipeline import rank_and_aggregate
 from rfmpose.metrics.errors import symmetric_mask
 from rfmpose.models.velocity import GaussianFourierProjection
+from rfmpose.registry import build
 from rfmpose.training.fm import FlowMatchingModule, _plain
 
 VALUE_TARGETS = ("return", "advantage")
@@ -233,6 +234,7 @@ class PPOModule(FlowMatchingModule):
         # The frozen stage-1 policy: the anchor of the optional penalty.
         self.reference = copy.deepcopy(self.net).requires_grad_(False)
         self.register_buffer("updates", torch.zeros((), dtype=torch.long))
+        self._euler = build("integrator", "euler")
 
     # -- construction ----------------------------------------------------------------------------
     @classmethod
@@ -541,7 +543,9 @@ class PPOModule(FlowMatchingModule):
         centroid = points.mean(1)
         b, k, d = points.shape[0], int(num_candidates), self.pose.dim
         x = torch.randn(b, k, d, generator=generator, dtype=points.dtype).to(points.device)
-        path = self.integrator(lambda xx, tt: self.net["velocity"].velocity(xx, tt, cond), x, 0.0, 1.0, steps=int(steps), return_path=True)
+        # The MDP's transitions are Euler steps on this grid, and the critic was trained on its
+        # states: whatever integrator the config names, the policy is rolled out with Euler.
+        path = self._euler(lambda xx, tt: self.net["velocity"].velocity(xx, tt, cond), x, 0.0, 1.0, steps=int(steps), return_path=True)
         t_last = (int(steps) - 1) / int(steps)
         values = self.critic(path[-2], torch.full((b, k), t_last, dtype=x.dtype, device=x.device), self.critic.condition(feature))
         R, t = self.pose.decode(path[-1], centroid[:, None])
@@ -593,8 +597,6 @@ class PPOModule(FlowMatchingModule):
 
     def _value_ranker(self):
         if not hasattr(self, "_default_value_ranker"):
-            from rfmpose.registry import build
-
             self._default_value_ranker = build("ranker", "value")
         return self._default_value_ranker
 

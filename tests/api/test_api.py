@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import assert_rotation, cloud, save_module, tiny_fm
+from api_helpers import assert_rotation, cloud, save_module, tiny_fm
 
 from rfmpose import PoseEstimator
 from rfmpose.errors import UserError

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import assert_rotation, cloud
+from api_helpers import assert_rotation, cloud
 
 from rfmpose import PoseEstimator
 from rfmpose.cli import main

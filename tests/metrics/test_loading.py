@@ -132,9 +132,27 @@ def test_real_flow_matching_checkpoint(tmp_path):
     cfg = {"sampling": {"num_candidates": 3, "steps": 2, "keep_ratio": 0.5},
            "ranker": {"name": "random"}, "aggregator": {"name": "mean"}}
     est = load_estimator(str(path), cfg=cfg)
-    assert est.options == {"keep_ratio": 0.5, "ranker": {"name": "random"},
-                           "aggregator": {"name": "mean"}}
+    from rfmpose.inference.aggregators import MeanAggregator
+    from rfmpose.inference.rankers import RandomRanker
+
+    assert est.options["keep_ratio"] == 0.5
+    assert isinstance(est.options["ranker"], RandomRanker)
+    assert isinstance(est.options["aggregator"], MeanAggregator)
     out = est.estimate({"points": torch.randn(2, 64, 3)})
     assert out["R"].shape == (2, 3, 3) and out["t"].shape == (2, 3)
     eye = torch.eye(3).expand(2, 3, 3)
     assert torch.allclose(out["R"] @ out["R"].transpose(1, 2), eye, atol=1e-4)
+
+
+def test_bad_inference_settings_are_one_line_errors_before_any_work(tmp_path):
+    from rfmpose.errors import UserError
+    from rfmpose.inference.loading import ModuleEstimator
+
+    class Module:
+        def estimate(self, batch, num_candidates, steps, ranker=None, aggregator=None, keep_ratio=None):
+            raise AssertionError("must not run")
+
+    with pytest.raises(UserError, match="keep_ratio"):
+        ModuleEstimator(Module(), 5, 2, options={"keep_ratio": 0.0})
+    with pytest.raises(UserError, match="aggregator.*unknown option"):
+        ModuleEstimator(Module(), 5, 2, options={"aggregator": {"name": "mean", "foo": 1}})

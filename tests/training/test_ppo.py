@@ -51,6 +51,9 @@ def test_explained_variance():
 
 def _tiny_fm(tmp_path):
     fm = FlowMatchingModule(encoder={"name": "pointnet"}, repeats=2, ema_decay=0.9)
+    with torch.no_grad():  # non-zero output heads, so the policy mean depends on x, t and the cloud
+        for layer in fm.ema_net["velocity"].out:
+            layer.weight.normal_(0.0, 0.05)
     path = tmp_path / "fm.ckpt"
     torch.save({"hyper_parameters": dict(fm.hparams), "state_dict": fm.state_dict(), "rfmpose": {"stage": "fm"}}, path)
     return fm, path
@@ -115,7 +118,8 @@ def test_update_mechanics_and_first_ratio_is_one(tmp_path):
     stats = ppo.ppo_update(batch)
     assert stats["actor_active"] == 1.0
     for key in ("reward_rot", "reward_trans", "ratio_mean", "clip_frac", "approx_kl", "value_loss", "explained_var_rot"):
-        assert key in stats and math.isfinite(stats[key]) or key.startswith("explained")
+        assert key in stats
+        assert math.isfinite(stats[key]) or key.startswith("explained")  # NaN for a constant target
     assert any(not torch.equal(a, b) for a, b in zip(before, ppo.net["velocity"].parameters()))
     # the frozen reference did not move
     ref = PPOModule.from_fm_checkpoint(str(path)).reference
@@ -214,3 +218,22 @@ def test_fit_stage_ppo_needs_init_from(tmp_path):
 
     with pytest.raises(UserError, match="init_from"):
         fit.run(_fast_cfg(tmp_path, "ppo", "stage=ppo"))
+
+
+def test_untrained_policy_samples_exactly_what_the_flow_samples(tmp_path):
+    """Before any update the policy mean is the stage-1 sampler: same candidates, same pose."""
+    fm, path = _tiny_fm(tmp_path)
+    with torch.no_grad():
+        for p in fm.ema_net.parameters():  # non-zero heads, so the flow actually moves
+            p.add_(0.05 * torch.randn_like(p))
+    torch.save({"hyper_parameters": dict(fm.hparams), "state_dict": fm.state_dict(), "rfmpose": {"stage": "fm"}}, path)
+    ppo = PPOModule.from_fm_checkpoint(str(path))
+    batch = _batch(["camera", "laptop", "mug"])
+    a = fm.estimate(batch, 5, 4, ranker="none", aggregator="markley", generator=torch.Generator().manual_seed(3))
+    b = ppo.estimate(batch, 5, 4, ranker="none", aggregator="markley", generator=torch.Generator().manual_seed(3))
+    assert torch.allclose(a["R"], b["R"], atol=1e-5) and torch.allclose(a["t"], b["t"], atol=1e-6)
+
+
+def test_oracle_ranker_is_refused_outside_evaluation():
+    with pytest.raises(ValueError, match="ground truth"):
+        FlowMatchingModule(encoder={"name": "pointnet"}, ranker="oracle")
