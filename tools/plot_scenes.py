@@ -1,11 +1,14 @@
 """Figure of rendered synthetic scenes with every object's axes and box drawn.
 
     python tools/plot_scenes.py [--root WORLD] [--out docs/figures/synth_scenes.png]
+    python tools/plot_scenes.py --ckpt MODEL.ckpt --split test --out docs/figures/predictions.png
 
 Without ``--root`` it generates a small world with colour images (seed 0, the default
 generator) in a temporary folder. Top row: the shaded colour render with each labelled object's
 axes (x red, y green, z blue, half the box side long) and its 3D box projected with the REAL275
-intrinsics; bottom row: the noisy depth image the reader back-projects.
+intrinsics; bottom row: the noisy depth image the reader back-projects. With ``--ckpt`` the
+model's estimate of every object (cropped from depth and mask as the reader does) is drawn too,
+as dashed axes, so ground truth and prediction can be compared.
 """
 
 from __future__ import annotations
@@ -23,7 +26,19 @@ def project(points: np.ndarray, k) -> np.ndarray:
                      points[:, 1] * k.fy / points[:, 2] + k.cy], 1)
 
 
-def draw(ax, prefix: Path, k) -> None:
+def predicted_poses(prefix: Path, estimator) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """``{instance_id: (R, t)}`` estimated by ``estimator`` for the objects of one frame."""
+    from rfmpose.categories import CATEGORIES
+    from rfmpose.data.nocs import crop_frame
+
+    crops, _ = crop_frame(prefix, "synth")
+    if not crops:
+        return {}
+    poses = estimator.estimate_batch([c["points"] for c in crops], [CATEGORIES[int(c["category"])] for c in crops])
+    return {int(c["instance_id"]): (np.asarray(p["R"]), np.asarray(p["t"])) for c, p in zip(crops, poses)}
+
+
+def draw(ax, prefix: Path, k, predicted: dict | None = None) -> None:
     from PIL import Image
 
     from rfmpose.categories import CATEGORIES
@@ -44,6 +59,11 @@ def draw(ax, prefix: Path, k) -> None:
         a2 = project(axes, k)
         for i, col in enumerate(("red", "lime", "deepskyblue")):
             ax.plot(a2[[0, i + 1], 0], a2[[0, i + 1], 1], color=col, lw=1.8)
+        pred = (predicted or {}).get(int(lab["instance_ids"][j]))
+        if pred is not None:
+            p2 = project(np.vstack([np.zeros(3), np.diag(size / 2)]) @ pred[0].T + pred[1], k)
+            for i, col in enumerate(("red", "lime", "deepskyblue")):
+                ax.plot(p2[[0, i + 1], 0], p2[[0, i + 1], 1], color=col, lw=1.2, ls="--")
         name = CATEGORIES[lab["class_ids"][j] - 1]
         if name == "mug":
             name += " (handle)" if lab["handle_visibility"][j] else " (no handle)"
@@ -58,7 +78,14 @@ def main() -> None:
     ap.add_argument("--root", help="a world generated with color=true")
     ap.add_argument("--out", default="docs/figures/synth_scenes.png")
     ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--ckpt", help="also draw this model's estimates (dashed axes)")
+    ap.add_argument("--split", default="train", help="split of the generated world to show (train or test)")
     args = ap.parse_args()
+    estimator = None
+    if args.ckpt:
+        from rfmpose import PoseEstimator
+
+        estimator = PoseEstimator.from_checkpoint(args.ckpt)
 
     import matplotlib
 
@@ -72,17 +99,18 @@ def main() -> None:
         if root is None:
             from rfmpose.data.synth import generate_world
 
-            root = generate_world(Path(d) / "world", train_scenes=args.frames, test_scenes=0,
-                                  seq_count=0, frames_per_scene=1, color=True, seed=0,
-                                  progress=False)
-        prefixes = sorted((root / "train").glob("*/*_color.png"))[: args.frames]
+            root = generate_world(Path(d) / "world", train_scenes=args.frames, test_scenes=args.frames,
+                                  seq_count=0, frames_per_scene=1, test_frames_per_scene=1,
+                                  color=True, seed=0, progress=False)
+        prefixes = sorted((root / args.split).glob("*/*_color.png"))[: args.frames]
         if not prefixes:
-            raise SystemExit(f"no _color.png frames in {root}/train (generate with color=true)")
+            raise SystemExit(f"no _color.png frames in {root}/{args.split} (generate with color=true)")
         n = len(prefixes)
         fig, axs = plt.subplots(2, n, figsize=(3.6 * n, 5.6), squeeze=False)
         for i, p in enumerate(prefixes):
             prefix = Path(str(p)[: -len("_color.png")])
-            draw(axs[0, i], prefix, REAL_INTRINSICS)
+            predicted = predicted_poses(prefix, estimator) if estimator is not None else None
+            draw(axs[0, i], prefix, REAL_INTRINSICS, predicted)
             axs[0, i].set_title(f"{prefix.parent.name}/{prefix.name}", fontsize=8)
             depth = read_depth(f"{prefix}_depth.png").astype(float) / 1000
             im = axs[1, i].imshow(np.where(depth > 0, depth, np.nan), cmap="viridis", vmin=0.2,
@@ -90,7 +118,8 @@ def main() -> None:
             axs[1, i].set_axis_off()
         fig.subplots_adjust(right=0.93, wspace=0.04, hspace=0.08)
         fig.colorbar(im, cax=fig.add_axes([0.945, 0.12, 0.01, 0.33]), label="depth (m)")
-        fig.suptitle("rfmpose synthetic NOCS world: colour render with object axes "
+        what = "ground-truth (solid) and predicted (dashed) axes" if estimator is not None else "object axes"
+        fig.suptitle(f"rfmpose synthetic NOCS world ({args.split}): colour render with {what} "
                      "(x red, y green, z blue) and noisy depth", fontsize=9)
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
