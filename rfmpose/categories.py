@@ -25,14 +25,3 @@ def category_index(name: str) -> int:
             f"unknown category {name!r}; expected one of: {', '.join(CATEGORIES)}"
         ) from None
 
-
-def is_symmetric(category: str, handle_visible: bool = True) -> bool:
-    """Whether the rotation error of ``category`` is measured about the y axis only.
-
-    Args:
-        category: Category name.
-        handle_visible: For mugs, whether the handle is visible (the NOCS flag).
-    """
-    if category in SYMMETRIC_CATEGORIES:
-        return True
-    return category == HANDLE_CATEGORY and not handle_visible

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from typing import IO, Any
 
 
@@ -41,10 +42,24 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs: Any) -> Ite
         raise
 
 
+def json_safe(obj: Any) -> Any:
+    """``obj`` as strict-JSON data: NaN and infinities become None; tensors, arrays and numpy
+    scalars become (lists of) Python numbers; tuples become lists."""
+    if isinstance(obj, Mapping):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):  # torch / numpy
+        return json_safe(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
 def write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2) -> None:
-    """Write ``obj`` as JSON, atomically."""
+    """Write ``obj`` as strict JSON (see :func:`json_safe`), atomically."""
     with atomic_write(path, "w", encoding="utf-8") as fh:
-        json.dump(obj, fh, indent=indent)
+        json.dump(json_safe(obj), fh, indent=indent, allow_nan=False)
         fh.write("\n")
 
 

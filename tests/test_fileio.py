@@ -31,3 +31,16 @@ def test_torch_save_round_trip(tmp_path):
 
     torch_save({"x": torch.arange(3)}, tmp_path / "a.pt")
     assert torch.load(tmp_path / "a.pt", weights_only=True)["x"].tolist() == [0, 1, 2]
+
+
+def test_json_is_strict_and_converts_arrays(tmp_path):
+    import json
+    import math
+
+    import numpy as np
+    import torch
+
+    write_json(tmp_path / "m.json", {"nan": math.nan, "inf": [1.0, math.inf], "t": torch.tensor([0.5]),
+                                     "a": np.float32(2.0), "tuple": (1, 2)})
+    assert json.loads((tmp_path / "m.json").read_text()) == {"nan": None, "inf": [1.0, None], "t": [0.5],
+                                                            "a": 2.0, "tuple": [1, 2]}

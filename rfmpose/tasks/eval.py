@@ -23,19 +23,16 @@ Settings, read from ``cfg.eval`` with these defaults::
 from __future__ import annotations
 
 import json
-import math
-import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from rfmpose.categories import CATEGORIES
 from rfmpose.errors import UserError
-from rfmpose.fileio import write_text
+from rfmpose.fileio import json_safe, write_json, write_text
 from rfmpose.metrics.errors import pose_errors
 from rfmpose.metrics.nocs_map import NocsMAP
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
@@ -188,26 +185,6 @@ def evaluate(
     return EvalResult(metrics=metrics, records=records)
 
 
-def _json_safe(x: Any) -> Any:
-    """NaN and infinities become null (strict JSON); numpy and torch scalars become floats."""
-    if isinstance(x, Mapping):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (torch.Tensor, np.ndarray)):
-        return _json_safe(x.tolist())
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (see :func:`rfmpose.fileio.write_text`)."""
-    write_text(path, text)
-
-
 def _resolved_config(cfg: Any) -> Any:
     try:
         from omegaconf import DictConfig, OmegaConf
@@ -282,11 +259,11 @@ def run(cfg: Any) -> int:
                "config": _resolved_config(cfg)}
     metrics_path = run_dir / METRICS_FILE
     preds_path = run_dir / PREDICTIONS_FILE
-    write_atomic(
+    write_text(
         preds_path,
-        "".join(json.dumps(_json_safe(r), allow_nan=False) + "\n" for r in result.records),
+        "".join(json.dumps(json_safe(r), allow_nan=False) + "\n" for r in result.records),
     )
-    write_atomic(metrics_path, json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n")
+    write_json(metrics_path, metrics)
     print(eval_tables(metrics, method))
     print(f"\nmetrics: {metrics_path}")
     print(f"predictions: {preds_path}")

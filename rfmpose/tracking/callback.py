@@ -22,7 +22,6 @@ Lines with ``"scored": true`` enter the metrics: tracked frames and ``detect`` i
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -233,15 +232,6 @@ class TrackingCallback(L.Callback):
         self._close()
         timing = dict(self.timing, wall_s=time.perf_counter() - self._start)
         self.summary = {**self.info, **summarize(self.records, timing)}
-        write_json(self.summary_path, _finite(self.summary))
+        write_json(self.summary_path, self.summary)
 
 
-def _finite(obj: Any) -> Any:
-    """NaN/inf → None, so ``summary.json`` is strict JSON."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
