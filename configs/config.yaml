@@ -62,3 +62,4 @@ eval:
   max_batches: null
   map: true          # NOCS-style mAP
   strict: false      # < instead of <= (Omni6DPose's convention)
+  size: model        # model | train_mean (each category's mean training size: the size baseline)

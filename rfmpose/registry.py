@@ -40,6 +40,7 @@ BUILTIN_MODULES: dict[str, tuple[str, ...]] = {
     "aggregator": ("rfmpose.inference.aggregators",),
     "datamodule": ("rfmpose.data.datamodules",),
     "estimator": ("rfmpose.inference.estimators",),
+    "size_head": ("rfmpose.models.size_heads",),
 }
 
 #: Entry-point group of each kind.
@@ -51,6 +52,7 @@ ENTRY_POINT_GROUPS: dict[str, str] = {
     "aggregator": "rfmpose.aggregators",
     "datamodule": "rfmpose.datamodules",
     "estimator": "rfmpose.estimators",
+    "size_head": "rfmpose.size_heads",
 }
 
 #: Entry-point group under which a plugin names its Hydra config package.
@@ -206,10 +208,11 @@ class Registry:
             raise RegistryError(entry.error)
         try:
             obj = entry._ep.load()
-        except Exception as exc:  # any import-time failure of third-party code
+        except (Exception, SystemExit) as exc:  # any import-time failure of third-party code
+            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
             entry.error = (
                 f"{entry.kind} plugin {entry.name!r} from {entry.origin} failed to import "
-                f"({entry.entry_point}): {type(exc).__name__}: {exc}"
+                f"({entry.entry_point}): {type(exc).__name__}: {reason}"
             )
             raise RegistryError(entry.error) from exc
         entry.obj = obj

@@ -3,6 +3,7 @@
 # Validation uses sampling.num_candidates (K) and sampling.steps (H) with val.aggregator.
 stage:
   name: fm
+  save_every_n_batches: 20  # also write checkpoints/last.ckpt every this many batches (0: off)
   resume: null             # a checkpoint (e.g. RUN/checkpoints/last.ckpt) to continue training from
 model:
   velocity:                # rfmpose.models.velocity.VelocityNet
@@ -11,11 +12,16 @@ model:
     pose_embed_dim: 256    # pose MLP 9 -> 256 -> 256
     hidden_dim: 256        # hidden width of each head (r1, r2, tau)
     activation: relu
+  size_head:               # metric box size from the point feature (kind size_head); null: none
+    name: mlp
+    hidden_dim: 256
+    prior_size: 0.15       # metres, the output before training
 loss:
   repeats: 20              # (t, x0) draws per encoded object (GenPose's repeat_num)
   time_sampling: uniform   # or logit_normal
   logit_normal_mean: 0.0
   logit_normal_std: 1.0
+  size_weight: 1.0         # weight of the size head's L1 log-size loss next to the CFM loss
 optim:
   optimizer: adam          # or adamw
   lr: 1.0e-3

@@ -4,6 +4,7 @@
 # One training step is one PPO update on a batch of objects (data.batch_size of them).
 stage:
   name: ppo
+  save_every_n_batches: 5  # also write checkpoints/last.ckpt every this many batches (0: off)
   resume: null               # a PPO checkpoint (RUN/checkpoints/last.ckpt) to continue from
 ppo:
   sigma: 0.2                 # std of the Gaussian actions (fixed)

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
 from rfmpose.config import to_plain as _plain
@@ -45,9 +46,17 @@ class _ObjectDataModule(L.LightningDataModule):
                           persistent_workers=self.num_workers > 0)
 
     def train_dataloader(self) -> DataLoader:
+        """Shuffled per epoch by ``(seed, epoch)``; resumable mid-epoch (rfmpose.training.resume)."""
+        from rfmpose.training.resume import EpochShuffleSampler, ResumableDataLoader
+
         if self.train_set is None:
             self.setup("fit")
-        return self._loader(self.train_set, True)
+        # The run's seed (seed_everything) and data.seed both change the order.
+        seed = (self.seed, torch.initial_seed() % 2**32)
+        return ResumableDataLoader(self.train_set, batch_size=self.batch_size,
+                                   sampler=EpochShuffleSampler(len(self.train_set), seed),
+                                   num_workers=self.num_workers, drop_last=False,
+                                   persistent_workers=self.num_workers > 0)
 
     def val_dataloader(self) -> DataLoader:
         if self.val_set is None:

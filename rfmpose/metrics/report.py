@@ -150,4 +150,8 @@ def eval_tables(metrics: Mapping[str, Any], method: str) -> str:
         format_category_table(acc["per_category"], acc["mean"],
                               title=f"Per category, {method} (accuracy %, mean errors)")
     )
+    size = metrics.get("size")
+    if size is not None:
+        per = ", ".join(f"{k} {100 * v:.1f}" for k, v in size["per_category_rel_err"].items())
+        parts.append(f"Mean relative size error (%): {100 * size['mean_rel_err']:.1f} ({per})")
     return "\n\n".join(parts)

@@ -18,6 +18,8 @@ Settings, read from ``cfg.eval`` with these defaults::
       max_batches: null  # stop after this many batches (smoke runs)
       map: true          # also compute the NOCS-style mAP
       strict: false      # < instead of <= at the accuracy thresholds (Omni6DPose)
+      size: model        # model | train_mean: the model's sizes, or each category's mean
+                         # training size (the baseline of a size head)
 """
 
 from __future__ import annotations
@@ -44,7 +46,10 @@ DEFAULTS: dict[str, Any] = {
     "max_batches": None,
     "map": True,
     "strict": False,
+    "size": "model",
 }
+
+SIZE_SOURCES = ("model", "train_mean")
 
 METRICS_FILE = "metrics.json"
 PREDICTIONS_FILE = "predictions.jsonl"
@@ -154,8 +159,11 @@ def evaluate(
         "accuracy": {"thresholds": [list(t) for t in acc.thresholds], "strict": strict,
                      **acc.summary()},
     }
+    sized = any_size_pred and all_size_pred and all(v is not None for v in cols["size_gt"])
+    if sized:
+        metrics["size"] = size_errors(torch.cat(cols["size_pred"]), torch.cat(cols["size_gt"]),
+                                      torch.cat(cols["category"]))
     if compute_map:
-        sized = any_size_pred and all_size_pred and all(v is not None for v in cols["size_gt"])
         frames = [f for part in cols["frame_id"] for f in part]
         cat_all = torch.cat(cols["category"])
         preds = {"frame_id": frames, "category": cat_all, "score": torch.cat(cols["score"]),
@@ -185,6 +193,57 @@ def evaluate(
     return EvalResult(metrics=metrics, records=records)
 
 
+def size_errors(pred: torch.Tensor, gt: torch.Tensor, category: torch.Tensor) -> dict[str, Any]:
+    """Mean relative size error ``mean_i |ŝ_i / s_i − 1|`` over the three sides, per category
+    and averaged over the categories present (as the accuracies are)."""
+    rel = (pred / gt.clamp_min(1e-9) - 1).abs().mean(-1)
+    per = {name: float(rel[category == c].mean()) for c, name in enumerate(CATEGORIES)
+           if bool((category == c).any())}
+    return {"mean_rel_err": sum(per.values()) / len(per), "per_category_rel_err": per}
+
+
+class TrainMeanSize:
+    """Wraps an estimator: its poses, with each category's mean training size as the size.
+
+    Args:
+        estimator: Any estimator (``estimate(batch) -> {"R", "t", ...}``).
+        sizes: ``(num_categories, 3)`` metric sizes, NaN for categories without training data.
+    """
+
+    def __init__(self, estimator: Any, sizes: torch.Tensor) -> None:
+        self.estimator, self.sizes = estimator, sizes
+        self.name = f"{getattr(estimator, 'name', None) or 'model'} + train-mean size"
+
+    def estimate(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        """The wrapped estimate with ``size`` replaced by the category means."""
+        out = dict(self.estimator.estimate(batch))
+        cat = torch.as_tensor(batch["category"]).long().cpu()
+        size = self.sizes[cat]
+        if torch.isnan(size).any():
+            missing = sorted({CATEGORIES[int(c)] for c in cat[torch.isnan(size).any(-1)]})
+            raise UserError(f"eval.size=train_mean: no training instances of {', '.join(missing)}")
+        out["size"] = size
+        return out
+
+
+def train_mean_sizes(cfg: Any) -> torch.Tensor:
+    """Per-category mean label size ``(num_categories, 3)`` of ``cfg.data``'s training split."""
+    dm = _datamodule(cfg)
+    if hasattr(dm, "setup"):
+        dm.setup("fit")
+    crops = getattr(getattr(dm, "train_set", None), "crops", None)
+    if crops is None or "size" not in getattr(crops, "fields", {}):
+        raise UserError(f"eval.size=train_mean: data={cfg.data.get('name')} has no training "
+                        "split with sizes to average")
+    size = torch.as_tensor(crops.fields["size"], dtype=torch.float64).reshape(-1, 3)
+    cat = torch.as_tensor(crops.fields["category"]).long().reshape(-1)
+    out = torch.full((len(CATEGORIES), 3), float("nan"), dtype=torch.float64)
+    for c in range(len(CATEGORIES)):
+        if bool((cat == c).any()):
+            out[c] = size[cat == c].mean(0)
+    return out
+
+
 def _resolved_config(cfg: Any) -> Any:
     try:
         from omegaconf import DictConfig, OmegaConf
@@ -206,10 +265,12 @@ def _settings(cfg: Any) -> dict[str, Any]:
             out[k] = ev[k]
     if out["split"] not in ("test", "val"):
         raise UserError(f"eval.split={out['split']!r}; expected test or val")
+    if out["size"] not in SIZE_SOURCES:
+        raise UserError(f"eval.size={out['size']!r}; expected one of {', '.join(SIZE_SOURCES)}")
     return out
 
 
-def _dataloader(cfg: Any, split: str) -> Any:
+def _datamodule(cfg: Any) -> Any:
     from rfmpose import registry
 
     spec = cfg.get("data", None)
@@ -221,6 +282,11 @@ def _dataloader(cfg: Any, split: str) -> Any:
         raise UserError(f"data: {exc}") from None
     if hasattr(dm, "prepare_data"):
         dm.prepare_data()
+    return dm
+
+
+def _dataloader(cfg: Any, split: str) -> Any:
+    dm = _datamodule(cfg)
     if hasattr(dm, "setup"):
         dm.setup("test" if split == "test" else "validate")
     return getattr(dm, f"{split}_dataloader")()
@@ -245,6 +311,8 @@ def run(cfg: Any) -> int:
     run_dir = Path(str(cfg.run_dir))
     opts = _settings(cfg)
     estimator = load_estimator(str(ckpt), device=str(opts["device"]), cfg=cfg)
+    if opts["size"] == "train_mean":
+        estimator = TrainMeanSize(estimator, train_mean_sizes(cfg))
     loader = _dataloader(cfg, opts["split"])
     max_batches = opts["max_batches"]
     result = evaluate(

@@ -6,12 +6,13 @@ The run folder ``cfg.run_dir`` receives
 ``checkpoints/last.ckpt`` and ``checkpoints/best-*.ckpt`` (best by ``val/5deg2cm``, both
 written atomically), CSV logs (``csv/metrics.csv``) and TensorBoard logs (``tb/``).
 ``stage.resume=PATH`` continues an interrupted run from a checkpoint (weights, EMA, optimiser,
-schedule and step counters).
+schedule, step counters, RNG states and the position in the epoch), to the same result as an
+uninterrupted run: :mod:`rfmpose.training.resume`. ``last.ckpt`` is also written every
+``stage.save_every_n_batches`` training batches, so a killed run loses at most that many.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
@@ -26,17 +27,12 @@ def _atomic_checkpoint_class():
 
     class AtomicModelCheckpoint(ModelCheckpoint):
         """A ModelCheckpoint that writes ``name.tmp`` and renames it onto ``name``, so an
-        interrupted save never leaves a truncated ``last.ckpt`` (``os.replace`` is atomic)."""
+        interrupted save never leaves a truncated checkpoint (``os.replace`` is atomic)."""
 
         def _save_checkpoint(self, trainer: Any, filepath: str) -> None:
-            tmp = f"{filepath}.tmp"
-            try:
-                trainer.save_checkpoint(tmp, self.save_weights_only)
-                if trainer.is_global_zero and os.path.exists(tmp):
-                    os.replace(tmp, filepath)
-            finally:
-                if trainer.is_global_zero and os.path.exists(tmp):
-                    os.unlink(tmp)  # a failed save leaves neither a truncated file nor litter
+            from rfmpose.training.resume import save_checkpoint_atomically
+
+            save_checkpoint_atomically(trainer, filepath, self.save_weights_only)
             trainer.strategy.barrier("atomic_checkpoint")
             self._last_global_step_saved = trainer.global_step
             self._last_checkpoint_saved = filepath
@@ -81,6 +77,7 @@ def run(cfg: Any) -> int:
     from rfmpose.registry import RegistryError, build
     from rfmpose.training.fm import FlowMatchingModule
     from rfmpose.training.ppo import PPOModule
+    from rfmpose.training.resume import ResumableTraining
 
     run_dir = Path(str(cfg.run_dir))
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -102,16 +99,17 @@ def run(cfg: Any) -> int:
     ckpt_dir = run_dir / "checkpoints"
     checkpoint = _atomic_checkpoint_class()(
         dirpath=str(ckpt_dir), filename="best-step{step}", monitor=MONITOR, mode="max",
-        save_top_k=1, save_last=True, auto_insert_metric_name=False,
-    )
+        save_top_k=1, save_last=False, auto_insert_metric_name=False,
+    )  # last.ckpt belongs to ResumableTraining
     loggers = [
         CSVLogger(str(run_dir), name="csv", version=""),
         TensorBoardLogger(str(run_dir), name="tb", version="", default_hp_metric=False),
     ]
     kwargs = trainer_kwargs(cfg.get("trainer"))
     kwargs.setdefault("default_root_dir", str(run_dir))
-    trainer = L.Trainer(logger=loggers, callbacks=[checkpoint, LearningRateMonitor("step")],
-                        **kwargs)
+    periodic = ResumableTraining(ckpt_dir, int(cfg.stage.get("save_every_n_batches") or 0))
+    trainer = L.Trainer(logger=loggers,
+                        callbacks=[checkpoint, periodic, LearningRateMonitor("step")], **kwargs)
     resume = cfg.stage.get("resume")
     if resume and not Path(str(resume)).is_file():
         raise UserError(f"stage.resume={resume}: no such checkpoint file")

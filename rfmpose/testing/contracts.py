@@ -138,7 +138,33 @@ def check_datamodule(obj: Any) -> None:
     assert isinstance(obj, L.LightningDataModule), f"{type(obj).__name__} is no LightningDataModule"
 
 
+def check_size_head(obj: Any) -> None:
+    """Feature ``(B, feature_dim)`` → positive finite sizes ``(B, 3)``; a scalar loss that trains."""
+    dim = getattr(obj, "feature_dim", None)
+    assert isinstance(dim, int) and dim > 0, "size head needs an int attribute feature_dim"
+    g = torch.Generator().manual_seed(0)
+    feature = torch.randn(4, dim, generator=g)
+    size = fake_object_batch(4)["size"]
+    with torch.no_grad():
+        pred = obj(feature)
+    assert pred.shape == (4, 3), f"size shape {tuple(pred.shape)}, expected (4, 3)"
+    assert torch.isfinite(pred).all() and (pred > 0).all(), "sizes must be finite and positive"
+    loss = obj.loss(feature, size)
+    assert loss.dim() == 0 and torch.isfinite(loss), "loss must be a finite scalar"
+    params = [p for p in obj.parameters() if p.requires_grad]
+    if params:
+        opt = torch.optim.Adam(params, lr=1e-2)
+        for _ in range(50):
+            opt.zero_grad()
+            obj.loss(feature, size).backward()
+            opt.step()
+        with torch.no_grad():
+            final = float(obj.loss(feature, size))
+        assert final < float(loss.detach()), "the loss does not decrease when fitting 4 samples"
+
+
 CHECKS: dict[str, Callable[[Any], None]] = {
+    "size_head": check_size_head,
     "pose": check_pose,
     "integrator": check_integrator,
     "ranker": check_ranker,

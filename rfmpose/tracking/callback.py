@@ -204,6 +204,9 @@ class TrackingCallback(L.Callback):
                 "frame_net_ms": round(net_ms, 3), "frame_data_ms": round(data_ms, 3),
                 "num_instances": len(keys),
             }
+            size = outputs.get("size")
+            if size is not None and bool(torch.isfinite(size[i]).all()):
+                rec["size"] = _floats(size[i])
             if errors[0] is not None:
                 rec["rot_err"] = round(float(errors[0][i]), 5)
                 rec["trans_err"] = round(float(errors[1][i]), 5)

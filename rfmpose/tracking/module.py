@@ -163,9 +163,13 @@ class TrackingModule(L.LightningModule):
             torch.cuda.synchronize(self.device)
 
     @torch.no_grad()
-    def track(self, batch: Mapping[str, Any], seed_R: Tensor, seed_t: Tensor) -> tuple[Tensor, Tensor]:
+    def track(self, batch: Mapping[str, Any], seed_R: Tensor, seed_t: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         """Poses of tracked instances from their seeds ``(B, 3, 3)``, ``(B, 3)`` (already
-        re-centred on this frame's centroids): the warm-started flow, ranked and aggregated."""
+        re-centred on this frame's centroids): the warm-started flow, ranked and aggregated.
+
+        Returns:
+            ``(R (B, 3, 3), t (B, 3), size (B, 3) or None without a size head)``.
+        """
         s, model = self.settings, self.model
         points = batch["points"]
         x_init = model.encode_pose(seed_R.to(points), seed_t.to(points), points)
@@ -175,31 +179,33 @@ class TrackingModule(L.LightningModule):
         rot_scores = trans_scores = None
         if self.has_critic:
             # The critic at s_{H'−1}, as PPOModule.sample_with_values scores single frames.
-            feature = model.net["encoder"](points)
+            feature = out["feature"]
             b, k = out["x"].shape[:2]
             t_last = 1.0 - (1.0 - float(s.start_time)) / int(s.steps)
             t = torch.full((b, k), t_last, dtype=points.dtype, device=points.device)
             values = model.critic(out["path"][-2], t, model.critic.condition(feature))
             rot_scores, trans_scores = values[..., 0], values[..., 1]
-        return rank_and_aggregate(out["R"], out["t"], self.ranker, self.aggregator,
+        R, t = rank_and_aggregate(out["R"], out["t"], self.ranker, self.aggregator,
                                   float(s.keep_ratio), rot_scores, trans_scores, batch=batch)
+        return R, t, out.get("size")
 
     @torch.no_grad()
-    def detect(self, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor]:
-        """Full single-frame estimates (the module's ``estimate``, as ``rfmpose eval`` runs it)."""
+    def detect(self, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Full single-frame estimates (the module's ``estimate``, as ``rfmpose eval`` runs it):
+        ``(R, t, size or None)``."""
         s = self.settings
         out = self.model.estimate(batch, num_candidates=int(s.detect_candidates),
                                   steps=int(s.detect_steps), ranker=self.ranker,
                                   aggregator=self.aggregator, keep_ratio=float(s.keep_ratio),
                                   generator=self.generator)
-        return out["R"], out["t"]
+        return out["R"], out["t"], out.get("size")
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int = 0) -> dict[str, Any]:
         """Poses of a frame's instances following ``batch["track"]`` (the callback's plan:
         ``mode`` per instance, ``seed_R (B,3,3)``, ``seed_t (B,3)``).
 
         Returns ``{"R": (B,3,3), "t": (B,3), "net_time": seconds, "ran_network": bool}`` on the
-        CPU.
+        CPU, plus ``"size" (B,3)`` (NaN for instances not run this frame) with a size head.
         """
         plan = batch["track"]
         modes: list[str] = plan["mode"]
@@ -208,17 +214,21 @@ class TrackingModule(L.LightningModule):
         t = plan["seed_t"].detach().to("cpu", torch.float32).clone()
         tracked = [i for i, m in enumerate(modes) if m == TRACK]
         detected = [i for i, m in enumerate(modes) if m == DETECT]
+        size = torch.full((n, 3), float("nan")) if getattr(self.model, "has_size_head", False) else None
         self._sync()
         start = time.perf_counter()
-        if tracked:
-            sub = _sub(batch, tracked, n)
-            r, tt = self.track(sub, plan["seed_R"][tracked].to(self.device),
-                               plan["seed_t"][tracked].to(self.device))
-            R[tracked], t[tracked] = r.float().cpu(), tt.float().cpu()
-        if detected:
-            sub = _sub(batch, detected, n)
-            r, tt = self.detect(sub)
-            R[detected], t[detected] = r.float().cpu(), tt.float().cpu()
+        for rows, run in ((tracked, lambda sub: self.track(sub, plan["seed_R"][tracked].to(self.device),
+                                                            plan["seed_t"][tracked].to(self.device))),
+                          (detected, self.detect)):
+            if not rows:
+                continue
+            r, tt, sz = run(_sub(batch, rows, n))
+            R[rows], t[rows] = r.float().cpu(), tt.float().cpu()
+            if size is not None and sz is not None:
+                size[rows] = sz.float().cpu()
         self._sync()
         elapsed = time.perf_counter() - start
-        return {"R": R, "t": t, "net_time": elapsed, "ran_network": bool(tracked or detected)}
+        out = {"R": R, "t": t, "net_time": elapsed, "ran_network": bool(tracked or detected)}
+        if size is not None:
+            out["size"] = size
+        return out

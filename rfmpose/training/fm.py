@@ -133,6 +133,9 @@ class FlowMatchingModule(L.LightningModule):
         val_steps: H of validation.
         keep_ratio: Default ρ of :meth:`estimate`.
         num_points: Points per cloud of the training data (the Python API resamples to it).
+        size_head: Size-head spec (kind ``size_head``) trained jointly on the label's metric box
+            size, or None for none (checkpoints from before size heads load as None).
+        size_weight: Weight of the size head's loss next to the CFM loss.
     """
 
     def __init__(
@@ -165,6 +168,8 @@ class FlowMatchingModule(L.LightningModule):
         val_steps: int = 20,
         keep_ratio: float = 0.6,
         num_points: int | None = None,
+        size_head: Spec | None = None,
+        size_weight: float = 1.0,
     ) -> None:
         super().__init__()
         # Everything stored is plain Python, so checkpoints also load with weights_only=True.
@@ -177,7 +182,8 @@ class FlowMatchingModule(L.LightningModule):
             decay_rate=decay_rate, decay_steps=decay_steps, min_lr_ratio=min_lr_ratio,
             total_steps=total_steps, clip_grad_norm=clip_grad_norm, ema_decay=ema_decay,
             ema_warmup=ema_warmup, val_num_candidates=val_num_candidates, val_steps=val_steps,
-            keep_ratio=keep_ratio, num_points=num_points).items()})
+            keep_ratio=keep_ratio, num_points=num_points, size_head=size_head,
+            size_weight=size_weight).items()})
         if time_sampling not in _TIME_SAMPLINGS:
             raise ValueError(f"unknown time_sampling {time_sampling!r}; expected one of {_TIME_SAMPLINGS}")
         if schedule not in _SCHEDULES:
@@ -194,7 +200,10 @@ class FlowMatchingModule(L.LightningModule):
         vel_kwargs = dict(self.hparams.velocity or {})
         vel = VelocityNet(feature_dim=enc.feature_dim, pose_dim=self.pose.dim,
                           rot_dim=self.pose.rot_dim, **vel_kwargs)
-        self.net = nn.ModuleDict({"encoder": enc, "velocity": vel})
+        nets = {"encoder": enc, "velocity": vel}
+        if size_head is not None:
+            nets["size"] = build("size_head", self.hparams.size_head, feature_dim=enc.feature_dim)
+        self.net = nn.ModuleDict(nets)
         self.ema_net = copy.deepcopy(self.net).requires_grad_(False)
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
         self.integrator = build("integrator", self.hparams.integrator)
@@ -215,7 +224,8 @@ class FlowMatchingModule(L.LightningModule):
     @classmethod
     def from_config(cls, cfg: Any) -> "FlowMatchingModule":
         """The module of a composed rfmpose config (``encoder``, ``pose``, ``integrator``,
-        ``aggregator``, ``ranker`` groups; ``model``, ``loss``, ``optim``, ``val`` sections of
+        ``aggregator``, ``ranker`` groups; ``model`` (velocity net, size head), ``loss``,
+        ``optim``, ``val`` sections of
         ``stage=fm``; ``sampling`` for validation's K and H and the keep ratio)."""
         c = _plain(cfg)
         model = c.get("model") or {}
@@ -228,6 +238,7 @@ class FlowMatchingModule(L.LightningModule):
             val_num_candidates=sampling.get("num_candidates", 50),
             val_steps=sampling.get("steps", 20), keep_ratio=sampling.get("keep_ratio", 0.6),
             num_points=(c.get("data") or {}).get("num_points"),
+            size_head=model.get("size_head"),
         )
         if "aggregator" in val:
             kwargs["val_aggregator"] = val["aggregator"]
@@ -245,14 +256,28 @@ class FlowMatchingModule(L.LightningModule):
     def _nets(self, use_ema: bool) -> nn.ModuleDict:
         return self.ema_net if use_ema and self.hparams.ema_decay > 0 else self.net
 
-    def condition(self, points: Tensor, use_ema: bool = True) -> tuple[Tensor, Tensor]:
+    @property
+    def has_size_head(self) -> bool:
+        """Whether this model predicts object sizes."""
+        return "size" in self.net
+
+    def condition(self, points: Tensor, use_ema: bool = True, return_feature: bool = False):
         """Per-object conditioning: ``(cond (B, ·), centroid (B, 3))`` of clouds ``(B, N, 3)``.
 
         ``cond`` goes to :meth:`velocity`; it holds the encoder feature's contribution to
-        the first head layer, computed once per object.
+        the first head layer, computed once per object. With ``return_feature`` the encoder
+        feature ``(B, F)`` comes third.
         """
         nets = self._nets(use_ema)
-        return nets["velocity"].condition(nets["encoder"](points)), points.mean(1)
+        feature = nets["encoder"](points)
+        out = (nets["velocity"].condition(feature), points.mean(1))
+        return (*out, feature) if return_feature else out
+
+    def predict_size(self, feature: Tensor, use_ema: bool = True) -> Tensor | None:
+        """Metric box sizes ``(B, 3)`` from encoder features, or None without a size head."""
+        if not self.has_size_head:
+            return None
+        return self._nets(use_ema)["size"](feature)
 
     def velocity(self, x: Tensor, t: Tensor | float, cond: Tensor, use_ema: bool = True) -> Tensor:
         """Γθ at candidates ``x (B, K, D)`` and times ``t`` for the objects of ``cond``."""
@@ -266,22 +291,36 @@ class FlowMatchingModule(L.LightningModule):
         return self.pose.encode(rotation, translation, centroid)
 
     # -- training -----------------------------------------------------------------------------
-    def loss(self, batch: Mapping[str, Any], use_ema: bool = False) -> Tensor:
-        """CFM loss of a batch with ``repeats`` (t, x0) draws per object."""
+    def losses(self, batch: Mapping[str, Any], use_ema: bool = False) -> dict[str, Tensor]:
+        """``{"cfm": ..., ["size": ...,] "total": cfm + size_weight · size}`` of a batch, with
+        ``repeats`` (t, x0) draws per object for the CFM loss."""
         points = batch["points"]
         x1 = self.encode_pose(batch["R"], batch["t"], points)
-        cond, _ = self.condition(points, use_ema=use_ema)
+        cond, _, feature = self.condition(points, use_ema=use_ema, return_feature=True)
         b, r, d = x1.shape[0], int(self.hparams.repeats), x1.shape[-1]
         t = sample_times((b, r), self.hparams.time_sampling, self.hparams.logit_normal_mean,
                          self.hparams.logit_normal_std, device=x1.device)
         x0 = torch.randn(b, r, d, device=x1.device, dtype=x1.dtype)
-        return cfm_loss(lambda x, tt: self.velocity(x, tt, cond, use_ema=use_ema), x1, x0, t)
+        out = {"cfm": cfm_loss(lambda x, tt: self.velocity(x, tt, cond, use_ema=use_ema), x1, x0, t)}
+        out["total"] = out["cfm"]
+        if self.has_size_head:
+            out["size"] = self._nets(use_ema)["size"].loss(feature, batch["size"])
+            out["total"] = out["cfm"] + float(self.hparams.size_weight) * out["size"]
+        return out
+
+    def loss(self, batch: Mapping[str, Any], use_ema: bool = False) -> Tensor:
+        """Training loss of a batch: CFM (+ weighted size loss with a size head)."""
+        return self.losses(batch, use_ema)["total"]
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
-        """One CFM step."""
-        loss = self.loss(batch)
-        self.log("train/loss", loss, prog_bar=True, batch_size=batch["points"].shape[0])
-        return loss
+        """One CFM step (and size-head step)."""
+        losses = self.losses(batch)
+        b = batch["points"].shape[0]
+        self.log("train/loss", losses["total"], prog_bar=True, batch_size=b)
+        if "size" in losses:
+            self.log("train/cfm_loss", losses["cfm"], batch_size=b)
+            self.log("train/size_loss", losses["size"], batch_size=b)
+        return losses["total"]
 
     def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None):
         """Clip by norm at ``clip_grad_norm`` unless the trainer sets its own clipping."""
@@ -299,8 +338,10 @@ class FlowMatchingModule(L.LightningModule):
                 norm = torch.linalg.vector_norm(torch.stack([g.norm() for g in grads]))
                 self.log("train/grad_norm", norm)
 
-    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
-        """Update the EMA weights after each optimiser step."""
+    def optimizer_step(self, *args: Any, **kwargs: Any) -> None:
+        """The optimiser step, then the EMA update (here rather than in ``on_train_batch_end``,
+        which runs after the callbacks', so a checkpoint saved there has the updated EMA)."""
+        super().optimizer_step(*args, **kwargs)
         self.update_ema()
 
     @torch.no_grad()
@@ -340,6 +381,12 @@ class FlowMatchingModule(L.LightningModule):
         out = self.estimate(batch, num_candidates=int(self.hparams.val_num_candidates),
                             steps=int(self.hparams.val_steps), aggregator=self.val_aggregator)
         self.val_accuracy.update(out, batch)
+        self._log_size_error(out, batch)
+
+    def _log_size_error(self, out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> None:
+        if "size" in out and batch.get("size") is not None:
+            rel = (out["size"] / batch["size"].to(out["size"]).clamp_min(1e-6) - 1).abs().mean()
+            self.log("val/size_rel_err", rel, batch_size=batch["points"].shape[0], sync_dist=True)
 
     def on_validation_epoch_end(self) -> None:
         """Log ``val/5deg2cm`` ... and the mean errors."""
@@ -387,14 +434,15 @@ class FlowMatchingModule(L.LightningModule):
                 ``(steps + 1, B, K, D)``.
 
         Returns:
-            ``{"R": (B, K, 3, 3), "t": (B, K, 3), "x": (B, K, D)}`` (+ ``"path"``).
+            ``{"R": (B, K, 3, 3), "t": (B, K, 3), "x": (B, K, D), "feature": (B, F)}`` (the
+            encoder feature; + ``"size" (B, 3)`` with a size head, + ``"path"``).
         """
         if x_init is None and t0 != 0.0:
             raise ValueError("t0 > 0 needs x_init, the pose the flow starts from")
         if not 0.0 <= t0 < 1.0:
             raise ValueError(f"t0 must be in [0, 1), got {t0}")
         integ = self._component("integrator", integrator, self.integrator)
-        cond, centroid = self.condition(points, use_ema=use_ema)
+        cond, centroid, feature = self.condition(points, use_ema=use_ema, return_feature=True)
         b, k, d = points.shape[0], int(num_candidates), self.pose.dim
         eps = torch.randn(b, k, d, generator=generator, dtype=points.dtype,
                           device=points.device if generator is None else generator.device)
@@ -411,7 +459,10 @@ class FlowMatchingModule(L.LightningModule):
         path = out if return_path else None
         x = out[-1] if return_path else out
         rotation, translation = self.pose.decode(x, centroid[:, None, :])
-        result = {"R": rotation, "t": translation, "x": x}
+        result = {"R": rotation, "t": translation, "x": x, "feature": feature}
+        size = self.predict_size(feature, use_ema=use_ema)
+        if size is not None:
+            result["size"] = size
         if path is not None:
             result["path"] = path
         return result
@@ -444,7 +495,8 @@ class FlowMatchingModule(L.LightningModule):
             generator: Torch generator for the prior draws.
 
         Returns:
-            ``{"R": (B, 3, 3), "t": (B, 3)}`` (+ candidates).
+            ``{"R": (B, 3, 3), "t": (B, 3)}`` (+ ``"size" (B, 3)`` with a size head, +
+            candidates).
         """
         points = batch["points"].to(self.device)
         agg = self._component("aggregator", aggregator, self.aggregator)
@@ -454,6 +506,8 @@ class FlowMatchingModule(L.LightningModule):
         rot_c, trans_c = cands["R"], cands["t"]
         rotation, translation = rank_and_aggregate(rot_c, trans_c, rank, agg, rho, batch=batch)
         out = {"R": rotation, "t": translation}
+        if "size" in cands:
+            out["size"] = cands["size"]
         if return_candidates:
             out["candidates_R"], out["candidates_t"] = rot_c, trans_c
         return out

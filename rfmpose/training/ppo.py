@@ -42,6 +42,8 @@ from rfmpose.registry import build
 from rfmpose.training.fm import FlowMatchingModule, _plain
 
 VALUE_TARGETS = ("return", "advantage")
+ADVANTAGES = ("joint", "per_head")
+REWARD_STEPS = ("every", "final")
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -163,6 +165,12 @@ class PPOModule(FlowMatchingModule):
         critic_hidden_dim: Width of the critic.
         max_ratio: Stop training with an error if a ratio leaves ``[1/max_ratio, max_ratio]``
             (a numerical guard).
+        advantage: ``joint`` (the paper's: ``½(Â_rot + Â_trans)`` weights the log-probability of
+            the whole action) or ``per_head`` (``Â_rot`` weights the rotation block's
+            log-probability and ``Â_trans`` the translation block's, so neither head's noise
+            reaches the other's dimensions).
+        reward_steps: ``every`` (the paper's: every step is rewarded for its end-point estimate)
+            or ``final`` (only the last step, for the final pose; earlier steps get 0).
     """
 
     def __init__(
@@ -190,6 +198,8 @@ class PPOModule(FlowMatchingModule):
         critic_clip_grad_norm: float = 1.0,
         critic_hidden_dim: int = 256,
         max_ratio: float = 100.0,
+        advantage: str = "joint",
+        reward_steps: str = "every",
     ) -> None:
         fm = dict(_plain(fm))
         # The policy is trained by PPO directly: no EMA copy in this stage.
@@ -198,6 +208,10 @@ class PPOModule(FlowMatchingModule):
             raise ValueError(f"value_target must be one of {VALUE_TARGETS}, got {value_target!r}")
         if sigma <= 0:
             raise ValueError(f"sigma must be > 0, got {sigma}")
+        if reward_steps not in REWARD_STEPS:
+            raise ValueError(f"reward_steps must be one of {REWARD_STEPS}, got {reward_steps!r}")
+        if advantage not in ADVANTAGES:
+            raise ValueError(f"advantage must be one of {ADVANTAGES}, got {advantage!r}")
         self.save_hyperparameters(
             {
                 **fm,
@@ -225,6 +239,8 @@ class PPOModule(FlowMatchingModule):
                 "critic_clip_grad_norm": critic_clip_grad_norm,
                 "critic_hidden_dim": critic_hidden_dim,
                 "max_ratio": max_ratio,
+                "advantage": advantage,
+                "reward_steps": reward_steps,
             }
         )
         self.automatic_optimization = False
@@ -301,7 +317,8 @@ class PPOModule(FlowMatchingModule):
         """Sample ``rollouts_per_object`` stochastic trajectories per object of ``batch``.
 
         Returns a dict of per-step tensors shaped ``(B, K', H, ...)``: states ``x``, times
-        ``t``, actions ``a``, log-probs ``logp``, reference means ``mu_ref``, rewards
+        ``t``, actions ``a``, log-probs ``logp`` (``(..., 2)``: rotation block, translation
+        block; see :meth:`_log_probs`), reference means ``mu_ref``, rewards
         ``r_rot``/``r_trans``, values ``v_rot``/``v_trans``, and per-object ``feature``, plus the
         final rotation and translation errors ``final_rot_err``/``final_trans_err`` ``(B, K')``.
         """
@@ -324,7 +341,7 @@ class PPOModule(FlowMatchingModule):
             xs.append(x)
             ts.append(torch.full((b, k), t_h, dtype=x.dtype, device=x.device))
             acts.append(a)
-            logps.append(gaussian_log_prob(a, mu, hp.sigma))
+            logps.append(self._log_probs(a, mu))
             if ref_cond is not None:
                 mus_ref.append(self.reference["velocity"].velocity(x, t_h, ref_cond))
             vals.append(self.critic(x, ts[-1], critic_cond))
@@ -333,6 +350,8 @@ class PPOModule(FlowMatchingModule):
             x_hat = x_next + (1.0 - t_next) * a
             e_rot, e_trans = self._errors(x_hat, centroid, batch["R"], batch["t"], symmetric)
             r1, r2 = step_rewards(e_rot, e_trans, hp.tau_rot_deg, hp.tau_trans_cm, hp.reward_bonus)
+            if hp.get("reward_steps", "every") == "final" and step < h - 1:
+                r1, r2 = torch.zeros_like(r1), torch.zeros_like(r2)
             rr.append(r1)
             rt.append(r2)
             x = x_next
@@ -367,6 +386,7 @@ class PPOModule(FlowMatchingModule):
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
         """One PPO update: rollout, GAE, ``ppo_epochs`` passes of clipped-surrogate minibatches."""
+        self._disable_ddp_gradient_sync()
         stats = self.ppo_update(batch)
         b = batch["points"].shape[0]
         for key, value in stats.items():
@@ -391,8 +411,9 @@ class PPOModule(FlowMatchingModule):
             "x": roll["x"].reshape(n, -1),
             "t": roll["t"].reshape(n),
             "a": roll["a"].reshape(n, -1),
-            "logp": roll["logp"].reshape(n),
-            "adv": (0.5 * (adv_rot + adv_trans)).reshape(n),
+            "logp": roll["logp"].reshape(n, 2),
+            "adv_rot": adv_rot.reshape(n),
+            "adv_trans": adv_trans.reshape(n),
             "tgt_rot": tgt_rot.reshape(n),
             "tgt_trans": tgt_trans.reshape(n),
         }
@@ -418,6 +439,7 @@ class PPOModule(FlowMatchingModule):
                 ).square().mean()
                 critic_opt.zero_grad(set_to_none=True)
                 self.manual_backward(hp.value_coef * vloss)
+                self._average_gradients(critic_opt)
                 self._clip(critic_opt, hp.critic_clip_grad_norm)
                 critic_opt.step()
                 vlosses.append(float(vloss.detach()))
@@ -425,24 +447,30 @@ class PPOModule(FlowMatchingModule):
                     continue
                 # actor
                 mu = self.net["velocity"].velocity(flat["x"][idx], flat["t"][idx], self.net["velocity"].condition(feat))
-                logp = gaussian_log_prob(flat["a"][idx], mu, hp.sigma)
-                log_ratio = logp - flat["logp"][idx]
+                log_ratio = self._log_probs(flat["a"][idx], mu) - flat["logp"][idx]  # (M, 2)
+                if hp.advantage == "joint":
+                    log_ratio = self._joint(log_ratio)[:, None]
+                    advs = [0.5 * (flat["adv_rot"][idx] + flat["adv_trans"][idx])]
+                else:
+                    advs = [flat["adv_rot"][idx], flat["adv_trans"][idx]]
                 ratio = log_ratio.exp()
                 if epoch == 0 and start == 0:
                     # Same weights, same inputs: anything but 1 is a bug in the recomputation.
                     # (Tolerance: float32 rounding of differently batched matmuls, ~1e-6.)
                     dev = float((ratio.detach() - 1).abs().max())
                     assert dev < 1e-3, f"PPO ratio on the first minibatch is not 1 (max |ratio − 1| = {dev:.3g})"
-                worst = float(log_ratio.detach().abs().max())
+                worst = self._all_ranks(log_ratio.detach().abs().max(), "max")
                 if not math.isfinite(worst) or worst > math.log(hp.max_ratio):
                     raise FloatingPointError(
                         f"PPO ratio exploded (ratios in [{float(ratio.min()):.3g}, {float(ratio.max()):.3g}], "
                         f"allowed [1/{hp.max_ratio:g}, {hp.max_ratio:g}]); lower actor_lr or clip_range. "
                         "No checkpoint was written for this update."
                     )
-                adv = flat["adv"][idx]
-                adv = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv * 0
-                surrogate = torch.min(ratio * adv, ratio.clamp(1 - hp.clip_range, 1 + hp.clip_range) * adv)
+                surrogate = 0.0
+                for j, adv in enumerate(advs):
+                    adv = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv * 0
+                    r = ratio[:, j]
+                    surrogate = surrogate + torch.min(r * adv, r.clamp(1 - hp.clip_range, 1 + hp.clip_range) * adv) / len(advs)
                 ploss = -surrogate.mean()
                 loss = ploss
                 if "mu_ref" in flat:
@@ -453,10 +481,12 @@ class PPOModule(FlowMatchingModule):
                     raise FloatingPointError("PPO loss is not finite; no checkpoint was written for this update")
                 actor_opt.zero_grad(set_to_none=True)
                 self.manual_backward(loss)
+                self._average_gradients(actor_opt)
                 self._clip(actor_opt, hp.actor_clip_grad_norm)
                 actor_opt.step()
                 with torch.no_grad():
-                    approx_kl = float(((ratio - 1) - log_ratio).mean())
+                    # the same on every rank, so that all ranks stop together
+                    approx_kl = self._all_ranks(((ratio - 1) - log_ratio).sum(-1).mean(), "mean")
                 ratios.append(ratio.detach())
                 clip_fracs.append(float(((ratio - 1).abs() > hp.clip_range).float().mean()))
                 kls.append(approx_kl)
@@ -497,6 +527,66 @@ class PPOModule(FlowMatchingModule):
                 stats["anchor"] = sum(anchors) / len(anchors)
         return stats
 
+    def _log_probs(self, action: Tensor, mean: Tensor) -> Tensor:
+        """Gaussian log-probabilities ``(..., 2)``: means over the rotation and translation blocks."""
+        rd = self.pose.rot_dim
+        return torch.stack(
+            [gaussian_log_prob(action[..., :rd], mean[..., :rd], self.hparams.sigma),
+             gaussian_log_prob(action[..., rd:], mean[..., rd:], self.hparams.sigma)],
+            dim=-1,
+        )
+
+    def _joint(self, block_log_probs: Tensor) -> Tensor:
+        """The whole action's mean log-probability from the per-block means ``(..., 2)``."""
+        rd, d = self.pose.rot_dim, self.pose.dim
+        return (rd * block_log_probs[..., 0] + (d - rd) * block_log_probs[..., 1]) / d
+
+    # -- distributed ----------------------------------------------------------------------------
+    # Under DDP, PPO's many backward passes per training_step do not fit DDP's one-backward-per-
+    # forward reducer: DDP's gradient sync is switched off (_disable_ddp_gradient_sync) and each optimiser
+    # step averages its gradients over the ranks itself (_average_gradients); early-stop and guard decisions use
+    # values reduced over the ranks, so every rank takes the same number of steps.
+    @staticmethod
+    def _world() -> int:
+        import torch.distributed as dist
+
+        return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+
+    def _all_ranks(self, value: Tensor, op: str) -> float:
+        """``value`` reduced over the ranks (``mean`` or ``max``), as a float."""
+        if self._world() == 1:
+            return float(value)
+        import torch.distributed as dist
+
+        v = value.detach().float().clone().reshape(1)
+        dist.all_reduce(v, op=dist.ReduceOp.MAX if op == "max" else dist.ReduceOp.SUM)
+        return float(v) / (self._world() if op == "mean" else 1)
+
+    def _average_gradients(self, optimizer) -> None:
+        world = self._world()
+        if world == 1:
+            return
+        import torch.distributed as dist
+
+        params = [p for g in optimizer.param_groups for p in g["params"] if p.requires_grad]
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        dist.all_reduce(flat)
+        flat /= world
+        offset = 0
+        for p, g in zip(params, grads):
+            p.grad = flat[offset : offset + g.numel()].view_as(p).clone()
+            offset += g.numel()
+
+    def _disable_ddp_gradient_sync(self) -> None:
+        """Switch DDP's own gradient sync off for this training step (Lightning switches it back
+        on after every forward, so this runs at the start of each step)."""
+        from torch.nn.parallel import DistributedDataParallel
+
+        model = self.trainer.model if self._trainer is not None else None
+        if isinstance(model, DistributedDataParallel):
+            model.require_backward_grad_sync = False
+
     def _optimizers(self):
         if self._trainer is not None:
             return self.optimizers()
@@ -521,9 +611,6 @@ class PPOModule(FlowMatchingModule):
         else:
             loss.backward(*args, **kwargs)
 
-    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
-        """No EMA in this stage."""
-
     def configure_gradient_clipping(self, *args: Any, **kwargs: Any) -> None:
         """Clipping happens inside :meth:`training_step`."""
 
@@ -536,7 +623,8 @@ class PPOModule(FlowMatchingModule):
 
         Returns:
             ``{"R": (B, K, 3, 3), "t": (B, K, 3), "x": (B, K, D), "v_rot": (B, K),
-            "v_trans": (B, K)}``.
+            "v_trans": (B, K)}`` (+ ``"size" (B, 3)`` with a size head, which this stage keeps
+            frozen: its rewards carry no size signal).
         """
         feature = self.net["encoder"](points)
         cond = self.net["velocity"].condition(feature)
@@ -549,7 +637,11 @@ class PPOModule(FlowMatchingModule):
         t_last = (int(steps) - 1) / int(steps)
         values = self.critic(path[-2], torch.full((b, k), t_last, dtype=x.dtype, device=x.device), self.critic.condition(feature))
         R, t = self.pose.decode(path[-1], centroid[:, None])
-        return {"R": R, "t": t, "x": path[-1], "v_rot": values[..., 0], "v_trans": values[..., 1]}
+        out = {"R": R, "t": t, "x": path[-1], "v_rot": values[..., 0], "v_trans": values[..., 1]}
+        size = self.predict_size(feature)
+        if size is not None:
+            out["size"] = size
+        return out
 
     @torch.no_grad()
     def estimate(
@@ -588,6 +680,8 @@ class PPOModule(FlowMatchingModule):
             cands["R"], cands["t"], rank, agg, rho, cands["v_rot"], cands["v_trans"], batch
         )
         out = {"R": rotation, "t": translation}
+        if "size" in cands:
+            out["size"] = cands["size"]
         if return_candidates:
             out.update(
                 candidates_R=cands["R"], candidates_t=cands["t"],
@@ -604,6 +698,7 @@ class PPOModule(FlowMatchingModule):
         """Accuracy of the policy mean with value ranking + Markley averaging."""
         out = self.estimate(batch, num_candidates=int(self.hparams.val_num_candidates), steps=int(self.hparams.val_steps))
         self.val_accuracy.update(out, batch)
+        self._log_size_error(out, batch)
 
     # -- checkpoints -----------------------------------------------------------------------------
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:

@@ -172,3 +172,83 @@ def test_cli_eval_on_the_tiny_synthetic_world(tiny_world, tmp_path, capsys):
     assert sum(v["count"] for v in m["accuracy"]["per_category"].values()) == len(recs)
     assert m["config"]["data"]["name"] == "synth" and m["config"]["task"] == "eval"
     assert all(r["frame_id"].startswith("synth/test/") for r in recs)
+
+
+class GroundTruthPoseStretchedBox:
+    """Ground-truth pose, size stretched 2.5× along y: the predicted box contains the true one,
+    so every IoU is 1 / 2.5 = 0.4 (y is the symmetry axis, so the symmetric IoU is 0.4 too)."""
+
+    name = "gt pose, stretched box"
+
+    def estimate(self, batch):
+        return {"R": batch["R"], "t": batch["t"],
+                "size": batch["size"] * torch.tensor([1.0, 2.5, 1.0])}
+
+
+def test_hand_computed_iou_through_the_eval_path(tmp_path, fake_datamodule, capsys):
+    registry.register("estimator", "gt_stretched_test")(GroundTruthPoseStretchedBox)
+    try:
+        assert eval_task.run(make_cfg(tmp_path, ckpt="baseline:gt_stretched_test")) == 0
+    finally:
+        registry.REGISTRY.unregister("estimator", "gt_stretched_test")
+    printed = capsys.readouterr().out
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["map"]["iou_matching"] is True
+    assert m["map"]["mean"]["IoU25"] == pytest.approx(1.0)
+    assert m["map"]["mean"]["IoU50"] == pytest.approx(0.0)
+    assert m["map"]["mean"]["IoU75"] == pytest.approx(0.0)
+    # Relative size error: |2.5 − 1| on one side of three, every instance.
+    assert m["size"]["mean_rel_err"] == pytest.approx(0.5)
+    assert set(m["size"]["per_category_rel_err"]) == {"bottle", "bowl", "camera", "mug", "laptop"}
+    assert "IoU25" in printed and "Mean relative size error (%): 50.0" in printed
+    recs = [json.loads(x) for x in (tmp_path / "predictions.jsonl").read_text().splitlines()]
+    assert all(r["size_pred"][1] == pytest.approx(2.5 * r["size_gt"][1]) for r in recs)
+
+
+class FakeWithTrainSizes(FakeDataModule):
+    """The fake split plus a training split whose mean sizes are known: 0.2 m cubes for the
+    categories of the test split, except bottles (0.05 × 0.2 × 0.05)."""
+
+    def setup(self, stage=None):
+        super().setup(stage)
+        cats = np.array([BOTTLE, BOTTLE, BOWL, CAMERA, MUG, LAPTOP])
+        size = np.full((6, 3), 0.2, np.float32)
+        size[0], size[1] = [0.04, 0.1, 0.04], [0.06, 0.3, 0.06]
+        crops = type("Crops", (), {"fields": {"size": size, "category": cats}})()
+        self.train_set = type("Set", (), {"crops": crops})()
+
+
+def test_train_mean_size_baseline(tmp_path, capsys):
+    registry.register("datamodule", "fake_sized_test")(FakeWithTrainSizes)
+    try:
+        cfg = make_cfg(tmp_path, data={"name": "fake_sized_test", "batch_size": 4},
+                       eval={"size": "train_mean"})
+        assert eval_task.run(cfg) == 0
+    finally:
+        registry.REGISTRY.unregister("datamodule", "fake_sized_test")
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["method"] == "baseline: centroid + train-mean size"
+    recs = [json.loads(x) for x in (tmp_path / "predictions.jsonl").read_text().splitlines()]
+    sizes = {r["category"]: r["size_pred"] for r in recs}
+    assert sizes["bottle"] == pytest.approx([0.05, 0.2, 0.05])
+    assert sizes["bowl"] == pytest.approx([0.2, 0.2, 0.2])
+    # ground truth is 0.1 m cubes: bottle (0.5 + 1 + 0.5) / 3, every other category 1.0
+    assert m["size"]["per_category_rel_err"]["bottle"] == pytest.approx(2 / 3)
+    assert m["size"]["per_category_rel_err"]["bowl"] == pytest.approx(1.0)
+    assert "IoU50" in m["map"]["mean"]
+
+
+def test_train_mean_size_needs_every_category_in_training(tiny_world, tmp_path, capsys):
+    from rfmpose.cli import main
+
+    # The tiny world's training split lacks a category of its test split.
+    code = main(["eval", "ckpt=baseline:centroid", "data=synth_tiny", "eval.size=train_mean",
+                 f"run_dir={tmp_path / 'run'}"])
+    err = capsys.readouterr().err
+    assert code == 2 and "eval.size=train_mean: no training instances of" in err
+    assert not (tmp_path / "run" / "metrics.json").exists()
+
+
+def test_unknown_size_source_is_a_user_error(tmp_path, fake_datamodule):
+    with pytest.raises(UserError, match="eval.size='guess'"):
+        eval_task.run(make_cfg(tmp_path, eval={"size": "guess"}))

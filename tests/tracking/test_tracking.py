@@ -266,3 +266,18 @@ def test_without_ground_truth(fm, frames, tmp_path):
     assert cb.summary["metrics"] is None and "no ground truth" in format_summary(cb.summary)
     with pytest.raises(UserError, match="track.init=gt_noise needs ground truth"):
         track_sequence(fm, bare, tmp_path / "gt", TrackSettings(init="gt_noise", **FAST))
+
+
+def test_lines_carry_the_size_of_a_model_with_a_size_head(frames, tmp_path):
+    torch.manual_seed(0)
+    from rfmpose.training.fm import FlowMatchingModule
+
+    sized = FlowMatchingModule(encoder={"name": "pointnet", "widths": [16, 32]}, repeats=2,
+                               size_head={"name": "mlp", "hidden_dim": 16}).eval()
+    for init in ("detect", "gt_noise"):  # detect: estimate every frame; gt_noise: track
+        run = tmp_path / init
+        track_sequence(sized, frames, run, TrackSettings(init=init, **FAST))
+        lines = [r for r in _lines(run) if r["status"] != "lost"]
+        ran = [r for r in lines if r["status"] == "track" or r["init"] == "detect"]
+        assert ran and all(len(r["size"]) == 3 and min(r["size"]) > 0 for r in ran)
+        assert all("size" not in r for r in lines if r not in ran)

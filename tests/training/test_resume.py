@@ -1,0 +1,87 @@
+"""A fit killed with SIGKILL mid-epoch resumes from ``last.ckpt`` to exactly the weights of an
+uninterrupted run (both stages, one CPU process, same seed)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import torch
+
+from rfmpose.cli import main
+
+# Runs `rfmpose ARGS` with a callback that SIGKILLs the process after training batch
+# KILL_BATCH (within-epoch index) of epoch KILL_EPOCH.
+KILLER = textwrap.dedent("""
+    import os, signal, sys
+    import lightning as L
+    from lightning.pytorch.callbacks import Callback
+
+    epoch, batch = int(os.environ["KILL_EPOCH"]), int(os.environ["KILL_BATCH"])
+
+    class Kill(Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, b, batch_idx):
+            if trainer.current_epoch == epoch and batch_idx == batch:
+                os.kill(os.getpid(), signal.SIGKILL)
+
+    init = L.Trainer.__init__
+    def patched(self, *args, callbacks=None, **kwargs):
+        init(self, *args, callbacks=[*(callbacks or []), Kill()], **kwargs)
+    L.Trainer.__init__ = patched
+
+    from rfmpose.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+COMMON = ["debug=fast", "trainer.max_epochs=2", "trainer.limit_train_batches=5",
+          "stage.save_every_n_batches=2", "encoder.widths=[16,32]", "torch_threads=1"]
+
+
+def _state(path):
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def _assert_same_weights(a, b):
+    sa, sb = _state(a)["state_dict"], _state(b)["state_dict"]
+    assert sa.keys() == sb.keys()
+    for key in sa:
+        if sa[key].is_floating_point():
+            assert torch.equal(sa[key], sb[key]), key
+        else:
+            assert torch.equal(sa[key], sb[key]), key
+
+
+def _kill_then_resume(tmp_path, name, args):
+    run = tmp_path / name
+    env = {**os.environ, "KILL_EPOCH": "1", "KILL_BATCH": "2"}
+    proc = subprocess.run([sys.executable, "-c", KILLER, "fit", *args, f"run_dir={run}"],
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    last = run / "checkpoints" / "last.ckpt"
+    # Saved after batch index 1 of epoch 1 (7 batches in); batch index 2 was lost with the kill.
+    killed = _state(last)
+    assert killed["epoch"] == 1
+    assert not list((run / "checkpoints").glob("*.tmp"))
+    assert main(["fit", *args, f"run_dir={run}", f"stage.resume={last}"]) == 0
+    return last
+
+
+def test_killed_fm_and_ppo_fits_resume_to_the_uninterrupted_result(tiny_world, tmp_path):
+    fm_args = ["stage=fm", *COMMON]
+    assert main(["fit", *fm_args, f"run_dir={tmp_path / 'fm_ref'}"]) == 0
+    fm_ref = tmp_path / "fm_ref" / "checkpoints" / "last.ckpt"
+    fm_resumed = _kill_then_resume(tmp_path, "fm_killed", fm_args)
+    _assert_same_weights(fm_ref, fm_resumed)
+    assert _state(fm_ref)["global_step"] == _state(fm_resumed)["global_step"] == 10
+    assert not list((tmp_path / "fm_killed" / "checkpoints").glob("last-v*.ckpt"))
+
+    ppo_args = ["stage=ppo", f"init_from={fm_ref}", *COMMON, "ppo.critic_warmup_updates=2",
+                "ppo.rollouts_per_object=2", "ppo.minibatch_size=16"]
+    assert main(["fit", *ppo_args, f"run_dir={tmp_path / 'ppo_ref'}"]) == 0
+    ppo_ref = tmp_path / "ppo_ref" / "checkpoints" / "last.ckpt"
+    ppo_resumed = _kill_then_resume(tmp_path, "ppo_killed", ppo_args)
+    _assert_same_weights(ppo_ref, ppo_resumed)
+    assert int(_state(ppo_resumed)["state_dict"]["updates"]) == 10
