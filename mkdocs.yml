@@ -15,6 +15,7 @@ nav:
   - Training: training.md
   - Evaluation: evaluation.md
   - Tracking: tracking.md
+  - Reliability: reliability.md
   - Python API and predict: api.md
   - Results: results.md
   - Writing a plugin: plugins.md

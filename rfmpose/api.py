@@ -12,7 +12,7 @@ call on the same input gives the same poses.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +47,8 @@ def validate_points(points: Any, index: int | None = None) -> np.ndarray:
         index: Object index, named in the error message.
 
     Raises:
-        InputError: Not array-like, not real numbers, not ``(N, 3)``, NaN/Inf, or N < 50.
+        InputError: Not array-like, not real numbers, not ``(N, 3)``, NaN/Inf, coordinates
+            beyond float32's range, or N < 50.
     """
     who = _object(index)
     if hasattr(points, "detach") and hasattr(points, "cpu"):  # a torch tensor
@@ -67,7 +68,12 @@ def validate_points(points: Any, index: int | None = None) -> np.ndarray:
                          f"{int(np.argmax(bad))}); remove invalid depth before estimating")
     if len(arr) < MIN_POINTS:
         raise InputError(f"{who}: {len(arr)} points; at least {MIN_POINTS} are needed")
-    return arr.astype(np.float32, copy=False)
+    with np.errstate(over="ignore"):
+        out = arr.astype(np.float32, copy=False)
+    if out is not arr and not np.isfinite(out).all():
+        raise InputError(f"{who}: coordinates up to {float(np.abs(arr).max()):.3g} do not fit in float32; "
+                         f"expected points in metres")
+    return out
 
 
 def validate_category(category: Any, index: int | None = None) -> int:
@@ -102,8 +108,11 @@ def validate_inputs(points_list: Sequence[Any], categories: Sequence[Any] | str)
         raise InputError(f"points: expected a list of (N, 3) clouds, got {type(points_list).__name__}")
     if len(points_list) == 0:
         raise InputError("points: no objects given")
-    if isinstance(categories, (str, bytes)):
+    if isinstance(categories, (str, bytes)) or (isinstance(categories, np.ndarray) and categories.ndim == 0):
         categories = [categories] * len(points_list)
+    elif categories is None or isinstance(categories, Mapping) or not isinstance(categories, Iterable):
+        raise InputError(f"categories: expected a category name or one name per cloud, got "
+                         f"{type(categories).__name__}; known categories: {', '.join(CATEGORIES)}")
     categories = list(categories)
     if len(categories) != len(points_list):
         raise InputError(f"{len(points_list)} clouds but {len(categories)} categories; give one "
@@ -144,6 +153,18 @@ def _device(device: Any) -> Any:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise UserError(f"device {device!r}: CUDA is not available on this machine; use device='cpu'")
     return dev
+
+
+def _integer(name: str, value: Any, minimum: int) -> int:
+    """``value`` as an int ``>= minimum``, or a UserError naming the setting."""
+    try:
+        number = int(value)
+        exact = not isinstance(value, bool) and float(value) == number
+    except (TypeError, ValueError, OverflowError):
+        exact = False
+    if not exact or number < minimum:
+        raise UserError(f"{name}={value!r}; expected an integer >= {minimum}")
+    return number
 
 
 def _build_option(kind: str, spec: Any) -> Any:
@@ -188,14 +209,15 @@ class PoseEstimator:
                  keep_ratio: float = 0.6, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
                  max_batch: int = 64, ranker: Any = None, aggregator: Any = None,
                  stage: str = "fm", source: str = "") -> None:
-        if int(num_candidates) < 1:
-            raise UserError(f"num_candidates={num_candidates}; expected an integer >= 1")
-        if int(steps) < 1:
-            raise UserError(f"steps={steps}; expected an integer >= 1")
-        if not 0.0 < float(keep_ratio) <= 1.0:
-            raise UserError(f"keep_ratio={keep_ratio}; expected a fraction in (0, 1]")
-        if int(num_points) < 1 or int(max_batch) < 1:
-            raise UserError(f"num_points={num_points}, max_batch={max_batch}; expected integers >= 1")
+        for name, value in (("num_candidates", num_candidates), ("steps", steps), ("num_points", num_points),
+                            ("max_batch", max_batch), ("seed", seed)):
+            _integer(name, value, minimum=0 if name == "seed" else 1)
+        try:
+            ratio_ok = 0.0 < float(keep_ratio) <= 1.0
+        except (TypeError, ValueError):
+            ratio_ok = False
+        if not ratio_ok:
+            raise UserError(f"keep_ratio={keep_ratio!r}; expected a fraction in (0, 1]")
         self.module = module
         self.device = _device(device)
         self.num_candidates, self.steps = int(num_candidates), int(steps)
@@ -243,7 +265,7 @@ class PoseEstimator:
         dev = _device(device)
         ckpt, _ = read_checkpoint(path)
         stage = str(ckpt["rfmpose"].get("stage"))
-        n = int(num_points) if num_points is not None else (checkpoint_num_points(ckpt) or DEFAULT_NUM_POINTS)
+        n = _integer("num_points", num_points, 1) if num_points is not None else (checkpoint_num_points(ckpt) or DEFAULT_NUM_POINTS)
         del ckpt
         est = load_estimator(str(path), device=str(dev), cfg=None)
         module = est.module
@@ -307,6 +329,7 @@ class PoseEstimator:
                      "category": torch.from_numpy(cats[chunk]).to(self.device)}
             out = self._forward(batch, return_candidates, gen)
             arrays = {k: v.detach().float().cpu().numpy() for k, v in out.items() if isinstance(v, torch.Tensor)}
+            self._check_finite(arrays, start, clouds)
             for j in range(batch["points"].shape[0]):
                 i = start + j
                 item: dict[str, Any] = {"index": i, "category": names[i],
@@ -321,6 +344,19 @@ class PoseEstimator:
         return results
 
     __call__ = estimate
+
+    @staticmethod
+    def _check_finite(arrays: dict[str, np.ndarray], start: int, clouds: list[np.ndarray]) -> None:
+        """Refuse to return a NaN/Inf pose as if it were one (a cloud far outside the model's range)."""
+        ok = np.ones(len(arrays["R"]), bool)
+        for key in ("R", "t", "size"):
+            if key in arrays:
+                ok &= np.isfinite(arrays[key].reshape(len(ok), -1)).all(axis=1)
+        if not ok.all():
+            i = start + int(np.argmin(ok))
+            reach = float(np.abs(clouds[i]).max())
+            raise InputError(f"object {i}: the model returned a non-finite pose for this cloud (coordinates up "
+                             f"to {reach:.3g}); check that the points are metres in the camera frame")
 
     def _forward(self, batch: dict[str, Any], return_candidates: bool, generator: Any) -> dict[str, Any]:
         import torch

@@ -140,24 +140,54 @@ def config_dir() -> str:
     return os.path.join(here, "configs")
 
 
+#: Plugin config packages that failed to import, and why (warned about once per process).
+_BROKEN_CONFIG_PACKAGES: dict[str, str] = {}
+
+
 def plugin_search_path() -> list[str]:
-    """Hydra search-path entries (``pkg://...``) of plugins' ``rfmpose.configs`` entry points."""
+    """Hydra search-path entries (``pkg://...``) of plugins' ``rfmpose.configs`` entry points.
+
+    Hydra imports each package to read it; one that fails to import is left out with a one-line
+    warning, so that a broken plugin loses its own configs and every other config still composes.
+    """
+    import importlib
     from importlib import metadata
 
     from rfmpose.registry import CONFIG_ENTRY_POINT_GROUP
 
-    return [f"pkg://{ep.value}" for ep in metadata.entry_points(group=CONFIG_ENTRY_POINT_GROUP)]
+    paths = []
+    for ep in metadata.entry_points(group=CONFIG_ENTRY_POINT_GROUP):
+        if ep.value not in _BROKEN_CONFIG_PACKAGES:
+            try:
+                importlib.import_module(ep.value)
+            except ModuleNotFoundError:
+                pass  # Hydra skips a missing package by itself
+            except (Exception, SystemExit) as exc:  # third-party code failing at import
+                reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                dist = getattr(ep, "dist", None)
+                origin = f"{dist.name} {dist.version}" if dist is not None else "a plugin"
+                _BROKEN_CONFIG_PACKAGES[ep.value] = reason
+                print(f"rfmpose: warning: config package {ep.value!r} of {origin} failed to import "
+                      f"({type(exc).__name__}: {reason}); its configs are skipped", file=sys.stderr)
+        if ep.value not in _BROKEN_CONFIG_PACKAGES:
+            paths.append(f"pkg://{ep.value}")
+    return paths
 
 
-def compose_config(task: str, overrides: Sequence[str] = ()):
+def compose_config(task: str, overrides: Sequence[str] = (), check: Sequence[str] = ()):
     """Compose the config of ``task`` with Hydra overrides, plugins' config packages included.
 
     Args:
         task: Task name, stored as ``cfg.task``.
         overrides: Hydra overrides.
+        check: Overrides (among ``overrides``) whose value types are checked against the
+            defaults (:func:`check_override_types`): the ones a user typed.
 
     Returns:
         (DictConfig): The composed config (not yet resolved).
+
+    Raises:
+        UserError: A checked override of the wrong type.
     """
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -169,7 +199,70 @@ def compose_config(task: str, overrides: Sequence[str] = ()):
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3", job_name=task):
         cfg = compose(config_name="config", overrides=[f"task={task}", *extra])
+    if check:
+        check_override_types(task, overrides, check)
     return cfg
+
+
+#: Config keys whose values are handed to Lightning, which accepts several types for many of
+#: them (``devices=auto``, ``precision=16-mixed``, ...): not type-checked here.
+_UNCHECKED_PREFIXES = ("trainer.", "hydra.")
+
+
+def check_override_types(task: str, overrides: Sequence[str], check: Sequence[str]) -> None:
+    """Refuse a ``key=value`` override whose value has the wrong type for the key's default.
+
+    Hydra keeps whatever type the command line parses to, so ``optim.lr=abc`` would otherwise
+    reach the optimiser as a string and fail deep inside training. Checked: a number default
+    given a string, a bool or a list; a ``true``/``false`` default given anything but a bool or
+    0/1. Keys with a null or string default, ``trainer.*`` and interpolations are not checked.
+
+    Args:
+        task: The task (as in :func:`compose_config`).
+        overrides: Every override of the composition.
+        check: Those of ``overrides`` to check (the user's own).
+
+    Raises:
+        UserError: Naming the key, the value given and the type of the default.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import OverrideType
+    from omegaconf import OmegaConf
+
+    from rfmpose.errors import UserError
+
+    suspects = {}
+    for text, override in zip(check, OverridesParser.create().parse_overrides(list(check))):
+        key = override.key_or_group
+        group = "." not in key and os.path.isdir(os.path.join(config_dir(), key))  # stage=ppo, ...
+        if (group or override.type not in (OverrideType.CHANGE, OverrideType.FORCE_ADD) or override.package
+                or override.is_sweep_override() or key.startswith(_UNCHECKED_PREFIXES)):
+            continue
+        value = override.value()
+        if isinstance(value, str) and "${" in value:
+            continue
+        if isinstance(value, (str, bool, list, dict)):
+            suspects[text] = (override.key_or_group, value)
+    if not suspects:
+        return
+    base_overrides = [o for o in overrides if o not in suspects]
+    try:
+        base = OmegaConf.to_container(compose_config(task, base_overrides), resolve=False)
+    except Exception:  # the composition needs one of the suspects: Hydra has judged it already
+        return
+    for text, (key, value) in suspects.items():
+        default: object = base
+        for part in key.split("."):
+            default = default.get(part) if isinstance(default, dict) else None
+        if isinstance(default, bool):
+            if not isinstance(value, bool) and value not in (0, 1):
+                raise UserError(f"{text}: {key} is true or false (default {str(default).lower()}); "
+                                f"got {type(value).__name__} {value!r}")
+        elif isinstance(default, (int, float)):
+            if isinstance(value, (str, bool, list, dict)):
+                kind = "an integer" if isinstance(default, int) else "a number"
+                raise UserError(f"{text}: {key} is {kind} (default {default}); got {type(value).__name__} "
+                                f"{value!r}")
 
 
 def make_run_dir(cfg) -> str:
@@ -300,7 +393,7 @@ def _run(name: str, opts: argparse.Namespace) -> int:
             for key in ("instance", "device")
             if (value := getattr(opts, key)) is not None
         ]
-    cfg = compose_config(name, overrides)
+    cfg = compose_config(name, overrides, check=opts.overrides)
     if opts.cfg:
         from omegaconf import OmegaConf
 
@@ -308,8 +401,12 @@ def _run(name: str, opts: argparse.Namespace) -> int:
         return 0
     if name in ("fit", "eval", "track"):
         make_run_dir(cfg)
-        save_config(cfg)
-    return int(module.run(cfg) or 0)
+    if name in ("fit", "track"):
+        save_config(cfg)  # at the start: these runs are long and write as they go
+    code = int(module.run(cfg) or 0)
+    if name == "eval" and code == 0:
+        save_config(cfg)  # with its outputs, so a refused eval leaves a run folder as it was
+    return code
 
 
 def _quote(value: str) -> str:

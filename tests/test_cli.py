@@ -87,3 +87,40 @@ def test_run_dir_is_made_and_shared_with_children(tmp_path, monkeypatch):
 def test_verbose_shows_the_traceback():
     with pytest.raises(Exception):
         main(["eval", "--verbose", "encodr=pointnet"])
+
+
+@pytest.mark.parametrize("override, message", [
+    ("optim.lr=abc", "optim.lr=abc: optim.lr is a number (default 0.001); got str 'abc'"),
+    ("optim.lr=true", "optim.lr=true: optim.lr is a number (default 0.001); got bool True"),
+    ("sampling.num_candidates=many", "sampling.num_candidates is an integer (default 50); got str 'many'"),
+    ("optim.ema_warmup=maybe", "optim.ema_warmup is true or false (default true); got str 'maybe'"),
+    ("loss.repeats=[1,2]", "loss.repeats is an integer (default 20); got list [1, 2]"),
+    ("optim.nonexistent=1", "Could not override 'optim.nonexistent'. To append to your config use +optim.nonexistent=1"),
+    ("encoder=nope", "Could not find 'encoder/nope'; available: pointnet, pointnet2"),
+])
+def test_config_overrides_of_the_wrong_type_or_key_are_one_line_errors(override, message, capsys):
+    assert main(["fit", "--cfg", "stage=fm", override]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rfmpose fit: error: ") and err.count("\n") == 1, err
+    assert message in err
+
+
+def test_overrides_of_a_compatible_type_still_compose(capsys):
+    ok = ["optim.lr=2e-3", "optim.ema_warmup=false", "trainer.devices=auto", "trainer.precision=16-mixed",
+          "data.world.objects_per_scene=3", "data.root=/tmp/elsewhere", "+optim.new_key=abc", "seed=${oc.env:SEED,0}"]
+    assert main(["fit", "--cfg", "stage=fm", *ok]) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert "lr: 0.002" in out and "devices: auto" in out
+
+
+def test_eval_sampling_out_of_range_is_refused_before_any_output(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "metrics.json").write_text("previous\n")
+    (run_dir / "config.yaml").write_text("previous: config\n")
+    code = main(["eval", "ckpt=baseline:centroid", "sampling.num_candidates=-3", f"run_dir={run_dir}"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.endswith("rfmpose eval: error: sampling.num_candidates=-3; expected an integer >= 1\n")
+    assert (run_dir / "metrics.json").read_text() == "previous\n"
+    assert (run_dir / "config.yaml").read_text() == "previous: config\n"
+    assert not (run_dir / "predictions.jsonl").exists()

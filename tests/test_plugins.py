@@ -98,3 +98,52 @@ def test_broken_plugin_breaks_only_its_own_name(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert out.returncode == 0, out.stderr
     assert "ERR encoder plugin 'broken' from broken-plugin 0.1 failed to import" in out.stdout
+
+
+def _hostile_plugin(tmp_path):
+    """A distribution whose estimator modules raise or call sys.exit at import, and whose config
+    package raises at import, next to one working estimator."""
+    site = tmp_path / "site"
+    info = site / "hostile_plugin-0.2.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: hostile-plugin\nVersion: 0.2\n")
+    (info / "entry_points.txt").write_text(
+        "[rfmpose.estimators]\nraises = hostile_raises:Estimator\nexits = hostile_exits:Estimator\n"
+        "fine = rfmpose.inference.estimators:CentroidEstimator\n"
+        "[rfmpose.configs]\nhostile = hostile_configs\n"
+    )
+    (site / "hostile_raises.py").write_text('raise RuntimeError("estimator broken on purpose\\nsecond line")\n')
+    (site / "hostile_exits.py").write_text("import sys\nsys.exit(3)\n")
+    (site / "hostile_configs").mkdir()
+    (site / "hostile_configs" / "__init__.py").write_text('raise ImportError("config package broken on purpose")\n')
+    return dict(os.environ, PYTHONPATH=str(site) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+
+def test_plugin_raising_or_exiting_at_import_breaks_only_its_own_name(tmp_path):
+    env = _hostile_plugin(tmp_path)
+    code = textwrap.dedent(f"""
+        from rfmpose import registry
+        from rfmpose.cli import main
+        for args in (["eval", "ckpt=baseline:raises"], ["eval", "ckpt=baseline:exits"],
+                     ["fit", "--cfg", "encoder=pointnet2"], ["plugins", "--kind", "estimator"]):
+            extra = ["output_root={tmp_path / 'out'}"] if args[0] == "eval" else []
+            print("EXIT", args[-1], main(args + extra), flush=True)
+        print("EXIT fine", type(registry.build("estimator", "fine")).__name__)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=str(tmp_path))
+    assert "Traceback" not in out.stderr, out.stderr[-3000:]
+    exits = dict(line.split()[1:] for line in out.stdout.splitlines() if line.startswith("EXIT"))
+    assert exits == {"ckpt=baseline:raises": "2", "ckpt=baseline:exits": "2", "encoder=pointnet2": "0",
+                     "estimator": "0", "fine": "CentroidEstimator"}, out.stdout[-2000:] + out.stderr[-2000:]
+    errors = [line for line in out.stderr.splitlines() if line.startswith("rfmpose eval: error:")]
+    assert errors == [
+        "rfmpose eval: error: ckpt=baseline:raises: estimator plugin 'raises' from hostile-plugin 0.2 failed to "
+        "import (hostile_raises:Estimator): RuntimeError: estimator broken on purpose",
+        "rfmpose eval: error: ckpt=baseline:exits: estimator plugin 'exits' from hostile-plugin 0.2 failed to "
+        "import (hostile_exits:Estimator): SystemExit: 3",
+    ]
+    warnings = {line for line in out.stderr.splitlines() if line.startswith("rfmpose: warning:")}
+    assert warnings == {"rfmpose: warning: config package 'hostile_configs' of hostile-plugin 0.2 failed to import "
+                        "(ImportError: config package broken on purpose); its configs are skipped"}
+    listed = [line.split()[1] for line in out.stdout.splitlines() if line.startswith("estimator ")]
+    assert {"centroid", "raises", "exits", "fine"} <= set(listed)

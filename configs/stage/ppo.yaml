@@ -30,4 +30,5 @@ ppo:
   critic_hidden_dim: 256
   max_ratio: 100.0           # numerical guard: stop if a ratio exceeds this
 trainer:
+  val_check_interval: 0.25  # validate 4 times per epoch: points of the training curve
   max_epochs: 1             # 84 updates on the default world (~10 min on 2 CPU cores)

@@ -81,28 +81,64 @@ def _open_image(path: Path) -> np.ndarray:
         raise UserError(f"cannot read image {path}: {type(exc).__name__}: {exc}") from None
 
 
-def read_depth(path: str | Path) -> np.ndarray:
+def read_depth(path: str | Path, strict: bool = False) -> np.ndarray:
     """Depth in millimetres, ``(H, W)`` uint16.
 
     A 3-channel CAMERA25 depth PNG encodes ``ch1·256 + ch2`` in OpenCV's BGR order (green·256 +
     red in RGB), with 32001 meaning no measurement (→ 0).
+
+    Args:
+        path: The image.
+        strict: Also refuse what is almost surely not a depth map although it decodes as one:
+            an 8-bit image (at most 255 mm) and a 3-channel image whose blue channel, unused by
+            the CAMERA25 encoding, is not empty (a colour photo). ``rfmpose predict`` reads the
+            user's ``--depth`` so.
+
+    Raises:
+        UserError: Missing or unreadable, a channel count other than 1 or 3, a non-integer
+            dtype, values outside 0..65535, or (strict) an 8-bit or colour image.
     """
     arr = _open_image(Path(path))
+    expected = "expected a single-channel 16-bit PNG in millimetres (or CAMERA25's 3-channel encoding)"
     if arr.ndim == 3:
+        if arr.shape[2] != 3:
+            raise UserError(f"depth image {path} has {arr.shape[2]} channels; {expected}")
+        if strict and arr[..., 2].any():
+            raise UserError(f"depth image {path} is a colour image (its blue channel, unused by depth "
+                            f"encodings, is not empty); {expected}")
         depth = arr[..., 1].astype(np.uint32) * 256 + arr[..., 0].astype(np.uint32)
         depth[depth == 32001] = 0
         return depth.astype(np.uint16)
-    if arr.dtype not in (np.uint16, np.int32, np.uint8, np.int16):
-        raise UserError(f"depth image {path} has dtype {arr.dtype}; expected 16-bit millimetres")
+    if arr.ndim != 2 or arr.dtype not in (np.uint16, np.int32, np.uint8, np.int16):
+        raise UserError(f"depth image {path} has dtype {arr.dtype} and shape {arr.shape}; {expected}")
+    if strict and arr.dtype == np.uint8:
+        raise UserError(f"depth image {path} is 8-bit (at most 255 mm), likely a visualisation; {expected}")
+    if arr.size and arr.dtype in (np.int32, np.int16) and (arr.min() < 0 or arr.max() > 65535):
+        raise UserError(f"depth image {path} holds values from {arr.min()} to {arr.max()}; "
+                        f"expected millimetres in 0..65535")
     return arr.astype(np.uint16)
 
 
 def read_mask(path: str | Path) -> np.ndarray:
     """Instance mask ``(H, W)`` uint8 (255 = background); the third channel (BGR) of a
-    3-channel mask, as the SPD code reads it."""
+    3-channel mask, as the SPD code reads it.
+
+    Raises:
+        UserError: Missing or unreadable, not one, three or four channels, or values that are
+            not 8-bit instance ids.
+    """
     arr = _open_image(Path(path))
     if arr.ndim == 3:
+        if arr.shape[2] not in (3, 4):
+            raise UserError(f"mask image {path} has {arr.shape[2]} channels; expected a single-channel "
+                            f"8-bit instance mask (255 = background)")
         arr = arr[..., 0]  # BGR channel 2 is the red channel
+    if arr.ndim != 2 or arr.dtype.kind not in "biu":
+        raise UserError(f"mask image {path} has dtype {arr.dtype} and shape {arr.shape}; expected a "
+                        f"single-channel 8-bit instance mask (255 = background)")
+    if arr.size and arr.dtype.kind != "b" and (arr.min() < 0 or arr.max() > 255):
+        raise UserError(f"mask image {path} holds values up to {arr.max()}; expected 8-bit instance ids "
+                        f"(255 = background)")
     return arr.astype(np.uint8)
 
 
@@ -128,9 +164,52 @@ def read_meta(path: str | Path) -> list[tuple[int, int, str]]:
 
 LABEL_KEYS = ("class_ids", "instance_ids", "model_list", "size", "scales", "rotations", "translations")
 
+#: Per-instance shape of each numeric label entry.
+_LABEL_SHAPES = {"size": (3,), "scales": (), "rotations": (3, 3), "translations": (3,)}
+
+
+def _label_numbers(path: Path, label: dict, key: str, n: int) -> np.ndarray:
+    shape = (n, *_LABEL_SHAPES[key])
+    try:
+        arr = np.asarray(label[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UserError(f"label file {path}: {key} is not numeric; expected an array of shape {shape}") from None
+    if n == 0 and arr.size == 0:
+        arr = arr.reshape(shape)
+    if arr.shape != shape:
+        raise UserError(f"label file {path}: {key} has shape {arr.shape}; expected {shape} "
+                        f"({n} instances)")
+    bad = ~np.isfinite(arr.reshape(n, -1)).all(axis=1)
+    if bad.any():
+        raise UserError(f"label file {path}: {key} of instance {int(np.argmax(bad))} is NaN or Inf")
+    return arr
+
+
+def _label_ints(path: Path, label: dict, key: str) -> np.ndarray:
+    try:
+        arr = np.asarray(label[key])
+        ok = arr.ndim == 1 and (arr.dtype.kind in "iu" or (arr.dtype.kind == "f" and bool(np.all(arr == np.round(arr)))))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise UserError(f"label file {path}: {key} is {label[key]!r:.80}; expected a list of integers")
+    return arr.astype(np.int64)
+
 
 def read_label(path: str | Path) -> dict[str, Any]:
-    """An SPD ``_label.pkl`` with arrays for every key in :data:`LABEL_KEYS`."""
+    """An SPD ``_label.pkl``: a dict with one entry per instance in every key of
+    :data:`LABEL_KEYS` (and ``handle_visibility``, default all visible).
+
+    The pickle is only read from a file the user pointed the reader at (a split folder of
+    ``data.root``). The numeric entries come back as arrays: ``instance_ids`` and ``class_ids``
+    ``(n,)`` int64, ``size`` ``(n, 3)``, ``scales`` ``(n,)``, ``rotations`` ``(n, 3, 3)``,
+    ``translations`` ``(n, 3)`` float64.
+
+    Raises:
+        UserError: Missing, unreadable, not a dict, a missing key, entries of different
+            lengths, wrong shapes or types, NaN/Inf, a non-positive scale, or a class id
+            outside the NOCS classes 1..6.
+    """
     path = Path(path)
     if not path.exists():
         raise UserError(f"missing file {path}")
@@ -142,8 +221,31 @@ def read_label(path: str | Path) -> dict[str, Any]:
     if not isinstance(label, dict) or any(k not in label for k in LABEL_KEYS):
         missing = [k for k in LABEL_KEYS if not isinstance(label, dict) or k not in label]
         raise UserError(f"label file {path} lacks keys {', '.join(missing)}")
-    n = len(label["instance_ids"])
+    label = dict(label)
+    instance_ids = _label_ints(path, label, "instance_ids")
+    n = len(instance_ids)
     label.setdefault("handle_visibility", [1] * n)
+    for key in (*LABEL_KEYS, "handle_visibility"):
+        try:
+            count = len(label[key])
+        except TypeError:
+            count = None
+        if count != n:
+            raise UserError(f"label file {path}: {key} has {'no length' if count is None else f'{count} entries'} "
+                            f"but instance_ids has {n}")
+    label["instance_ids"] = instance_ids
+    classes = _label_ints(path, label, "class_ids")
+    wrong = (classes < 1) | (classes > len(CATEGORIES))
+    if wrong.any():
+        j = int(np.argmax(wrong))
+        names = ", ".join(f"{i + 1}={c}" for i, c in enumerate(CATEGORIES))
+        raise UserError(f"label file {path}: class_ids[{j}]={classes[j]} is not a NOCS class; expected {names}")
+    label["class_ids"] = classes
+    for key in _LABEL_SHAPES:
+        label[key] = _label_numbers(path, label, key, n)
+    if (label["scales"] <= 0).any():
+        j = int(np.argmax(label["scales"] <= 0))
+        raise UserError(f"label file {path}: scales[{j}]={label['scales'][j]}; expected a positive scale")
     return label
 
 
@@ -180,14 +282,35 @@ def frame_id(prefix: Path, kind: str) -> str:
 
 
 def load_mug_meta(path: str | Path | None) -> dict | None:
-    """SPD's ``mug_meta.pkl`` (model name → (T0, s0)), or None."""
+    """SPD's ``mug_meta.pkl`` (model name → (T0 (3,), s0)), or None.
+
+    Raises:
+        UserError: Missing, unreadable, or not a dict of ``(T0, s0)`` pairs.
+    """
     if path is None:
         return None
     path = Path(path)
     if not path.exists():
         raise UserError(f"missing file {path} (SPD's obj_models/mug_meta.pkl)")
-    with open(path, "rb") as f:
-        return pickle.load(f)
+    try:
+        with open(path, "rb") as f:
+            meta = pickle.load(f)
+    except Exception as exc:
+        raise UserError(f"cannot read mug meta file {path}: {type(exc).__name__}: {exc}") from None
+    if not isinstance(meta, dict):
+        raise UserError(f"mug meta file {path} holds a {type(meta).__name__}; expected a dict of "
+                        f"model name -> (T0, s0)")
+    out = {}
+    for model, value in meta.items():
+        try:
+            T0, s0 = np.asarray(value[0], np.float64).reshape(3), float(value[1])
+            ok = bool(np.isfinite(T0).all()) and np.isfinite(s0) and s0 > 0
+        except (TypeError, ValueError, IndexError, KeyError):
+            ok = False
+        if not ok:
+            raise UserError(f"mug meta file {path}: entry {model!r} is {value!r:.80}; expected (T0 (3,), s0 > 0)")
+        out[model] = (T0, s0)
+    return out
 
 
 def _instance_pose(label: dict, j: int, mug_meta: dict | None) -> tuple[np.ndarray, ...]:
@@ -204,6 +327,43 @@ def _instance_pose(label: dict, j: int, mug_meta: dict | None) -> tuple[np.ndarr
             s = s * s0
             t = t + s * R @ T0
     return R, t, s, nocs
+
+
+def read_detections(path: Path, image_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A Mask R-CNN ``results_*.pkl`` (SPD's layout): masks ``(H, W, N)`` bool, class ids
+    ``(N,)`` int64 in 1..6, scores ``(N,)`` float64.
+
+    The pickle is only read from the detections folder the user named (``data.detections``).
+
+    Raises:
+        UserError: Unreadable, missing keys, masks not the size of the frame, counts that
+            disagree, class ids outside 1..6, or NaN scores.
+    """
+    expected = "expected a dict with pred_masks (H, W, N), pred_class_ids (N,), pred_scores (N,)"
+    try:
+        with open(path, "rb") as f:
+            det = pickle.load(f)
+        masks = np.asarray(det["pred_masks"])
+        classes, scores = np.asarray(det["pred_class_ids"]), np.asarray(det["pred_scores"])
+    except Exception as exc:
+        raise UserError(f"cannot read detection file {path} ({expected}): {type(exc).__name__}: {exc}") from None
+    if masks.ndim == 2:
+        masks = masks[..., None]
+    if masks.ndim != 3 or masks.shape[:2] != tuple(image_shape):
+        raise UserError(f"detection file {path}: pred_masks has shape {masks.shape}; expected "
+                        f"({image_shape[0]}, {image_shape[1]}, N), the frame's size")
+    n = masks.shape[-1]
+    for name, arr in (("pred_class_ids", classes), ("pred_scores", scores)):
+        if arr.shape != (n,) or arr.dtype.kind not in "biuf":
+            raise UserError(f"detection file {path}: {name} has shape {arr.shape} and dtype {arr.dtype}; "
+                            f"expected ({n},) numbers, one per mask")
+    if not np.isfinite(scores).all():
+        raise UserError(f"detection file {path}: pred_scores holds NaN or Inf")
+    wrong = (classes < 1) | (classes > len(CATEGORIES)) | (classes != np.round(classes))
+    if wrong.any():
+        j = int(np.argmax(wrong))
+        raise UserError(f"detection file {path}: pred_class_ids[{j}]={classes[j]} is not a NOCS class id 1..6")
+    return masks.astype(bool), classes.astype(np.int64), scores.astype(np.float64)
 
 
 def _find_detection(det_dir: Path, prefix: Path) -> Path | None:
@@ -269,16 +429,7 @@ def crop_frame(
     if det_path is None:
         raise UserError(f"no detection file results_*{prefix.parent.name}_{prefix.name}.pkl "
                         f"in {detections} for frame {prefix}")
-    try:
-        with open(det_path, "rb") as f:
-            det = pickle.load(f)
-        masks = np.asarray(det["pred_masks"]).astype(bool)
-        det_classes, scores = np.asarray(det["pred_class_ids"]), np.asarray(det["pred_scores"])
-    except Exception as exc:
-        raise UserError(f"cannot read detection file {det_path} (expected pred_masks, "
-                        f"pred_class_ids, pred_scores): {type(exc).__name__}: {exc}") from None
-    if masks.ndim == 2:
-        masks = masks[..., None]
+    masks, det_classes, scores = read_detections(det_path, depth.shape)
     for d in range(masks.shape[-1]):
         det_cls = int(det_classes[d])
         m = masks[..., d]

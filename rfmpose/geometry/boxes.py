@@ -14,11 +14,12 @@ and the best IoU is kept.
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 from torch import Tensor
 
-from rfmpose.geometry.rotations import rotation_about_y
+from rfmpose.geometry.rotations import _check_broadcast, check_tensor, rotation_about_y
 
 #: Signs of the 8 corners of a box centred at the origin, ``(8, 3)``.
 _CORNER_SIGNS = (
@@ -87,8 +88,22 @@ def iou_3d(
         steps: Number of rotations tried for symmetric objects (NOCS: 20).
 
     Returns:
-        ``(...)`` IoU in ``[0, 1]``.
+        ``(...)`` IoU in ``[0, 1]``; a box with NaN or Inf in its pose or size overlaps nothing
+        (IoU 0).
+
+    Raises:
+        ValueError: Wrong shapes or dtypes, batch shapes that do not broadcast, or ``steps < 1``.
     """
+    args = {"rot_pred": (rot_pred, (3, 3)), "trans_pred": (trans_pred, (3,)), "size_pred": (size_pred, (3,)),
+            "rot_gt": (rot_gt, (3, 3)), "trans_gt": (trans_gt, (3,)), "size_gt": (size_gt, (3,))}
+    for name, (x, tail) in args.items():
+        check_tensor("iou_3d", name, x, tail)
+    batch = {name: x.shape[: x.ndim - len(tail)] for name, (x, tail) in args.items()}
+    if not isinstance(symmetric, bool):
+        batch["symmetric"] = torch.as_tensor(symmetric).shape
+    _check_broadcast("iou_3d", **batch)
+    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
+        raise ValueError(f"iou_3d: steps={steps!r}; expected an integer >= 1 (NOCS: 20)")
     gt_min, gt_max = camera_aabb(rot_gt, trans_gt, size_gt)
     pr_min, pr_max = camera_aabb(rot_pred, trans_pred, size_pred)
     plain = aabb_iou(pr_min, pr_max, gt_min, gt_max)

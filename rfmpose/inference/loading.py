@@ -90,17 +90,42 @@ class ModuleEstimator:
 
 
 
+def _setting_int(key: str, value: Any) -> int:
+    try:
+        number = int(value)
+        exact = not isinstance(value, bool) and float(value) == number
+    except (TypeError, ValueError, OverflowError):
+        exact = False
+    if not exact or number < 1:
+        raise UserError(f"{key}={value!r}; expected an integer >= 1")
+    return number
+
+
 def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
-    """K, H and the inference options (ranker, aggregator, keep ratio) of a composed config."""
+    """K, H and the inference options (ranker, aggregator, keep ratio) of a composed config.
+
+    Raises:
+        UserError: ``sampling.num_candidates`` or ``sampling.steps`` not an integer >= 1, or
+            ``sampling.keep_ratio`` not a fraction in (0, 1].
+    """
     sampling = (cfg.get("sampling") if cfg is not None else None) or {}
     options = {
         "keep_ratio": sampling.get("keep_ratio"),
         "ranker": _plain(cfg.get("ranker")) if cfg is not None else None,
         "aggregator": _plain(cfg.get("aggregator")) if cfg is not None else None,
     }
+    k = _setting_int("sampling.num_candidates", sampling.get("num_candidates", 50))
+    h = _setting_int("sampling.steps", sampling.get("steps", 20))
     if options["keep_ratio"] is not None:
-        options["keep_ratio"] = float(options["keep_ratio"])
-    return int(sampling.get("num_candidates", 50)), int(sampling.get("steps", 20)), options
+        ratio = options["keep_ratio"]
+        try:
+            options["keep_ratio"] = float(ratio)
+            ok = 0.0 < options["keep_ratio"] <= 1.0 and not isinstance(ratio, bool)
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise UserError(f"sampling.keep_ratio={ratio!r}; expected a fraction in (0, 1]")
+    return k, h, options
 
 
 def _build_baseline(name: str) -> Any:
@@ -173,6 +198,7 @@ def load_estimator(ckpt: str | Path | None, device: str = "cpu", cfg: Any = None
     if ckpt is None or str(ckpt).strip() == "":
         raise UserError(f"no checkpoint given: set ckpt=PATH to {_EXPECTED}")
     text = str(ckpt)
+    k, h, options = _sampling(cfg)  # a bad setting is an error for baselines too
     if text.startswith(BASELINE_PREFIX):
         return _build_baseline(text[len(BASELINE_PREFIX):].strip())
     path = Path(text).expanduser()
@@ -210,6 +236,5 @@ def load_estimator(ckpt: str | Path | None, device: str = "cpu", cfg: Any = None
         module.eval()
     if hasattr(module, "to"):
         module = module.to(device)
-    k, h, options = _sampling(cfg)
     return ModuleEstimator(module, k, h, device=device, name=f"{stage}: {path.stem}",
                            options=options)

@@ -51,8 +51,13 @@ def count_split(split: Path) -> tuple[int, Counter]:
                     lab = pickle.load(f)
             except Exception as exc:
                 raise UserError(f"cannot read label file {p}: {type(exc).__name__}: {exc}") from None
-            for c in lab["class_ids"]:
-                counts[CATEGORIES[int(c) - 1] if 1 <= int(c) <= 6 else "other"] += 1
+            try:
+                ids = [int(c) for c in lab["class_ids"]]
+            except (KeyError, TypeError, ValueError):
+                raise UserError(f"label file {p}: expected a dict whose class_ids is a list of integers "
+                                f"(SPD's _label.pkl)") from None
+            for c in ids:
+                counts[CATEGORIES[c - 1] if 1 <= c <= len(CATEGORIES) else "other"] += 1
         return len(labels), counts
     metas = sorted(split.glob("*/*_meta.json"))
     for p in metas:

@@ -314,6 +314,9 @@ def run(cfg: Any) -> int:
     if opts["size"] == "train_mean":
         estimator = TrainMeanSize(estimator, train_mean_sizes(cfg))
     loader = _dataloader(cfg, opts["split"])
+    # Seeded right before the loop, so that runs differing only in what happened before it
+    # (eval.size=train_mean reads the training split) sample the same candidates.
+    torch.manual_seed(int(cfg.get("seed", 0) or 0))
     max_batches = opts["max_batches"]
     result = evaluate(
         estimator,

@@ -45,6 +45,21 @@ def _atomic_checkpoint_class():
     return AtomicModelCheckpoint
 
 
+def _check_resume(path: Path, stage: str) -> None:
+    """Refuse a missing, unreadable, foreign or other-stage ``stage.resume`` before training."""
+    from rfmpose.inference.loading import read_checkpoint
+
+    if not path.is_file():
+        raise UserError(f"stage.resume={path}: no such checkpoint file")
+    ckpt, _ = read_checkpoint(path)  # UserError naming the file if unreadable or foreign
+    found = (ckpt.get("rfmpose") or {}).get("stage")
+    if found != stage:
+        raise UserError(f"stage.resume={path} is a stage={found} checkpoint; this run is stage={stage}")
+    if "loops" not in ckpt or "optimizer_states" not in ckpt:
+        raise UserError(f"stage.resume={path} holds no training state (an exported model?); "
+                        "resume from RUN/checkpoints/last.ckpt")
+
+
 def trainer_kwargs(cfg_trainer: Any) -> dict[str, Any]:
     """Plain Trainer keyword arguments of ``cfg.trainer`` (OmegaConf → Python)."""
     from omegaconf import OmegaConf
@@ -69,6 +84,9 @@ def run(cfg: Any) -> int:
         raise UserError(f"unknown stage {stage!r}; expected stage=fm or stage=ppo")
     if not cfg.get("run_dir"):
         raise UserError("run_dir is not set (the CLI makes it; pass run_dir=DIR)")
+    resume = cfg.stage.get("resume")
+    if resume:
+        _check_resume(Path(str(resume)), stage)
 
     import lightning as L
     from lightning.pytorch.callbacks import LearningRateMonitor
@@ -110,9 +128,6 @@ def run(cfg: Any) -> int:
     periodic = ResumableTraining(ckpt_dir, int(cfg.stage.get("save_every_n_batches") or 0))
     trainer = L.Trainer(logger=loggers,
                         callbacks=[checkpoint, periodic, LearningRateMonitor("step")], **kwargs)
-    resume = cfg.stage.get("resume")
-    if resume and not Path(str(resume)).is_file():
-        raise UserError(f"stage.resume={resume}: no such checkpoint file")
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
     except FloatingPointError as exc:

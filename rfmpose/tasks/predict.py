@@ -94,6 +94,11 @@ def parse_intrinsics(value: str) -> Any:
 
 
 def _load_npz(path: Path, category: str | None) -> tuple[list[np.ndarray], list[Any]]:
+    import zipfile
+
+    if not zipfile.is_zipfile(path):  # else np.load takes it for a pickle and says so
+        raise UserError(f"--input {path}: cannot read the .npz (not a zip archive of arrays); expected points "
+                        f"(M, N, 3) and category (M,) saved with numpy.savez")
     try:
         with np.load(path, allow_pickle=False) as data:
             keys = set(data.files)
@@ -111,6 +116,9 @@ def _load_npz(path: Path, category: str | None) -> tuple[list[np.ndarray], list[
         points = points[None]
     if points.ndim != 3:
         raise UserError(f"--input {path}: points has shape {tuple(points.shape)}; expected (M, N, 3)")
+    if len(points) == 0:
+        raise UserError(f"--input {path}: points has shape {tuple(points.shape)}: no clouds; expected (M, N, 3) "
+                        f"with M >= 1")
     if cats is None:
         if category is None:
             raise UserError(f"--input {path}: no 'category' array; add one (M strings) or pass --category NAME")
@@ -140,19 +148,73 @@ def _load_npy(path: Path) -> list[np.ndarray]:
     return [arr]
 
 
+#: PLY scalar types → NumPy dtype codes.
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+_PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
+
+
 def _load_ply(path: Path) -> list[np.ndarray]:
+    """The ``x, y, z`` vertex properties of an ASCII or binary .ply, checked against the header's
+    vertex count (a truncated file is an error, not a cloud padded with zeros)."""
+    def fail(why: str) -> UserError:
+        return UserError(f"--input {path}: {why}")
+
     try:
-        import open3d as o3d
-    except ImportError:
-        raise UserError("reading .ply needs open3d (pip install open3d); or save the cloud as .npy") from None
+        data = path.read_bytes()
+    except OSError as exc:
+        raise fail(f"cannot read the .ply ({exc.strerror or exc})") from None
+    end = data.find(b"end_header")
+    newline = data.find(b"\n", end)
+    if not data.startswith(b"ply") or end < 0 or newline < 0:
+        raise fail("not a .ply file (expected a 'ply' ... 'end_header' header)")
+    fmt, elements = None, []  # elements: [name, count, [(property, type or None for lists)]]
     try:
-        cloud = o3d.io.read_point_cloud(str(path))
-    except Exception as exc:
-        raise UserError(f"--input {path}: cannot read the .ply ({type(exc).__name__}: {exc})") from None
-    pts = np.asarray(cloud.points)
-    if pts.size == 0:
-        raise UserError(f"--input {path}: no points could be read from the .ply")
-    return [pts]
+        for line in data[:end].decode("ascii").splitlines()[1:]:
+            parts = line.split()
+            if not parts or parts[0] in ("comment", "obj_info"):
+                continue
+            if parts[0] == "format":
+                fmt = parts[1]
+            elif parts[0] == "element":
+                elements.append([parts[1], int(parts[2]), []])
+            elif parts[0] == "property":
+                elements[-1][2].append((parts[-1], None if parts[1] == "list" else _PLY_TYPES[parts[1]]))
+    except (UnicodeDecodeError, ValueError, IndexError, KeyError) as exc:
+        raise fail(f"malformed .ply header ({type(exc).__name__}: {exc})") from None
+    if fmt not in _PLY_FORMATS:
+        raise fail(f"unsupported .ply format {fmt!r}; expected one of {', '.join(_PLY_FORMATS)}")
+    names = [e[0] for e in elements]
+    if "vertex" not in names:
+        raise fail("the .ply has no vertex element")
+    before = elements[: names.index("vertex")]
+    _, count, props = elements[names.index("vertex")]
+    if any(t is None for e in (*before, elements[names.index("vertex")]) for _, t in e[2]):
+        raise fail("unsupported .ply layout (list properties before or in the vertices); save the cloud as .npy")
+    if not {"x", "y", "z"} <= {n for n, _ in props}:
+        raise fail(f"the .ply vertices have properties {', '.join(n for n, _ in props) or 'none'}; expected x, y, z")
+    body = data[newline + 1:]
+    endian = _PLY_FORMATS[fmt]
+    if endian is None:
+        skip = sum(e[1] for e in before)
+        rows = [r.split()[: len(props)] for r in body.decode("ascii", "replace").splitlines()[skip: skip + count]]
+        complete = len(rows) - (1 if rows and len(rows[-1]) != len(props) else 0)
+        if complete != count:
+            raise fail(f"the .ply declares {count} vertices but holds {complete}; the file is truncated")
+        try:
+            table = np.array(rows, dtype=np.float64).reshape(count, len(props))
+        except ValueError:
+            raise fail(f"the .ply's vertex lines are not {len(props)} numbers each; the file is corrupt") from None
+        columns = {n: table[:, i] for i, (n, _) in enumerate(props)}
+    else:
+        dtype = np.dtype([(n, endian + t) for n, t in props])
+        offset = sum(e[1] * np.dtype([(n, endian + t) for n, t in e[2]]).itemsize for e in before)
+        have = max(0, (len(body) - offset) // dtype.itemsize) if dtype.itemsize else 0
+        if have < count:
+            raise fail(f"the .ply declares {count} vertices but holds {have}; the file is truncated")
+        columns = np.frombuffer(body, dtype, count, offset)
+    return [np.stack([np.asarray(columns[k], np.float64) for k in ("x", "y", "z")], axis=1)]
 
 
 def _load_depth_mask(cfg: Any) -> np.ndarray:
@@ -165,12 +227,13 @@ def _load_depth_mask(cfg: Any) -> np.ndarray:
     if missing:
         raise UserError(f"a depth input needs --depth, --mask and --intrinsics; missing {', '.join(missing)}")
     intr = parse_intrinsics(str(intr_text))
-    depth = read_depth(Path(str(depth_path)).expanduser())
+    depth = read_depth(Path(str(depth_path)).expanduser(), strict=True)
     mask = read_mask(Path(str(mask_path)).expanduser())
     if depth.shape != mask.shape:
         raise UserError(f"--depth {depth_path} is {depth.shape[1]}x{depth.shape[0]} but --mask {mask_path} "
                         f"is {mask.shape[1]}x{mask.shape[0]}; they must match")
     values = set(np.unique(mask).tolist())
+    binary = values <= {0, 1} or values <= {0, 255}
     instance = _get(cfg, "instance")
     if instance is not None:
         try:
@@ -179,20 +242,34 @@ def _load_depth_mask(cfg: Any) -> np.ndarray:
             raise UserError(f"--instance {instance!r}: expected an integer instance id") from None
         if inst not in values:
             raise UserError(f"--instance {inst} does not occur in --mask {mask_path} "
-                            f"(values: {', '.join(str(v) for v in sorted(values))})")
+                            f"(values: {_listing(sorted(values))})")
+        if inst == 255 and not binary:
+            raise UserError(f"--instance 255 is the background of the instance mask {mask_path}; choose one of "
+                            f"{_listing(sorted(values - {255}))}")
         select = mask == inst
-    elif values <= {0, 1} or values <= {0, 255}:
+    elif values == {255}:
+        raise UserError(f"--mask {mask_path} holds no instance: every pixel is 255 (background)")
+    elif values == {0}:
+        raise UserError(f"--mask {mask_path} selects no pixels: every pixel is 0")
+    elif binary:
         select = mask > 0
     else:
         ids = sorted(values - {255})
         if len(ids) != 1:
-            raise UserError(f"--mask {mask_path} holds instances {', '.join(str(v) for v in ids)} "
-                            f"(255 = background); choose one with --instance ID")
+            raise UserError(f"--mask {mask_path} holds instances {_listing(ids)} (255 = background); "
+                            f"choose one with --instance ID")
         select = mask == ids[0]
     points = backproject(depth, select, intr)
     if len(points) == 0:
         raise UserError(f"--mask {mask_path}: the selected pixels have no valid depth (> 0) in {depth_path}")
     return points
+
+
+def _listing(values: list[int], most: int = 12) -> str:
+    """``1, 2, 3`` or, for long lists, ``0, 1, ..., 254 (255 values)``."""
+    if len(values) <= most:
+        return ", ".join(str(v) for v in values)
+    return f"{', '.join(str(v) for v in values[: most - 1])}, ..., {values[-1]} ({len(values)} values)"
 
 
 def load_inputs(cfg: Any) -> tuple[list[np.ndarray], list[Any]]:

@@ -264,12 +264,21 @@ class PPOModule(FlowMatchingModule):
         stage = (ckpt.get("rfmpose") or {}).get("stage")
         if stage != "fm":
             raise UserError(f"init_from={path}: expected a stage=fm checkpoint, got stage {stage!r}")
-        fm_hparams = dict(ckpt["hyper_parameters"])
+        try:
+            fm_hparams = dict(ckpt["hyper_parameters"])
+            state = ckpt["state_dict"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise UserError(f"init_from={path}: the stage=fm checkpoint has no usable "
+                            f"{exc.args[0] if isinstance(exc, KeyError) else 'hyper-parameters'} "
+                            "(expected a checkpoint written by `rfmpose fit stage=fm`)") from None
         module = cls(fm=fm_hparams, **ppo_kwargs)
-        state = ckpt["state_dict"]
         prefix = "ema_net." if any(k.startswith("ema_net.") for k in state) else "net."
         weights = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
-        module.net.load_state_dict(weights)
+        try:
+            module.net.load_state_dict(weights)
+        except RuntimeError as exc:
+            first = str(exc).strip().splitlines()[0]
+            raise UserError(f"init_from={path}: its weights do not fit its own hyper-parameters ({first})") from None
         module.reference.load_state_dict(weights)
         return module
 
@@ -391,6 +400,8 @@ class PPOModule(FlowMatchingModule):
         b = batch["points"].shape[0]
         for key, value in stats.items():
             self.log(f"train/{key}", value, batch_size=b, prog_bar=key in ("reward_rot", "approx_kl"))
+        # PPO updates done, the x axis of the training curves (global_step counts optimiser steps)
+        self.log("train/update", float(self.updates), batch_size=b)
 
     def ppo_update(self, batch: Mapping[str, Any]) -> dict[str, float]:
         """Run one update on ``batch`` and return its statistics (also usable without a Trainer)."""
@@ -699,6 +710,11 @@ class PPOModule(FlowMatchingModule):
         out = self.estimate(batch, num_candidates=int(self.hparams.val_num_candidates), steps=int(self.hparams.val_steps))
         self.val_accuracy.update(out, batch)
         self._log_size_error(out, batch)
+
+    def on_validation_epoch_end(self) -> None:
+        """The accuracies (as in stage 1) and ``val/update``, the PPO updates done so far."""
+        super().on_validation_epoch_end()
+        self.log("val/update", float(self.updates))
 
     # -- checkpoints -----------------------------------------------------------------------------
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:

@@ -117,6 +117,10 @@ def _with_nan(i):
     ([cloud(100)], [3], r"object 0: category 3 is not a string"),
     ([cloud(100), cloud(100)], ["mug"], r"2 clouds but 1 categories"),
     ([], [], r"no objects given"),
+    ([np.zeros((0, 3))], ["mug"], r"object 0: 0 points; at least 50"),
+    ([cloud(100).astype(np.float64) * 1e39], ["mug"], r"object 0: coordinates up to 1\.\d+e\+39 do not fit in float32"),
+    ([cloud(100)], None, r"categories: expected a category name or one name per cloud, got NoneType"),
+    ([cloud(100)], 3, r"categories: .* got int"),
 ])
 def test_bad_inputs_name_the_problem_and_the_object(fm_ckpt, clouds, cats, message):
     est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
@@ -173,3 +177,35 @@ def test_bad_settings(fm_ckpt):
         PoseEstimator.from_checkpoint(fm_ckpt, keep_ratio=0)
     with pytest.raises(UserError, match="device 'tpu9'"):
         PoseEstimator.from_checkpoint(fm_ckpt, device="tpu9")
+    for kwargs, message in [({"num_candidates": "abc"}, "num_candidates='abc'; expected an integer >= 1"),
+                            ({"steps": 2.5}, "steps=2.5"), ({"num_points": 0}, "num_points=0"),
+                            ({"keep_ratio": "most"}, "keep_ratio='most'"), ({"seed": -1}, "seed=-1")]:
+        with pytest.raises(UserError, match=message):
+            PoseEstimator.from_checkpoint(fm_ckpt, **kwargs)
+
+
+def test_two_million_points_are_resampled_not_refused(fm_ckpt):
+    """A huge cloud is subsampled to the model's point count (no copy of it goes to the model)."""
+    est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
+    seen = []
+    inner = est.module.estimate
+    est.module.estimate = lambda batch, **kw: seen.append(tuple(batch["points"].shape)) or inner(batch, **kw)
+    pose = est.estimate(cloud(2_000_000, centre=(0.1, 0.0, 0.9)), "laptop")
+    assert seen == [(1, est.num_points, 3)]
+    assert_rotation(pose["R"])
+    assert np.linalg.norm(pose["t"] - np.array([0.1, 0.0, 0.9])) < 0.2
+
+
+def test_a_non_finite_pose_from_the_model_is_refused(fm_ckpt):
+    """Never a NaN pose passed off as a result: the object is named instead."""
+    est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
+    inner = est.module.estimate
+
+    def poisoned(batch, **kw):
+        out = inner(batch, **kw)
+        out["t"][1, 2] = float("nan")
+        return out
+
+    est.module.estimate = poisoned
+    with pytest.raises(UserError, match=r"object 1: the model returned a non-finite pose .*metres"):
+        est.estimate_batch([cloud(100), cloud(100, seed=1)], "mug")

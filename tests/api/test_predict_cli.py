@@ -207,3 +207,84 @@ def test_missing_output_and_input_flags(tmp_path, fm_ckpt, capsys):
     assert predict("--ckpt", fm_ckpt, "--output", tmp_path / "p.json") == 2
     assert "no input" in capsys.readouterr().err
     assert not (tmp_path / "p.json").exists()
+
+
+def _hostile_files(tmp_path):
+    """Depth images, masks and point files that must each be refused with a one-line error."""
+    from PIL import Image
+
+    depth, mask = _depth_and_mask(tmp_path)
+    rng = np.random.default_rng(0)
+    Image.fromarray(depth[:40]).save(tmp_path / "short_depth.png")
+    Image.fromarray(rng.integers(0, 255, (48, 64, 3)).astype(np.uint8)).save(tmp_path / "photo.png")
+    Image.fromarray(rng.integers(0, 255, (48, 64, 4)).astype(np.uint8)).save(tmp_path / "rgba.png")
+    Image.fromarray((depth // 10).astype(np.uint8)).save(tmp_path / "depth8.png")
+    Image.fromarray(depth.astype(np.float32) / 1000).save(tmp_path / "depth_m.tiff")
+    Image.fromarray(np.zeros_like(depth)).save(tmp_path / "zero_depth.png")
+    Image.fromarray(np.full_like(mask, 255)).save(tmp_path / "background.png")
+    Image.fromarray(np.zeros_like(mask)).save(tmp_path / "zeros.png")
+    Image.fromarray(np.where(mask == 1, 300, 0).astype(np.uint16)).save(tmp_path / "mask16.png")
+    np.savez(tmp_path / "none.npz", points=np.zeros((0, 100, 3)), category=np.array([], dtype="<U3"))
+    ply = tmp_path / "full.ply"
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\nproperty float y\n" \
+             "property float z\nend_header\n"
+    ply.write_bytes(header.encode() + cloud(100).astype("<f4").tobytes())
+    (tmp_path / "cut.ply").write_bytes(ply.read_bytes()[:-600])
+    (tmp_path / "xy.ply").write_text("ply\nformat ascii 1.0\nelement vertex 60\nproperty float x\nproperty float y\n"
+                                     "end_header\n" + "0.1 0.2\n" * 60)
+
+
+def _depth_case(depth="depth.png", mask="mask.png", *extra):
+    return ["--depth", depth, "--mask", mask, "--intrinsics", "60,62,32,24", *extra]
+
+
+HOSTILE = {
+    "depth size": (_depth_case("short_depth.png", "mask.png", "--instance", "1", "--category", "mug"),
+                   "short_depth.png is 64x40 but --mask"),
+    "colour photo as depth": (_depth_case("photo.png", "mask.png", "--instance", "1", "--category", "mug"),
+                              "photo.png is a colour image"),
+    "4-channel depth": (_depth_case("rgba.png", "mask.png", "--instance", "1", "--category", "mug"),
+                        "rgba.png has 4 channels"),
+    "8-bit depth": (_depth_case("depth8.png", "mask.png", "--instance", "1", "--category", "mug"),
+                    "depth8.png is 8-bit (at most 255 mm)"),
+    "float depth": (_depth_case("depth_m.tiff", "mask.png", "--instance", "1", "--category", "mug"),
+                    "depth_m.tiff has dtype float32"),
+    "all-zero depth": (_depth_case("zero_depth.png", "mask.png", "--instance", "1", "--category", "mug"),
+                       "the selected pixels have no valid depth (> 0)"),
+    "mask without instance": (_depth_case("depth.png", "background.png", "--category", "mug"),
+                              "background.png holds no instance: every pixel is 255"),
+    "all-zero mask": (_depth_case("depth.png", "zeros.png", "--category", "mug"), "zeros.png selects no pixels"),
+    "background as instance": (_depth_case("depth.png", "mask.png", "--instance", "255", "--category", "mug"),
+                               "--instance 255 is the background"),
+    "16-bit mask": (_depth_case("depth.png", "mask16.png", "--category", "mug"), "mask16.png holds values up to 300"),
+    "unknown category (depth)": (_depth_case("depth.png", "mask.png", "--instance", "1", "--category", "plane"),
+                                 "unknown category 'plane'"),
+    "npz without clouds": (["--input", "none.npz"], "points has shape (0, 100, 3): no clouds"),
+    "truncated ply": (["--input", "cut.ply", "--category", "mug"], "declares 100 vertices but holds 50; the file is truncated"),
+    "ply without z": (["--input", "xy.ply", "--category", "mug"], "vertices have properties x, y; expected x, y, z"),
+}
+
+
+def test_hostile_depth_mask_and_files_exit_2_and_keep_the_previous_output(tmp_path, fm_ckpt, capsys):
+    _hostile_files(tmp_path)
+    out = tmp_path / "out" / "poses.json"
+    out.parent.mkdir()
+    for name, (args, message) in HOSTILE.items():
+        out.write_text("previous run\n")
+        args = [tmp_path / a if str(a).endswith((".png", ".tiff", ".npz", ".ply")) else a for a in args]
+        code = predict("--ckpt", fm_ckpt, *args, "--output", out)
+        err = capsys.readouterr().err
+        assert code == 2, name
+        assert message in err, (name, err)
+        assert err.startswith("rfmpose predict: error: ") and err.count("\n") == 1, (name, err)
+        assert out.read_text() == "previous run\n", name
+        assert [p.name for p in out.parent.iterdir()] == ["poses.json"], name
+
+
+def test_two_million_point_npy_is_resampled(tmp_path, fm_ckpt):
+    np.save(tmp_path / "big.npy", cloud(2_000_000, (0.0, 0.1, 1.3)))
+    out = tmp_path / "p.json"
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "big.npy", "--category", "bowl", "--output", out) == 0
+    (rec,) = read(out)
+    assert_rotation(rec["R"])
+    assert np.linalg.norm(np.asarray(rec["t"]) - np.array([0.0, 0.1, 1.3])) < 0.2

@@ -171,3 +171,115 @@ def test_missing_and_corrupt_files_name_the_path(tmp_path):
         crop_frame(prefix, "real")
     with pytest.raises(UserError, match="does not exist"):
         build_cropset(tmp_path / "nowhere")
+
+
+GOOD = [(1, 6, "mug_daniel_norm", 1), (2, 1, "bottle_red_stanford_norm", 1), (3, 4, "can_x", 1)]
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"instance_ids": 5}, r"instance_ids is 5; expected a list of integers"),
+    ({"instance_ids": ["a", "b", "c"]}, r"instance_ids is \['a', 'b', 'c'\]"),
+    ({"rotations": np.zeros((2, 3, 3))}, r"rotations has 2 entries but instance_ids has 3"),
+    ({"rotations": np.zeros((3, 3))}, r"rotations has shape \(3, 3\); expected \(3, 3, 3\)"),
+    ({"translations": np.zeros((3, 2))}, r"translations has shape \(3, 2\); expected \(3, 3\)"),
+    ({"size": np.zeros(3)}, r"size has shape \(3,\); expected \(3, 3\)"),
+    ({"scales": ["a", "b", "c"]}, r"scales is not numeric"),
+    ({"scales": np.array([np.nan, 1, 1])}, r"scales of instance 0 is NaN or Inf"),
+    ({"scales": np.array([0.1, 0.0, 1])}, r"scales\[1\]=0.0; expected a positive scale"),
+    ({"class_ids": [7, 1, 4]}, r"class_ids\[0\]=7 is not a NOCS class; expected 1=bottle, .*6=mug"),
+    ({"class_ids": [6, 0, 4]}, r"class_ids\[1\]=0 is not a NOCS class"),
+    ({"class_ids": ["mug", 1, 4]}, r"class_ids is \['mug', 1, 4\]; expected a list of integers"),
+    ({"model_list": ["a"]}, r"model_list has 1 entries but instance_ids has 3"),
+    ({"handle_visibility": [1]}, r"handle_visibility has 1 entries"),
+])
+def test_label_of_the_wrong_schema_names_the_file_and_the_key(tmp_path, change, message):
+    prefix, _, _ = make_real_frame(tmp_path, np.random.default_rng(5))
+    label = Path(f"{prefix}_label.pkl")
+    label.write_bytes(pickle.dumps({**_label(GOOD), **change}))
+    with pytest.raises(UserError, match=f"label file {label}: {message}"):
+        crop_frame(prefix, "real")
+
+
+def test_labelled_instance_absent_from_the_mask_is_skipped_and_counted(tmp_path):
+    prefix, _, _ = make_real_frame(tmp_path, np.random.default_rng(6))
+    Path(f"{prefix}_label.pkl").write_bytes(pickle.dumps(_label(GOOD + [(9, 2, "bowl_absent", 1)])))
+    crops, skipped = crop_frame(prefix, "real")
+    assert [int(c["instance_id"]) for c in crops] == [1, 2] and skipped == 2  # id 3 (10 px) and id 9
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: [d], r"cannot read detection file .*TypeError"),
+    (lambda d: {"pred_masks": d["pred_masks"]}, r"cannot read detection file .*KeyError: 'pred_class_ids'"),
+    (lambda d: {**d, "pred_masks": np.moveaxis(d["pred_masks"], -1, 0)},
+     r"pred_masks has shape \(2, 48, 64\); expected \(48, 64, N\)"),
+    (lambda d: {**d, "pred_masks": d["pred_masks"][:10]}, r"pred_masks has shape \(10, 64, 2\)"),
+    (lambda d: {**d, "pred_class_ids": np.array([1])}, r"pred_class_ids has shape \(1,\) .*expected \(2,\) numbers"),
+    (lambda d: {**d, "pred_scores": np.array(["a", "b"])}, r"pred_scores has shape \(2,\) and dtype <U1"),
+    (lambda d: {**d, "pred_scores": np.array([np.nan, 0.3])}, r"pred_scores holds NaN or Inf"),
+    (lambda d: {**d, "pred_class_ids": np.array([9, 6])}, r"pred_class_ids\[0\]=9 is not a NOCS class id"),
+])
+def test_detections_of_the_wrong_schema_name_the_file(tmp_path, change, message):
+    prefix, _, mask = make_real_frame(tmp_path, np.random.default_rng(7))
+    det_dir = tmp_path / "mrcnn"
+    det_dir.mkdir()
+    pm = np.stack([mask == 2, mask == 1], -1)
+    det = {"pred_masks": pm, "pred_class_ids": np.array([1, 6]), "pred_scores": np.array([0.9, 0.4])}
+    (det_dir / "results_test_scene_1_0000.pkl").write_bytes(pickle.dumps(change(det)))
+    with pytest.raises(UserError, match=message):
+        crop_frame(prefix, "real", detections=det_dir)
+
+
+def test_mug_meta_of_the_wrong_schema_names_the_file(tmp_path):
+    from rfmpose.data.nocs import load_mug_meta
+
+    path = tmp_path / "mug_meta.pkl"
+    for content, message in [(b"not a pickle", "cannot read mug meta file"),
+                             (pickle.dumps([1, 2]), "holds a list; expected a dict"),
+                             (pickle.dumps({"mug_a": 3}), r"entry 'mug_a' is 3; expected \(T0 \(3,\), s0 > 0\)"),
+                             (pickle.dumps({"mug_a": ([0, 0, 0], -1.0)}), "entry 'mug_a'")]:
+        path.write_bytes(content)
+        with pytest.raises(UserError, match=message):
+            load_mug_meta(path)
+    path.write_bytes(pickle.dumps({"mug_a": ([0.1, 0, 0], 1.25)}))
+    T0, s0 = load_mug_meta(path)["mug_a"]
+    assert T0.shape == (3,) and s0 == 1.25
+
+
+def test_depth_and_mask_images_of_the_wrong_kind_name_the_file(tmp_path):
+    from rfmpose.data.nocs import read_mask
+
+    rng = np.random.default_rng(8)
+    cases = {
+        "rgba.png": (rng.integers(0, 255, (H, W, 4)).astype(np.uint8), "has 4 channels"),
+        "metres.tiff": (rng.random((H, W)).astype(np.float32), "has dtype float32"),
+        "micrometres.tiff": (rng.integers(70000, 90000, (H, W)).astype(np.int32), "holds values from 7"),
+    }
+    for name, (arr, message) in cases.items():
+        Image.fromarray(arr).save(tmp_path / name)
+        with pytest.raises(UserError, match=f"depth image {tmp_path / name} {message}"):
+            read_depth(tmp_path / name)
+    # strict (rfmpose predict): a photo and an 8-bit image are refused, CAMERA25's encoding is not
+    Image.fromarray(rng.integers(1, 255, (H, W, 3)).astype(np.uint8)).save(tmp_path / "photo.png")
+    Image.fromarray(rng.integers(1, 255, (H, W)).astype(np.uint8)).save(tmp_path / "vis.png")
+    assert read_depth(tmp_path / "photo.png").shape == (H, W)  # the data reader decodes it
+    with pytest.raises(UserError, match="is a colour image"):
+        read_depth(tmp_path / "photo.png", strict=True)
+    with pytest.raises(UserError, match="is 8-bit"):
+        read_depth(tmp_path / "vis.png", strict=True)
+    prefix, depth, _ = make_camera_frame(tmp_path, rng)
+    expect = depth.copy()
+    expect[12, 12] = 0
+    np.testing.assert_array_equal(read_depth(f"{prefix}_depth.png", strict=True), expect)
+    Image.fromarray(np.full((H, W), 300, np.uint16)).save(tmp_path / "mask16.png")
+    with pytest.raises(UserError, match="holds values up to 300; expected 8-bit instance ids"):
+        read_mask(tmp_path / "mask16.png")
+    Image.fromarray(np.zeros((H, W), np.uint8)).convert("LA").save(tmp_path / "la.png")
+    with pytest.raises(UserError, match="has 2 channels"):
+        read_mask(tmp_path / "la.png")
+
+
+def test_depth_and_mask_of_different_sizes_name_both_files(tmp_path):
+    prefix, depth, _ = make_real_frame(tmp_path, np.random.default_rng(9))
+    Image.fromarray(depth[:40]).save(f"{prefix}_depth.png")
+    with pytest.raises(UserError, match=r"0000_depth.png is \(40, 64\) but .*0000_mask.png is \(48, 64\)"):
+        crop_frame(prefix, "real")

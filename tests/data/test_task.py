@@ -22,3 +22,18 @@ def test_data_synth_writes_world(tmp_path, capsys):
     assert data_task.run(cfg) == 0
     assert (tmp_path / "w" / "world.json").exists()
     assert "MB on disk" in capsys.readouterr().out
+
+
+def test_data_info_names_a_label_without_class_ids(tmp_path):
+    import pickle
+
+    import pytest
+
+    from rfmpose.errors import UserError
+
+    scene = tmp_path / "train" / "scene_1"
+    scene.mkdir(parents=True)
+    (scene / "0000_label.pkl").write_bytes(pickle.dumps({"instance_ids": [1]}))
+    cfg = OmegaConf.create({"data_action": "info", "data": {"name": "synth", "root": str(tmp_path)}})
+    with pytest.raises(UserError, match=r"0000_label.pkl: expected a dict whose class_ids is a list of integers"):
+        data_task.run(cfg)

@@ -156,3 +156,70 @@ def test_bad_inference_settings_are_one_line_errors_before_any_work(tmp_path):
         ModuleEstimator(Module(), 5, 2, options={"keep_ratio": 0.0})
     with pytest.raises(UserError, match="aggregator.*unknown option"):
         ModuleEstimator(Module(), 5, 2, options={"aggregator": {"name": "mean", "foo": 1}})
+
+
+@pytest.mark.parametrize("content, message", [
+    (lambda p: torch.save(torch.ones(3), p), "is not an rfmpose checkpoint"),
+    (lambda p: torch.save([1, 2, 3], p), "is not an rfmpose checkpoint"),
+    (lambda p: torch.save({"rfmpose": "fm"}, p), "is not an rfmpose checkpoint"),
+    (lambda p: p.write_bytes(__import__("numpy").random.default_rng(0).bytes(4096)), "cannot be read"),
+    (lambda p: p.write_bytes(b""), "cannot be read"),
+], ids=["tensor", "list", "rfmpose-not-a-dict", "random-bytes", "empty"])
+def test_torch_files_that_are_not_checkpoint_dicts(tmp_path, content, message):
+    path = tmp_path / "x.ckpt"
+    content(path)
+    with pytest.raises(UserError, match=f"checkpoint {path} {message}") as info:
+        load_estimator(str(path))
+    assert "\n" not in str(info.value)
+
+
+def test_checkpoints_are_read_with_weights_only_first(tmp_path, monkeypatch):
+    """weights_only=True is always tried first; the full unpickler only after torch's weights-only
+    refusal of the file the user named."""
+    from rfmpose.inference import loading
+
+    calls = []
+    real_load = torch.load
+
+    def spy(path, *args, **kwargs):
+        calls.append(kwargs.get("weights_only"))
+        return real_load(path, *args, **kwargs)
+
+    monkeypatch.setattr(loading.torch, "load", spy)
+    plain = tmp_path / "plain.ckpt"
+    torch.save({"rfmpose": {"stage": "fm"}, "state_dict": {"w": torch.zeros(2)}}, plain)
+    assert loading.read_checkpoint(plain)[1] is True and calls == [True]
+    calls.clear()
+    opaque = tmp_path / "opaque.ckpt"
+    torch.save({"rfmpose": {"stage": "fm"}, "hyper_parameters": {"cfg": Opaque()}}, opaque)
+    assert loading.read_checkpoint(opaque)[1] is False and calls == [True, False]
+    calls.clear()
+    truncated = tmp_path / "truncated.ckpt"
+    truncated.write_bytes(plain.read_bytes()[:300])
+    with pytest.raises(UserError, match="cannot be read"):
+        loading.read_checkpoint(truncated)
+    assert calls == [True]  # a broken zip is refused without a second, full unpickling
+
+
+@pytest.mark.parametrize("sampling, message", [
+    ({"num_candidates": -3}, r"sampling.num_candidates=-3; expected an integer >= 1"),
+    ({"num_candidates": "abc"}, r"sampling.num_candidates='abc'"),
+    ({"steps": 0}, r"sampling.steps=0"),
+    ({"steps": 2.5}, r"sampling.steps=2.5"),
+    ({"keep_ratio": 2}, r"sampling.keep_ratio=2; expected a fraction in \(0, 1\]"),
+    ({"keep_ratio": "half"}, r"sampling.keep_ratio='half'"),
+])
+def test_bad_sampling_settings_are_refused_for_baselines_and_checkpoints(tmp_path, sampling, message):
+    with pytest.raises(UserError, match=message):
+        load_estimator("baseline:centroid", cfg={"sampling": sampling})
+    path = tmp_path / "fm.ckpt"
+    torch.save({"rfmpose": {"stage": "fm"}}, path)
+    with pytest.raises(UserError, match=message):
+        load_estimator(str(path), cfg={"sampling": sampling})
+
+
+def test_checkpoint_that_does_not_fit_its_stage_module(tmp_path):
+    path = tmp_path / "fm.ckpt"
+    torch.save({"rfmpose": {"stage": "fm"}, "state_dict": {"net.w": torch.ones(2)}, "hyper_parameters": {}}, path)
+    with pytest.raises(UserError, match=f"checkpoint {path} does not fit FlowMatchingModule"):
+        load_estimator(str(path))

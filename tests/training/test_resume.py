@@ -85,3 +85,24 @@ def test_killed_fm_and_ppo_fits_resume_to_the_uninterrupted_result(tiny_world, t
     ppo_resumed = _kill_then_resume(tmp_path, "ppo_killed", ppo_args)
     _assert_same_weights(ppo_ref, ppo_resumed)
     assert int(_state(ppo_resumed)["state_dict"]["updates"]) == 10
+
+
+def test_an_interrupted_checkpoint_save_leaves_the_previous_file_intact(tmp_path):
+    from rfmpose.training.resume import save_checkpoint_atomically
+
+    class Trainer:
+        is_global_zero = True
+
+        def save_checkpoint(self, path, weights_only=False):
+            with open(path, "wb") as fh:
+                fh.write(b"half a checkpo")
+            raise KeyboardInterrupt  # killed in the middle of the write
+
+    last = tmp_path / "last.ckpt"
+    last.write_bytes(b"the good checkpoint")
+    try:
+        save_checkpoint_atomically(Trainer(), last)
+    except KeyboardInterrupt:
+        pass
+    assert last.read_bytes() == b"the good checkpoint"
+    assert [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]
