@@ -31,4 +31,5 @@ ppo:
   max_ratio: 100.0           # numerical guard: stop if a ratio exceeds this
 trainer:
   val_check_interval: 0.25  # validate 4 times per epoch: points of the training curve
+  log_every_n_steps: 1      # one CSV row per PPO update (tools/plot_ppo_curves.py)
   max_epochs: 1             # 84 updates on the default world (~10 min on 2 CPU cores)
