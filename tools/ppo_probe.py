@@ -106,15 +106,18 @@ def main(argv: list[str] | None = None) -> int:
             print(line, flush=True)
 
         emit(evaluate(0))
-        start, batches = time.perf_counter(), iter(dm.train_dataloader())
+        loader, epoch = dm.train_dataloader(), 0
+        start, batches = time.perf_counter(), iter(loader)
         for update in range(1, args.updates + 1):
             if fixed:
                 batch = fixed[update % len(fixed)]
             else:
                 try:
                     batch = next(batches)
-                except StopIteration:
-                    batches = iter(dm.train_dataloader())
+                except StopIteration:  # a new epoch: a new shuffle order
+                    epoch += 1
+                    loader.sampler.set_epoch(epoch)
+                    batches = iter(loader)
                     batch = next(batches)
             stats = module.ppo_update(batch)
             emit({"u": update, **{k: round(stats[k], 4) for k in keys if k in stats},

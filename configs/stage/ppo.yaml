@@ -29,6 +29,8 @@ ppo:
   critic_clip_grad_norm: 1.0
   critic_hidden_dim: 256
   max_ratio: 100.0           # numerical guard: stop if a ratio exceeds this
+  advantage: joint           # joint (the paper's) | per_head: A_rot drives the rotation block, A_trans the translation block
+  reward_steps: every        # every (the paper's: each step's end-point estimate) | final (the last step only)
 trainer:
   val_check_interval: 0.25  # validate 4 times per epoch: points of the training curve
   log_every_n_steps: 1      # one CSV row per PPO update (tools/plot_ppo_curves.py)

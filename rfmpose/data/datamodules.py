@@ -40,8 +40,8 @@ class _ObjectDataModule(L.LightningDataModule):
         self.augment = build_augment(_plain(augment))
         self.train_set = self.val_set = self.test_set = None
 
-    def _loader(self, ds, shuffle: bool) -> DataLoader:
-        return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle,
+    def _eval_loader(self, ds) -> DataLoader:
+        return DataLoader(ds, batch_size=self.batch_size, shuffle=False,
                           num_workers=self.num_workers, drop_last=False,
                           persistent_workers=self.num_workers > 0)
 
@@ -53,20 +53,24 @@ class _ObjectDataModule(L.LightningDataModule):
             self.setup("fit")
         # The run's seed (seed_everything) and data.seed both change the order.
         seed = (self.seed, torch.initial_seed() % 2**32)
+        # its own generator: creating an iterator draws worker seeds from it, not from the
+        # global RNG (which a resumed run restores only after the iterator exists)
+        generator = torch.Generator().manual_seed(seed[0] * 1_000_003 + seed[1])
         return ResumableDataLoader(self.train_set, batch_size=self.batch_size,
                                    sampler=EpochShuffleSampler(len(self.train_set), seed),
+                                   generator=generator,
                                    num_workers=self.num_workers, drop_last=False,
                                    persistent_workers=self.num_workers > 0)
 
     def val_dataloader(self) -> DataLoader:
         if self.val_set is None:
             self.setup("validate")
-        return self._loader(self.val_set, False)
+        return self._eval_loader(self.val_set)
 
     def test_dataloader(self) -> DataLoader:
         if self.test_set is None:
             self.setup("test")
-        return self._loader(self.test_set, False)
+        return self._eval_loader(self.test_set)
 
 
 @register("datamodule", "synth")

@@ -47,8 +47,9 @@ class MLPSizeHead(nn.Module):
         nn.init.constant_(self.mlp[-1].bias, math.log(prior_size))
 
     def forward(self, feature: Tensor) -> Tensor:
-        """Box side lengths ``(B, 3)`` in metres."""
-        return self.mlp(feature).exp()
+        """Box side lengths ``(B, 3)`` in metres (log-sizes clamped to 0.05 mm … 150 m, so a
+        wild feature cannot overflow to an infinite size)."""
+        return self.mlp(feature).clamp(-10.0, 5.0).exp()
 
     def loss(self, feature: Tensor, size: Tensor) -> Tensor:
         """Mean absolute log-ratio of predicted to true side lengths."""

@@ -60,6 +60,30 @@ def _check_resume(path: Path, stage: str) -> None:
                         "resume from RUN/checkpoints/last.ckpt")
 
 
+def _csv_logger(run_dir: Path, resuming: bool) -> Any:
+    """The run's CSVLogger; when resuming, the rows logged before the interruption are kept.
+
+    (Lightning's CSV writer deletes an existing ``metrics.csv`` when it starts; the rows logged
+    between the last checkpoint and the interruption then appear twice.)
+    """
+    import os
+
+    from lightning.pytorch.loggers import CSVLogger
+
+    logger = CSVLogger(str(run_dir), name="csv", version="")
+    path = Path(logger.log_dir) / "metrics.csv"
+    rank0 = os.environ.get("RANK", os.environ.get("LOCAL_RANK", "0")) == "0"
+    if resuming and rank0 and path.is_file():
+        import csv
+
+        text = path.read_text(encoding="utf-8")
+        header = next(csv.reader(text.splitlines()[:1]), [])
+        writer = logger.experiment  # this deletes metrics.csv
+        path.write_text(text, encoding="utf-8")
+        writer.metrics_keys = list(header)
+    return logger
+
+
 def trainer_kwargs(cfg_trainer: Any) -> dict[str, Any]:
     """Plain Trainer keyword arguments of ``cfg.trainer`` (OmegaConf → Python)."""
     from omegaconf import OmegaConf
@@ -90,7 +114,7 @@ def run(cfg: Any) -> int:
 
     import lightning as L
     from lightning.pytorch.callbacks import LearningRateMonitor
-    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+    from lightning.pytorch.loggers import TensorBoardLogger
 
     from rfmpose.registry import RegistryError, build
     from rfmpose.training.fm import FlowMatchingModule
@@ -120,7 +144,7 @@ def run(cfg: Any) -> int:
         save_top_k=1, save_last=False, auto_insert_metric_name=False,
     )  # last.ckpt belongs to ResumableTraining
     loggers = [
-        CSVLogger(str(run_dir), name="csv", version=""),
+        _csv_logger(run_dir, bool(resume)),
         TensorBoardLogger(str(run_dir), name="tb", version="", default_hp_metric=False),
     ]
     kwargs = trainer_kwargs(cfg.get("trainer"))

@@ -359,7 +359,7 @@ class PPOModule(FlowMatchingModule):
             x_hat = x_next + (1.0 - t_next) * a
             e_rot, e_trans = self._errors(x_hat, centroid, batch["R"], batch["t"], symmetric)
             r1, r2 = step_rewards(e_rot, e_trans, hp.tau_rot_deg, hp.tau_trans_cm, hp.reward_bonus)
-            if hp.get("reward_steps", "every") == "final" and step < h - 1:
+            if hp.reward_steps == "final" and step < h - 1:
                 r1, r2 = torch.zeros_like(r1), torch.zeros_like(r2)
             rr.append(r1)
             rt.append(r2)
@@ -465,18 +465,11 @@ class PPOModule(FlowMatchingModule):
                 else:
                     advs = [flat["adv_rot"][idx], flat["adv_trans"][idx]]
                 ratio = log_ratio.exp()
-                if epoch == 0 and start == 0:
-                    # Same weights, same inputs: anything but 1 is a bug in the recomputation.
-                    # (Tolerance: float32 rounding of differently batched matmuls, ~1e-6.)
-                    dev = float((ratio.detach() - 1).abs().max())
-                    assert dev < 1e-3, f"PPO ratio on the first minibatch is not 1 (max |ratio − 1| = {dev:.3g})"
-                worst = self._all_ranks(log_ratio.detach().abs().max(), "max")
-                if not math.isfinite(worst) or worst > math.log(hp.max_ratio):
-                    raise FloatingPointError(
-                        f"PPO ratio exploded (ratios in [{float(ratio.min()):.3g}, {float(ratio.max()):.3g}], "
-                        f"allowed [1/{hp.max_ratio:g}, {hp.max_ratio:g}]); lower actor_lr or clip_range. "
-                        "No checkpoint was written for this update."
-                    )
+                # Same weights, same inputs on the first minibatch: a ratio other than 1 is a
+                # bug in the recomputation (tolerance: float32 rounding of differently batched
+                # matmuls, ~1e-6).
+                dev = float((ratio.detach() - 1).abs().max()) if epoch == 0 and start == 0 else 0.0
+                worst = float(log_ratio.detach().abs().max())
                 surrogate = 0.0
                 for j, adv in enumerate(advs):
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv * 0
@@ -488,7 +481,22 @@ class PPOModule(FlowMatchingModule):
                     anchor = (mu - flat["mu_ref"][idx]).square().mean()
                     loss = loss + hp.anchor_coef * anchor
                     anchors.append(float(anchor.detach()))
-                if not torch.isfinite(loss):
+                # Decided on every rank together, so that no rank raises while the others wait
+                # in the next gradient all-reduce.
+                not_one, exploded, nan_loss = self._any_rank([
+                    dev >= 1e-3,
+                    not math.isfinite(worst) or worst > math.log(hp.max_ratio),
+                    not bool(torch.isfinite(loss)),
+                ])
+                if not_one:
+                    raise AssertionError(f"PPO ratio on the first minibatch is not 1 (max |ratio − 1| = {dev:.3g})")
+                if exploded:
+                    raise FloatingPointError(
+                        f"PPO ratio exploded (ratios in [{float(ratio.min()):.3g}, {float(ratio.max()):.3g}], "
+                        f"allowed [1/{hp.max_ratio:g}, {hp.max_ratio:g}]); lower actor_lr or clip_range. "
+                        "No checkpoint was written for this update."
+                    )
+                if nan_loss:
                     raise FloatingPointError("PPO loss is not finite; no checkpoint was written for this update")
                 actor_opt.zero_grad(set_to_none=True)
                 self.manual_backward(loss)
@@ -497,7 +505,8 @@ class PPOModule(FlowMatchingModule):
                 actor_opt.step()
                 with torch.no_grad():
                     # the same on every rank, so that all ranks stop together
-                    approx_kl = self._all_ranks(((ratio - 1) - log_ratio).sum(-1).mean(), "mean")
+                    # mean over the blocks, so that per_head and joint stop at the same KL
+                    approx_kl = self._all_ranks(((ratio - 1) - log_ratio).mean(-1).mean(), "mean")
                 ratios.append(ratio.detach())
                 clip_fracs.append(float(((ratio - 1).abs() > hp.clip_range).float().mean()))
                 kls.append(approx_kl)
@@ -573,21 +582,31 @@ class PPOModule(FlowMatchingModule):
         dist.all_reduce(v, op=dist.ReduceOp.MAX if op == "max" else dist.ReduceOp.SUM)
         return float(v) / (self._world() if op == "mean" else 1)
 
+    def _any_rank(self, flags: list[bool]) -> list[bool]:
+        """Each flag OR-ed over the ranks (one all-reduce)."""
+        if self._world() == 1:
+            return list(flags)
+        import torch.distributed as dist
+
+        v = torch.tensor([float(f) for f in flags])
+        dist.all_reduce(v, op=dist.ReduceOp.MAX)
+        return [bool(x > 0) for x in v]
+
     def _average_gradients(self, optimizer) -> None:
         world = self._world()
         if world == 1:
             return
         import torch.distributed as dist
 
-        params = [p for g in optimizer.param_groups for p in g["params"] if p.requires_grad]
-        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
-        flat = torch.cat([g.reshape(-1) for g in grads])
+        # Every rank runs the same graph, so the same parameters have gradients everywhere.
+        params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
+        flat = torch.cat([p.grad.reshape(-1) for p in params])
         dist.all_reduce(flat)
         flat /= world
         offset = 0
-        for p, g in zip(params, grads):
-            p.grad = flat[offset : offset + g.numel()].view_as(p).clone()
-            offset += g.numel()
+        for p in params:
+            p.grad.copy_(flat[offset : offset + p.numel()].view_as(p))
+            offset += p.numel()
 
     def _disable_ddp_gradient_sync(self) -> None:
         """Switch DDP's own gradient sync off for this training step (Lightning switches it back
@@ -649,9 +668,12 @@ class PPOModule(FlowMatchingModule):
         values = self.critic(path[-2], torch.full((b, k), t_last, dtype=x.dtype, device=x.device), self.critic.condition(feature))
         R, t = self.pose.decode(path[-1], centroid[:, None])
         out = {"R": R, "t": t, "x": path[-1], "v_rot": values[..., 0], "v_trans": values[..., 1]}
-        size = self.predict_size(feature)
-        if size is not None:
-            out["size"] = size
+        if self.has_size_head:
+            # The head is frozen; with a fine-tuned encoder its input would drift, so it then
+            # reads the frozen stage-1 encoder it was trained with.
+            nets = self.reference if self.hparams.train_encoder else self.net
+            size_feature = nets["encoder"](points) if self.hparams.train_encoder else feature
+            out["size"] = nets["size"](size_feature)
         return out
 
     @torch.no_grad()

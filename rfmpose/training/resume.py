@@ -9,14 +9,20 @@ or a function of it:
   the torch, numpy and Python RNG states in it; they are restored when training restarts,
   after Lightning's own restore.
 * :class:`ResumableDataLoader` shuffles each epoch with a permutation seeded by
-  ``(seed, epoch)`` (not by the global RNG) and reports how many batches of the epoch it has
-  handed out; Lightning stores that in the checkpoint (its stateful-loader interface) and the
-  resumed loader skips those batches. With a sized loader Lightning fetches no batch ahead, so
-  the count is exactly the number of finished training steps.
+  ``(seed, epoch)`` and has its own torch generator, so neither the order nor the creation of
+  an iterator touches the global RNG; it reports how many batches of the epoch it has handed
+  out, Lightning stores that in the checkpoint (its stateful-loader interface) and the resumed
+  loader skips those batches. With a sized loader Lightning fetches no batch ahead, so the
+  count is exactly the number of finished training steps.
+* A periodic save that falls on a batch followed by validation (or ending the epoch) waits
+  until after it, so that Lightning does not skip that validation on resume.
 
-Under DDP, Lightning wraps the sampler in a distributed one and the skip is not applied: a
-resumed DDP run restarts the interrupted epoch's data order (weights, optimisers, schedule and
-counters are still restored).
+Limits: exactness needs ``num_workers=0`` (the synthetic default; worker processes draw their
+own random numbers for point sampling and augmentation, and restart fresh on resume); a run
+stopped by ``max_steps`` in the middle of an epoch is resumed by Lightning as if the epoch had
+ended. Under DDP, Lightning wraps the sampler in a distributed one and the skip is not applied:
+the resumed epoch trains the remaining batches of a fresh pass over that epoch's order (weights,
+optimisers, schedule and counters are still restored).
 """
 
 from __future__ import annotations
@@ -93,16 +99,17 @@ class ResumableTraining(Callback):
         self.ckpt_dir, self.every_n_batches = Path(ckpt_dir), int(every_n_batches)
         self._rng_to_restore: dict[str, Any] | None = None
         self._saved_at: int | None = None
+        self._pending = False
 
     @property
     def last_path(self) -> Path:
         """``ckpt_dir/last.ckpt``."""
         return self.ckpt_dir / "last.ckpt"
 
-    def save(self, trainer: Any) -> None:
-        """Write ``last.ckpt`` now (once per training batch at most)."""
+    def save(self, trainer: Any, force: bool = False) -> None:
+        """Write ``last.ckpt`` now (unless already written at this batch and ``force`` is off)."""
         done = int(trainer.fit_loop.epoch_loop.batch_progress.total.processed)
-        if self._saved_at == done or trainer.sanity_checking:
+        if trainer.sanity_checking or (self._saved_at == done and not force):
             return
         if trainer.is_global_zero:
             self.ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -110,17 +117,43 @@ class ResumableTraining(Callback):
         trainer.strategy.barrier("rfmpose_last_checkpoint")
         self._saved_at = done
 
+    @staticmethod
+    def _validation_or_epoch_end_follows(trainer: Any) -> bool:
+        """Whether this training batch is followed by a validation run or ends the epoch.
+
+        A checkpoint saved at such a batch end would be restored as "before that validation"
+        and Lightning would skip the validation on resume, so those saves wait for
+        :meth:`on_validation_end` / :meth:`on_train_epoch_end` instead.
+        """
+        loop = trainer.fit_loop.epoch_loop
+        if loop.batch_progress.is_last_batch:
+            return True
+        try:  # Lightning's own decision, made again after this hook
+            return bool(loop._should_check_val_fx(trainer.fit_loop._data_fetcher))
+        except Exception:  # pragma: no cover (a Lightning without this private helper)
+            return False
+
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        """Save every ``every_n_batches`` batches."""
+        """Save every ``every_n_batches`` batches (after the validation, if one follows)."""
         if self.every_n_batches > 0 and (batch_idx + 1) % self.every_n_batches == 0:
-            self.save(trainer)
+            if self._validation_or_epoch_end_follows(trainer):
+                self._pending = True
+            else:
+                self.save(trainer)
+
+    def on_validation_end(self, trainer, pl_module) -> None:
+        """Save a periodic checkpoint that waited for this mid-epoch validation."""
+        if self._pending and not trainer.sanity_checking and not trainer.fit_loop.epoch_loop.batch_progress.is_last_batch:
+            self._pending = False
+            self.save(trainer, force=True)
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         """Save at the end of every epoch (after its validation)."""
-        self.save(trainer)
+        self._pending = False
+        self.save(trainer, force=True)
 
     def on_train_end(self, trainer, pl_module) -> None:
-        """Save the final state."""
+        """Save the final state (a run stopped by ``max_steps`` mid-epoch ends here)."""
         self.save(trainer)
 
     def state_dict(self) -> dict[str, Any]:
@@ -190,9 +223,12 @@ class ResumableDataLoader(DataLoader):
         sampler = self.sampler
         if not isinstance(sampler, EpochShuffleSampler) or self.batch_size is None:
             return
-        batches = int(state.get("batches", 0))
-        sampler.skip, sampler._skip_epoch = batches * int(self.batch_size), int(state.get("epoch", 0))
-        sampler.epoch = sampler._skip_epoch
+        batches, epoch = int(state.get("batches", 0)), int(state.get("epoch", 0))
+        if batches >= len(self):  # saved at the end of an epoch: the next one starts afresh
+            sampler.epoch, sampler.skip, sampler._skip_epoch, self._start = epoch + 1, 0, None, 0
+            return
+        sampler.skip, sampler._skip_epoch = batches * int(self.batch_size), epoch
+        sampler.epoch = epoch
         self._start = batches
 
 

@@ -40,6 +40,15 @@ COMMON = ["debug=fast", "trainer.max_epochs=2", "trainer.limit_train_batches=5",
           "stage.save_every_n_batches=2", "encoder.widths=[16,32]", "torch_threads=1"]
 
 
+def _val_rows(run):
+    """The (step, val/loss) rows of a run's CSV, without repeats (the resumed run appends to
+    the killed run's file, so rows logged after the last checkpoint appear twice)."""
+    import csv
+
+    rows = csv.DictReader((run / "csv" / "metrics.csv").open())
+    return sorted({(r["step"], r["val/loss"]) for r in rows if r.get("val/loss")})
+
+
 def _state(path):
     return torch.load(path, map_location="cpu", weights_only=True)
 
@@ -54,16 +63,17 @@ def _assert_same_weights(a, b):
             assert torch.equal(sa[key], sb[key]), key
 
 
-def _kill_then_resume(tmp_path, name, args):
+def _kill_then_resume(tmp_path, name, args, kill_batch=2, saved_epoch=1):
     run = tmp_path / name
-    env = {**os.environ, "KILL_EPOCH": "1", "KILL_BATCH": "2"}
+    env = {**os.environ, "KILL_EPOCH": "1", "KILL_BATCH": str(kill_batch)}
     proc = subprocess.run([sys.executable, "-c", KILLER, "fit", *args, f"run_dir={run}"],
                           env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     last = run / "checkpoints" / "last.ckpt"
-    # Saved after batch index 1 of epoch 1 (7 batches in); batch index 2 was lost with the kill.
+    # kill_batch=2: saved after batch index 1 of epoch 1 (7 batches in), batch 2 lost with the
+    # kill; kill_batch=0: saved at the end of epoch 0, batch 0 of epoch 1 lost.
     killed = _state(last)
-    assert killed["epoch"] == 1
+    assert killed["epoch"] == saved_epoch
     assert not list((run / "checkpoints").glob("*.tmp"))
     assert main(["fit", *args, f"run_dir={run}", f"stage.resume={last}"]) == 0
     return last
@@ -77,6 +87,21 @@ def test_killed_fm_and_ppo_fits_resume_to_the_uninterrupted_result(tiny_world, t
     _assert_same_weights(fm_ref, fm_resumed)
     assert _state(fm_ref)["global_step"] == _state(fm_resumed)["global_step"] == 10
     assert not list((tmp_path / "fm_killed" / "checkpoints").glob("last-v*.ckpt"))
+
+    # Killed right after an end-of-epoch checkpoint.
+    _assert_same_weights(fm_ref, _kill_then_resume(tmp_path, "fm_killed_at_0", fm_args, kill_batch=0, saved_epoch=0))
+
+    # Validation in the middle of the epoch, on the batches where the periodic saves fall
+    # (after batch indices 1 and 3 of 5): the saves wait for the validation, which the
+    # resumed run must not skip.
+    val_args = [*fm_args, "trainer.val_check_interval=0.4"]
+    assert main(["fit", *val_args, f"run_dir={tmp_path / 'fm_val_ref'}"]) == 0
+    val_ref = tmp_path / "fm_val_ref" / "checkpoints" / "last.ckpt"
+    val_resumed = _kill_then_resume(tmp_path, "fm_val_killed", val_args)
+    _assert_same_weights(val_ref, val_resumed)
+    # every validation ran once, with the same result, and the CSV kept the rows from before the kill
+    ref_rows = _val_rows(tmp_path / "fm_val_ref")
+    assert len(ref_rows) == 4 and ref_rows == _val_rows(tmp_path / "fm_val_killed")
 
     ppo_args = ["stage=ppo", f"init_from={fm_ref}", *COMMON, "ppo.critic_warmup_updates=2",
                 "ppo.rollouts_per_object=2", "ppo.minibatch_size=16"]
