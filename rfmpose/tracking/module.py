@@ -217,12 +217,13 @@ class TrackingModule(L.LightningModule):
         size = torch.full((n, 3), float("nan")) if getattr(self.model, "has_size_head", False) else None
         self._sync()
         start = time.perf_counter()
-        for rows, run in ((tracked, lambda sub: self.track(sub, plan["seed_R"][tracked].to(self.device),
-                                                            plan["seed_t"][tracked].to(self.device))),
-                          (detected, self.detect)):
-            if not rows:
-                continue
-            r, tt, sz = run(_sub(batch, rows, n))
+        results = []
+        if tracked:
+            results.append((tracked, self.track(_sub(batch, tracked, n), plan["seed_R"][tracked].to(self.device),
+                                                plan["seed_t"][tracked].to(self.device))))
+        if detected:
+            results.append((detected, self.detect(_sub(batch, detected, n))))
+        for rows, (r, tt, sz) in results:
             R[rows], t[rows] = r.float().cpu(), tt.float().cpu()
             if size is not None and sz is not None:
                 size[rows] = sz.float().cpu()
