@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from rfmpose.config import fraction_setting, int_setting
 from rfmpose.categories import CATEGORIES, category_index
 from rfmpose.errors import UserError
 
@@ -155,18 +156,6 @@ def _device(device: Any) -> Any:
     return dev
 
 
-def _integer(name: str, value: Any, minimum: int) -> int:
-    """``value`` as an int ``>= minimum``, or a UserError naming the setting."""
-    try:
-        number = int(value)
-        exact = not isinstance(value, bool) and float(value) == number
-    except (TypeError, ValueError, OverflowError):
-        exact = False
-    if not exact or number < minimum:
-        raise UserError(f"{name}={value!r}; expected an integer >= {minimum}")
-    return number
-
-
 def _build_option(kind: str, spec: Any) -> Any:
     """A ranker/aggregator from a spec, built now so that a bad one is a one-line error."""
     from collections.abc import Mapping
@@ -211,13 +200,8 @@ class PoseEstimator:
                  stage: str = "fm", source: str = "") -> None:
         for name, value in (("num_candidates", num_candidates), ("steps", steps), ("num_points", num_points),
                             ("max_batch", max_batch), ("seed", seed)):
-            _integer(name, value, minimum=0 if name == "seed" else 1)
-        try:
-            ratio_ok = 0.0 < float(keep_ratio) <= 1.0
-        except (TypeError, ValueError):
-            ratio_ok = False
-        if not ratio_ok:
-            raise UserError(f"keep_ratio={keep_ratio!r}; expected a fraction in (0, 1]")
+            int_setting(name, value, minimum=0 if name == "seed" else 1)
+        fraction_setting("keep_ratio", keep_ratio)
         self.module = module
         self.device = _device(device)
         self.num_candidates, self.steps = int(num_candidates), int(steps)
@@ -265,7 +249,7 @@ class PoseEstimator:
         dev = _device(device)
         ckpt, _ = read_checkpoint(path)
         stage = str(ckpt["rfmpose"].get("stage"))
-        n = _integer("num_points", num_points, 1) if num_points is not None else (checkpoint_num_points(ckpt) or DEFAULT_NUM_POINTS)
+        n = int_setting("num_points", num_points) if num_points is not None else (checkpoint_num_points(ckpt) or DEFAULT_NUM_POINTS)
         del ckpt
         est = load_estimator(str(path), device=str(dev), cfg=None)
         module = est.module

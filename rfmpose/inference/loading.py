@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from rfmpose.config import fraction_setting, int_setting
 from rfmpose.config import to_plain as _plain
 from rfmpose.errors import UserError
 
@@ -90,17 +91,6 @@ class ModuleEstimator:
 
 
 
-def _setting_int(key: str, value: Any) -> int:
-    try:
-        number = int(value)
-        exact = not isinstance(value, bool) and float(value) == number
-    except (TypeError, ValueError, OverflowError):
-        exact = False
-    if not exact or number < 1:
-        raise UserError(f"{key}={value!r}; expected an integer >= 1")
-    return number
-
-
 def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
     """K, H and the inference options (ranker, aggregator, keep ratio) of a composed config.
 
@@ -114,17 +104,10 @@ def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
         "ranker": _plain(cfg.get("ranker")) if cfg is not None else None,
         "aggregator": _plain(cfg.get("aggregator")) if cfg is not None else None,
     }
-    k = _setting_int("sampling.num_candidates", sampling.get("num_candidates", 50))
-    h = _setting_int("sampling.steps", sampling.get("steps", 20))
+    k = int_setting("sampling.num_candidates", sampling.get("num_candidates", 50))
+    h = int_setting("sampling.steps", sampling.get("steps", 20))
     if options["keep_ratio"] is not None:
-        ratio = options["keep_ratio"]
-        try:
-            options["keep_ratio"] = float(ratio)
-            ok = 0.0 < options["keep_ratio"] <= 1.0 and not isinstance(ratio, bool)
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise UserError(f"sampling.keep_ratio={ratio!r}; expected a fraction in (0, 1]")
+        options["keep_ratio"] = fraction_setting("sampling.keep_ratio", options["keep_ratio"])
     return k, h, options
 
 
