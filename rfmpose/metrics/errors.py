@@ -104,6 +104,11 @@ def pose_errors(
     )
 
 
+def relative_size_error(size_pred: Tensor, size_gt: Tensor) -> Tensor:
+    """Per-instance relative size error ``mean over the 3 sides of |ŝ / s − 1|``, ``(...)``."""
+    return (size_pred / size_gt.to(size_pred).clamp_min(1e-9) - 1).abs().mean(-1)
+
+
 def thresholds_key(deg: float, cm: float) -> str:
     """The key of an accuracy threshold in results: ``5deg2cm``, ``10deg5cm``, ``5deg0.5cm``."""
 

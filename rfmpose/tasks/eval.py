@@ -35,7 +35,7 @@ import torch
 from rfmpose.categories import CATEGORIES
 from rfmpose.errors import UserError
 from rfmpose.fileio import json_safe, write_json, write_text
-from rfmpose.metrics.errors import pose_errors
+from rfmpose.metrics.errors import pose_errors, relative_size_error
 from rfmpose.metrics.nocs_map import NocsMAP
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
 from rfmpose.metrics.report import eval_tables
@@ -196,7 +196,7 @@ def evaluate(
 def size_errors(pred: torch.Tensor, gt: torch.Tensor, category: torch.Tensor) -> dict[str, Any]:
     """Mean relative size error ``mean_i |ŝ_i / s_i − 1|`` over the three sides, per category
     and averaged over the categories present (as the accuracies are)."""
-    rel = (pred / gt.clamp_min(1e-9) - 1).abs().mean(-1)
+    rel = relative_size_error(pred, gt)
     per = {name: float(rel[category == c].mean()) for c, name in enumerate(CATEGORIES)
            if bool((category == c).any())}
     return {"mean_rel_err": sum(per.values()) / len(per), "per_category_rel_err": per}

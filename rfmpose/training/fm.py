@@ -385,7 +385,10 @@ class FlowMatchingModule(L.LightningModule):
 
     def _log_size_error(self, out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> None:
         if "size" in out and batch.get("size") is not None:
-            rel = (out["size"] / batch["size"].to(out["size"]).clamp_min(1e-6) - 1).abs().mean()
+            from rfmpose.metrics.errors import relative_size_error
+
+            # over instances (rfmpose eval also reports the per-category average)
+            rel = relative_size_error(out["size"], batch["size"]).mean()
             self.log("val/size_rel_err", rel, batch_size=batch["points"].shape[0], sync_dist=True)
 
     def on_validation_epoch_end(self) -> None:
