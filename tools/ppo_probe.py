@@ -11,7 +11,8 @@ the numbers of one run are paired. One JSON line per update (rewards, KL, clip f
 per evaluation goes to ``--out`` and stdout.
 
 * ``--set KEY=VALUE``: a ``PPOModule`` setting (values parsed as JSON, else kept as strings).
-* ``--shuffle-advantages``: the control: GAE advantages permuted over the whole rollout, so the
+* ``--shuffle-advantages``: the control: GAE (or, with ``exploration=one_step``, group)
+  advantages permuted over the whole rollout, so the
   updates have the same sizes but carry no information about which actions were better.
 * ``--fixed-train N``: train on the same N training objects (no augmentation) every update and
   also evaluate on them, plus the median final errors of stochastic rollouts of those objects:
@@ -67,6 +68,13 @@ def main(argv: list[str] | None = None) -> int:
             return adv.flatten()[torch.randperm(adv.numel())].view_as(adv), ret
 
         ppo_mod.gae = shuffled
+        group_advantages = ppo_mod.group_advantages
+
+        def shuffled_groups(returns, group_size):
+            adv = group_advantages(returns, group_size)
+            return adv.flatten()[torch.randperm(adv.numel())].view_as(adv)
+
+        ppo_mod.group_advantages = shuffled_groups
     module = ppo_mod.PPOModule.from_fm_checkpoint(args.fm, **{k: _value(v) for k, v in settings.items()})
     augment = None if args.fixed_train else dict(enabled=True, rot_deg=15.0, scale_range=[0.8, 1.2],
                                                   jitter_std=0.002, jitter_clip=0.005)

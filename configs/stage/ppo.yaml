@@ -31,6 +31,8 @@ ppo:
   max_ratio: 100.0           # numerical guard: stop if a ratio exceeds this
   advantage: joint           # joint (the paper's) | per_head: A_rot drives the rotation block, A_trans the translation block
   reward_steps: every        # every (the paper's: each step's end-point estimate) | final (the last step only)
+  exploration: every_step     # every_step (the paper's: every action is noisy) | one_step: one noisy step per trajectory, group baseline
+  groups_per_object: 4       # one_step: groups (prior draw + noisy step) of rollouts_per_object trajectories per object
 trainer:
   val_check_interval: 0.25  # validate 4 times per epoch: points of the training curve
   log_every_n_steps: 1      # one CSV row per PPO update (tools/plot_ppo_curves.py)

@@ -44,6 +44,7 @@ from rfmpose.training.fm import FlowMatchingModule, _plain
 VALUE_TARGETS = ("return", "advantage")
 ADVANTAGES = ("joint", "per_head")
 REWARD_STEPS = ("every", "final")
+EXPLORATIONS = ("every_step", "one_step")
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -125,6 +126,21 @@ def gae(rewards: Tensor, values: Tensor, lam: float) -> tuple[Tensor, Tensor]:
     return adv, adv + values
 
 
+def group_advantages(returns: Tensor, group_size: int) -> Tensor:
+    """Returns minus the mean return of their group of ``group_size`` consecutive trajectories.
+
+    Args:
+        returns: ``(B, G·K')`` returns, the ``K'`` trajectories of one group adjacent.
+        group_size: ``K'``.
+
+    Returns:
+        ``(B, G·K')`` advantages; each group's sum to zero.
+    """
+    b, n = returns.shape
+    grouped = returns.view(b, n // group_size, group_size)
+    return (grouped - grouped.mean(-1, keepdim=True)).view(b, n)
+
+
 def explained_variance(pred: Tensor, target: Tensor) -> float:
     """``1 − Var(target − pred) / Var(target)`` (NaN when the target is constant)."""
     var = target.var()
@@ -171,6 +187,16 @@ class PPOModule(FlowMatchingModule):
             reaches the other's dimensions).
         reward_steps: ``every`` (the paper's: every step is rewarded for its end-point estimate)
             or ``final`` (only the last step, for the final pose; earlier steps get 0).
+        exploration: ``every_step`` (the paper's: every action of a rollout is drawn from
+            ``N(μ, σ² I)``) or ``one_step``: each group of ``rollouts_per_object`` trajectories
+            starts from one prior draw, follows the policy mean except at one random step where
+            each draws its action, and the actor learns from that step alone, with the group's
+            mean return from it as the baseline. The states are then those of the noise-free
+            path inference runs, and return differences within a group come from the one action
+            only.
+        groups_per_object: With ``one_step``: groups (prior draw and noisy step) per object and
+            update; the rollout has ``groups_per_object · rollouts_per_object`` trajectories
+            per object.
     """
 
     def __init__(
@@ -200,6 +226,8 @@ class PPOModule(FlowMatchingModule):
         max_ratio: float = 100.0,
         advantage: str = "joint",
         reward_steps: str = "every",
+        exploration: str = "every_step",
+        groups_per_object: int = 4,
     ) -> None:
         fm = dict(_plain(fm))
         # The policy is trained by PPO directly: no EMA copy in this stage.
@@ -212,6 +240,12 @@ class PPOModule(FlowMatchingModule):
             raise ValueError(f"reward_steps must be one of {REWARD_STEPS}, got {reward_steps!r}")
         if advantage not in ADVANTAGES:
             raise ValueError(f"advantage must be one of {ADVANTAGES}, got {advantage!r}")
+        if exploration not in EXPLORATIONS:
+            raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
+        if int(groups_per_object) < 1:
+            raise ValueError(f"groups_per_object must be >= 1, got {groups_per_object}")
+        if exploration == "one_step" and int(rollouts_per_object) < 2:
+            raise ValueError(f"exploration=one_step needs rollouts_per_object >= 2 (a group baseline), got {rollouts_per_object}")
         self.save_hyperparameters(
             {
                 **fm,
@@ -241,6 +275,8 @@ class PPOModule(FlowMatchingModule):
                 "max_ratio": max_ratio,
                 "advantage": advantage,
                 "reward_steps": reward_steps,
+                "exploration": exploration,
+                "groups_per_object": int(groups_per_object),
             }
         )
         self.automatic_optimization = False
@@ -325,6 +361,10 @@ class PPOModule(FlowMatchingModule):
     def rollout(self, batch: Mapping[str, Any], generator: torch.Generator | None = None) -> dict[str, Tensor]:
         """Sample ``rollouts_per_object`` stochastic trajectories per object of ``batch``.
 
+        With ``exploration=one_step`` the rollout has ``groups_per_object · K'`` trajectories
+        per object (the groups' trajectories adjacent) and also returns ``noisy_step (B, G·K')``,
+        the one step at which each drew its action.
+
         Returns a dict of per-step tensors shaped ``(B, K', H, ...)``: states ``x``, times
         ``t``, actions ``a``, log-probs ``logp`` (``(..., 2)``: rotation block, translation
         block; see :meth:`_log_probs`), reference means ``mu_ref``, rewards
@@ -334,18 +374,31 @@ class PPOModule(FlowMatchingModule):
         hp = self.hparams
         points = batch["points"]
         b, k, h, d = points.shape[0], int(hp.rollouts_per_object), int(hp.rollout_steps), self.pose.dim
+        one_step = hp.exploration == "one_step"
+        groups = int(hp.groups_per_object) if one_step else 1
         feature = self.net["encoder"](points)
         centroid = points.mean(1)
         cond = self.net["velocity"].condition(feature)
         ref_cond = self.reference["velocity"].condition(self.reference["encoder"](points)) if hp.anchor_coef > 0 else None
         critic_cond = self.critic.condition(feature)
         symmetric = self._symmetric_for(batch)
-        x = torch.randn(b, k, d, generator=generator, dtype=points.dtype).to(points.device)
+        if one_step:
+            # One prior draw and one noisy step per group; the group's K' trajectories share
+            # both, so they agree up to that step and differ by its action alone.
+            x = torch.randn(b, groups, d, generator=generator, dtype=points.dtype).to(points.device)
+            x = x.repeat_interleave(k, dim=1)
+            noisy_step = torch.randint(0, h, (b, groups), generator=generator).to(points.device)
+            noisy_step = noisy_step.repeat_interleave(k, dim=1)
+            k = groups * k
+        else:
+            x = torch.randn(b, k, d, generator=generator, dtype=points.dtype).to(points.device)
         xs, ts, acts, logps, mus_ref, rr, rt, vals = [], [], [], [], [], [], [], []
         for step in range(h):
             t_h = step / h
             mu = self.net["velocity"].velocity(x, t_h, cond)
             noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)
+            if one_step:
+                noise = noise * (noisy_step == step)[..., None].to(noise.dtype)
             a = mu + hp.sigma * noise
             xs.append(x)
             ts.append(torch.full((b, k), t_h, dtype=x.dtype, device=x.device))
@@ -380,6 +433,8 @@ class PPOModule(FlowMatchingModule):
         }
         if ref_cond is not None:
             out["mu_ref"] = torch.stack(mus_ref, 2)
+        if one_step:
+            out["noisy_step"] = noisy_step
         return out
 
     # -- the update ------------------------------------------------------------------------------
@@ -417,105 +472,82 @@ class PPOModule(FlowMatchingModule):
             tgt_rot, tgt_trans = adv_rot, adv_trans
 
         n = b * k * h
-        obj = torch.arange(b, device=roll["x"].device)[:, None, None].expand(b, k, h).reshape(n)
-        flat = {
+        device = roll["x"].device
+        obj = torch.arange(b, device=device)[:, None, None].expand(b, k, h).reshape(n)
+        critic_set = {
+            "obj": obj,
             "x": roll["x"].reshape(n, -1),
             "t": roll["t"].reshape(n),
-            "a": roll["a"].reshape(n, -1),
-            "logp": roll["logp"].reshape(n, 2),
-            "adv_rot": adv_rot.reshape(n),
-            "adv_trans": adv_trans.reshape(n),
             "tgt_rot": tgt_rot.reshape(n),
             "tgt_trans": tgt_trans.reshape(n),
         }
-        if "mu_ref" in roll:
-            flat["mu_ref"] = roll["mu_ref"].reshape(n, -1)
+        if hp.exploration == "one_step":
+            # The actor learns from the noisy step of each trajectory only; its advantage is the
+            # return from that step minus its group's mean (the group shares the state).
+            bi, ki, hi = torch.arange(b, device=device)[:, None], torch.arange(k, device=device)[None, :], roll["noisy_step"]
+            to_go = lambda r: r.flip(-1).cumsum(-1).flip(-1)[bi, ki, hi]  # noqa: E731
+            group = int(hp.rollouts_per_object)
+            actor_set = {
+                "obj": torch.arange(b, device=device)[:, None].expand(b, k).reshape(-1),
+                "x": roll["x"][bi, ki, hi].reshape(b * k, -1),
+                "t": roll["t"][bi, ki, hi].reshape(b * k),
+                "a": roll["a"][bi, ki, hi].reshape(b * k, -1),
+                "logp": roll["logp"][bi, ki, hi].reshape(b * k, 2),
+                "adv_rot": group_advantages(to_go(roll["r_rot"]), group).reshape(b * k),
+                "adv_trans": group_advantages(to_go(roll["r_trans"]), group).reshape(b * k),
+            }
+            if "mu_ref" in roll:
+                actor_set["mu_ref"] = roll["mu_ref"][bi, ki, hi].reshape(b * k, -1)
+        else:
+            actor_set = {
+                **critic_set,
+                "a": roll["a"].reshape(n, -1),
+                "logp": roll["logp"].reshape(n, 2),
+                "adv_rot": adv_rot.reshape(n),
+                "adv_trans": adv_trans.reshape(n),
+            }
+            if "mu_ref" in roll:
+                actor_set["mu_ref"] = roll["mu_ref"].reshape(n, -1)
         points = batch["points"]
         feature = roll["feature"]
         train_actor = int(self.updates) >= int(hp.critic_warmup_updates)
-        mb = max(1, min(int(hp.minibatch_size), n))
+        mb = max(1, int(hp.minibatch_size))
 
-        ratios, clip_fracs, kls, vlosses, plosses, anchors = [], [], [], [], [], []
+        log = {"ratios": [], "clip_fracs": [], "kls": [], "vlosses": [], "plosses": [], "anchors": []}
         stopped_early = False
-        for epoch in range(int(hp.ppo_epochs)):
-            perm = torch.randperm(n, device=flat["x"].device)
-            for start in range(0, n, mb):
-                idx = perm[start : start + mb]
-                o = obj[idx]
-                feat = self._features(points)[o] if hp.train_encoder else feature[o]
-                # critic
-                values = self.critic(flat["x"][idx], flat["t"][idx], self.critic.condition(feature[o]))
-                vloss = (values[:, 0] - flat["tgt_rot"][idx]).square().mean() + (
-                    values[:, 1] - flat["tgt_trans"][idx]
-                ).square().mean()
-                critic_opt.zero_grad(set_to_none=True)
-                self.manual_backward(hp.value_coef * vloss)
-                self._average_gradients(critic_opt)
-                self._clip(critic_opt, hp.critic_clip_grad_norm)
-                critic_opt.step()
-                vlosses.append(float(vloss.detach()))
-                if not train_actor:
-                    continue
-                # actor
-                mu = self.net["velocity"].velocity(flat["x"][idx], flat["t"][idx], self.net["velocity"].condition(feat))
-                log_ratio = self._log_probs(flat["a"][idx], mu) - flat["logp"][idx]  # (M, 2)
-                if hp.advantage == "joint":
-                    log_ratio = self._joint(log_ratio)[:, None]
-                    advs = [0.5 * (flat["adv_rot"][idx] + flat["adv_trans"][idx])]
-                else:
-                    advs = [flat["adv_rot"][idx], flat["adv_trans"][idx]]
-                ratio = log_ratio.exp()
-                # Same weights, same inputs on the first minibatch: a ratio other than 1 is a
-                # bug in the recomputation (tolerance: float32 rounding of differently batched
-                # matmuls, ~1e-6).
-                dev = float((ratio.detach() - 1).abs().max()) if epoch == 0 and start == 0 else 0.0
-                worst = float(log_ratio.detach().abs().max())
-                surrogate = 0.0
-                for j, adv in enumerate(advs):
-                    adv = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv * 0
-                    r = ratio[:, j]
-                    surrogate = surrogate + torch.min(r * adv, r.clamp(1 - hp.clip_range, 1 + hp.clip_range) * adv) / len(advs)
-                ploss = -surrogate.mean()
-                loss = ploss
-                if "mu_ref" in flat:
-                    anchor = (mu - flat["mu_ref"][idx]).square().mean()
-                    loss = loss + hp.anchor_coef * anchor
-                    anchors.append(float(anchor.detach()))
-                # Decided on every rank together, so that no rank raises while the others wait
-                # in the next gradient all-reduce.
-                not_one, exploded, nan_loss = self._any_rank([
-                    dev >= 1e-3,
-                    not math.isfinite(worst) or worst > math.log(hp.max_ratio),
-                    not bool(torch.isfinite(loss)),
-                ])
-                if not_one:
-                    raise AssertionError(f"PPO ratio on the first minibatch is not 1 (max |ratio − 1| = {dev:.3g})")
-                if exploded:
-                    raise FloatingPointError(
-                        f"PPO ratio exploded (ratios in [{float(ratio.min()):.3g}, {float(ratio.max()):.3g}], "
-                        f"allowed [1/{hp.max_ratio:g}, {hp.max_ratio:g}]); lower actor_lr or clip_range. "
-                        "No checkpoint was written for this update."
-                    )
-                if nan_loss:
-                    raise FloatingPointError("PPO loss is not finite; no checkpoint was written for this update")
-                actor_opt.zero_grad(set_to_none=True)
-                self.manual_backward(loss)
-                self._average_gradients(actor_opt)
-                self._clip(actor_opt, hp.actor_clip_grad_norm)
-                actor_opt.step()
-                with torch.no_grad():
-                    # the same on every rank, so that all ranks stop together
-                    # mean over the blocks, so that per_head and joint stop at the same KL
-                    approx_kl = self._all_ranks(((ratio - 1) - log_ratio).mean(-1).mean(), "mean")
-                ratios.append(ratio.detach())
-                clip_fracs.append(float(((ratio - 1).abs() > hp.clip_range).float().mean()))
-                kls.append(approx_kl)
-                plosses.append(float(ploss.detach()))
-                if hp.target_kl and approx_kl > hp.target_kl:
-                    stopped_early = True
+        if hp.exploration == "one_step":
+            # Critic and actor learn from different transitions: one pass each. The critic sees
+            # all H steps of every trajectory in as many steps as the actor takes per epoch.
+            n_actor = actor_set["x"].shape[0]
+            critic_mb = math.ceil(n / math.ceil(n_actor / mb))
+            for epoch in range(int(hp.ppo_epochs)):
+                perm = torch.randperm(n, device=device)
+                for start in range(0, n, critic_mb):
+                    self._critic_step(critic_opt, critic_set, perm[start : start + critic_mb], feature, log)
+            for epoch in range(int(hp.ppo_epochs) if train_actor else 0):
+                perm = torch.randperm(n_actor, device=device)
+                for start in range(0, n_actor, mb):
+                    first = epoch == 0 and start == 0
+                    if self._actor_step(actor_opt, actor_set, perm[start : start + mb], feature, points, first, log):
+                        stopped_early = True
+                        break
+                if stopped_early:
                     break
-            if stopped_early:
-                break
+        else:
+            for epoch in range(int(hp.ppo_epochs)):
+                perm = torch.randperm(n, device=device)
+                for start in range(0, n, mb):
+                    idx = perm[start : start + mb]
+                    self._critic_step(critic_opt, critic_set, idx, feature, log)
+                    if not train_actor:
+                        continue
+                    if self._actor_step(actor_opt, actor_set, idx, feature, points, epoch == 0 and start == 0, log):
+                        stopped_early = True
+                        break
+                if stopped_early:
+                    break
+        ratios, clip_fracs, kls = log["ratios"], log["clip_fracs"], log["kls"]
+        vlosses, plosses, anchors = log["vlosses"], log["plosses"], log["anchors"]
         self.updates += 1
 
         with torch.no_grad():
@@ -546,6 +578,81 @@ class PPOModule(FlowMatchingModule):
             if anchors:
                 stats["anchor"] = sum(anchors) / len(anchors)
         return stats
+
+    def _critic_step(self, critic_opt, data: Mapping[str, Tensor], idx: Tensor, feature: Tensor, log: dict) -> None:
+        """One critic gradient step on the transitions ``idx`` of ``data``."""
+        hp = self.hparams
+        o = data["obj"][idx]
+        values = self.critic(data["x"][idx], data["t"][idx], self.critic.condition(feature)[o])
+        vloss = (values[:, 0] - data["tgt_rot"][idx]).square().mean() + (values[:, 1] - data["tgt_trans"][idx]).square().mean()
+        critic_opt.zero_grad(set_to_none=True)
+        self.manual_backward(hp.value_coef * vloss)
+        self._average_gradients(critic_opt)
+        self._clip(critic_opt, hp.critic_clip_grad_norm)
+        critic_opt.step()
+        log["vlosses"].append(float(vloss.detach()))
+
+    def _actor_step(
+        self, actor_opt, data: Mapping[str, Tensor], idx: Tensor, feature: Tensor, points: Tensor, first: bool, log: dict
+    ) -> bool:
+        """One clipped-surrogate step on the transitions ``idx``; True when the KL stop trips."""
+        hp = self.hparams
+        o = data["obj"][idx]
+        feat = self._features(points)[o] if hp.train_encoder else feature[o]
+        mu = self.net["velocity"].velocity(data["x"][idx], data["t"][idx], self.net["velocity"].condition(feat))
+        log_ratio = self._log_probs(data["a"][idx], mu) - data["logp"][idx]  # (M, 2)
+        if hp.advantage == "joint":
+            log_ratio = self._joint(log_ratio)[:, None]
+            advs = [0.5 * (data["adv_rot"][idx] + data["adv_trans"][idx])]
+        else:
+            advs = [data["adv_rot"][idx], data["adv_trans"][idx]]
+        ratio = log_ratio.exp()
+        # Same weights, same inputs on the first minibatch: a ratio other than 1 is a bug in the
+        # recomputation (tolerance: float32 rounding of differently batched matmuls, ~1e-6).
+        dev = float((ratio.detach() - 1).abs().max()) if first else 0.0
+        worst = float(log_ratio.detach().abs().max())
+        surrogate = 0.0
+        for j, adv in enumerate(advs):
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv * 0
+            r = ratio[:, j]
+            surrogate = surrogate + torch.min(r * adv, r.clamp(1 - hp.clip_range, 1 + hp.clip_range) * adv) / len(advs)
+        ploss = -surrogate.mean()
+        loss = ploss
+        if "mu_ref" in data:
+            anchor = (mu - data["mu_ref"][idx]).square().mean()
+            loss = loss + hp.anchor_coef * anchor
+            log["anchors"].append(float(anchor.detach()))
+        # Decided on every rank together, so that no rank raises while the others wait in the
+        # next gradient all-reduce.
+        not_one, exploded, nan_loss = self._any_rank([
+            dev >= 1e-3,
+            not math.isfinite(worst) or worst > math.log(hp.max_ratio),
+            not bool(torch.isfinite(loss)),
+        ])
+        if not_one:
+            raise AssertionError(f"PPO ratio on the first minibatch is not 1 (max |ratio − 1| = {dev:.3g})")
+        if exploded:
+            raise FloatingPointError(
+                f"PPO ratio exploded (ratios in [{float(ratio.min()):.3g}, {float(ratio.max()):.3g}], "
+                f"allowed [1/{hp.max_ratio:g}, {hp.max_ratio:g}]); lower actor_lr or clip_range. "
+                "No checkpoint was written for this update."
+            )
+        if nan_loss:
+            raise FloatingPointError("PPO loss is not finite; no checkpoint was written for this update")
+        actor_opt.zero_grad(set_to_none=True)
+        self.manual_backward(loss)
+        self._average_gradients(actor_opt)
+        self._clip(actor_opt, hp.actor_clip_grad_norm)
+        actor_opt.step()
+        with torch.no_grad():
+            # the same on every rank, so that all ranks stop together; mean over the blocks, so
+            # that per_head and joint stop at the same KL
+            approx_kl = self._all_ranks(((ratio - 1) - log_ratio).mean(-1).mean(), "mean")
+        log["ratios"].append(ratio.detach())
+        log["clip_fracs"].append(float(((ratio - 1).abs() > hp.clip_range).float().mean()))
+        log["kls"].append(approx_kl)
+        log["plosses"].append(float(ploss.detach()))
+        return bool(hp.target_kl) and approx_kl > hp.target_kl
 
     def _log_probs(self, action: Tensor, mean: Tensor) -> Tensor:
         """Gaussian log-probabilities ``(..., 2)``: means over the rotation and translation blocks."""

@@ -8,7 +8,14 @@ import torch
 from rfmpose.categories import CATEGORIES
 from rfmpose.geometry import rotations as rot
 from rfmpose.training.fm import FlowMatchingModule
-from rfmpose.training.ppo import PPOModule, explained_variance, gae, gaussian_log_prob, step_rewards
+from rfmpose.training.ppo import (
+    PPOModule,
+    explained_variance,
+    gae,
+    gaussian_log_prob,
+    group_advantages,
+    step_rewards,
+)
 
 
 def test_gae_matches_a_hand_computed_example():
@@ -124,6 +131,55 @@ def test_update_mechanics_and_first_ratio_is_one(tmp_path):
     # the frozen reference did not move
     ref = PPOModule.from_fm_checkpoint(str(path)).reference
     assert all(torch.equal(a, b) for a, b in zip(ref.parameters(), ppo.reference.parameters()))
+
+
+def test_group_advantages_centre_each_group():
+    returns = torch.tensor([[1.0, 3.0, 10.0, 10.0], [0.0, 4.0, 2.0, 8.0]])
+    adv = group_advantages(returns, 2)
+    assert torch.allclose(adv, torch.tensor([[-1.0, 1.0, 0.0, 0.0], [-2.0, 2.0, -3.0, 3.0]]))
+
+
+def test_one_step_rollouts_share_their_group_path_up_to_the_one_noisy_step(tmp_path):
+    _, path = _tiny_fm(tmp_path)
+    k, g, h = 3, 2, 5
+    ppo = PPOModule.from_fm_checkpoint(str(path), exploration="one_step", rollouts_per_object=k,
+                                       groups_per_object=g, rollout_steps=h)
+    batch = _batch(["camera", "laptop"])
+    roll = ppo.rollout(batch, generator=torch.Generator().manual_seed(0))
+    assert roll["x"].shape == (2, g * k, h, ppo.pose.dim) and roll["noisy_step"].shape == (2, g * k)
+    cond = ppo.net["velocity"].condition(ppo.net["encoder"](batch["points"]))
+    for i in range(2):
+        for j in range(g):
+            members = slice(j * k, (j + 1) * k)
+            step = int(roll["noisy_step"][i, j * k])
+            assert (roll["noisy_step"][i, members] == step).all()
+            x = roll["x"][i, members]  # (K', H, D)
+            # identical states up to and including the noisy step, different after it
+            assert torch.equal(x[:, : step + 1], x[:1, : step + 1].expand(k, -1, -1))
+            if step + 1 < h:
+                assert not torch.allclose(x[0, step + 1], x[1, step + 1])
+            # the action is the policy mean at every other step
+            for s in range(h):
+                mu = ppo.net["velocity"].velocity(x[:, s], s / h, cond[i : i + 1])
+                noisy = not torch.allclose(roll["a"][i, members, s], mu, atol=1e-5)
+                assert noisy == (s == step)
+
+
+def test_one_step_update_trains_the_actor_on_the_noisy_steps(tmp_path):
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path), exploration="one_step", rollouts_per_object=4,
+                                       groups_per_object=2, rollout_steps=4, minibatch_size=8, ppo_epochs=2,
+                                       critic_warmup_updates=0, target_kl=0.0)
+    before = [p.detach().clone() for p in ppo.net["velocity"].parameters()]
+    critic_before = [p.detach().clone() for p in ppo.critic.parameters()]
+    stats = ppo.ppo_update(_batch(["camera", "laptop", "bowl"]))  # asserts ratio = 1 on the first minibatch
+    assert stats["actor_active"] == 1.0 and abs(stats["ratio_mean"] - 1) < 0.5
+    assert any(not torch.equal(a, b) for a, b in zip(before, ppo.net["velocity"].parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(critic_before, ppo.critic.parameters()))
+    with pytest.raises(ValueError, match="rollouts_per_object >= 2"):
+        PPOModule.from_fm_checkpoint(str(path), exploration="one_step", rollouts_per_object=1)
+    with pytest.raises(ValueError, match="exploration must be one of"):
+        PPOModule.from_fm_checkpoint(str(path), exploration="sometimes")
 
 
 def test_ratio_assertion_catches_a_mismatched_recomputation(tmp_path, monkeypatch):
