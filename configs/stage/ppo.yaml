@@ -11,14 +11,14 @@ ppo:
   rollout_steps: ${sampling.steps}  # H of the rollouts (the same H as at inference)
   rollouts_per_object: 8     # K' trajectories per object and update
   ppo_epochs: 5              # passes over each rollout
-  minibatch_size: 1024       # transitions per gradient step
+  minibatch_size: 256        # transitions per actor step (the paper's form ran 1024)
   clip_range: 0.1            # epsilon of the clipped surrogate (log-probs are means over dims)
   gae_lambda: 0.95           # GAE lambda, gamma = 1
   target_kl: 0.02            # approximate-KL early stop of an update (0: off)
   actor_lr: 1.0e-4
   critic_lr: 1.0e-3
-  critic_warmup_updates: 10  # updates in which only the critic learns
-  anchor_coef: 0.1           # penalty towards the frozen stage-1 policy's mean action
+  critic_warmup_updates: 10  # every_step only: updates in which only the critic learns
+  anchor_coef: 1.0           # penalty towards the frozen stage-1 policy's mean action (the paper's form ran 0.1)
   value_target: return       # return (A + V_old) | advantage (the paper's form)
   value_coef: 1.0
   tau_rot_deg: 5.0           # tau_R of the rotation reward
@@ -31,9 +31,14 @@ ppo:
   max_ratio: 100.0           # numerical guard: stop if a ratio exceeds this
   advantage: joint           # joint (the paper's) | per_head: A_rot drives the rotation block, A_trans the translation block
   reward_steps: every        # every (the paper's: each step's end-point estimate) | final (the last step only)
-  exploration: every_step     # every_step (the paper's: every action is noisy) | one_step: one noisy step per trajectory, group baseline
+  # one_step (default): each group of rollouts_per_object trajectories shares a prior draw and
+  # follows the policy mean except at one random step, where each draws its action; the actor
+  # learns from that step with the group's mean return as baseline (docs/results.md, "Why RL
+  # does not help here yet"). every_step: the paper's form, every action noisy, GAE advantages;
+  # run it with ppo.exploration=every_step ppo.minibatch_size=1024 ppo.anchor_coef=0.1.
+  exploration: one_step
   groups_per_object: 4       # one_step: groups (prior draw + noisy step) of rollouts_per_object trajectories per object
 trainer:
   val_check_interval: 0.25  # validate 4 times per epoch: points of the training curve
   log_every_n_steps: 1      # one CSV row per PPO update (tools/plot_ppo_curves.py)
-  max_epochs: 1             # 84 updates on the default world (~10 min on 2 CPU cores)
+  max_epochs: 1             # 84 updates on the default world (~5 min on 2 CPU cores)

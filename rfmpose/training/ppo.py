@@ -15,6 +15,13 @@ dimensions in float32, and the first minibatch of every update must give ratio =
 (asserted). At inference the policy mean runs deterministically and the critic, evaluated at
 ``s_{H−1}``, ranks the candidates before aggregation.
 
+Exploration (``exploration``): the paper's form (``every_step``) draws every action from the
+Gaussian, which trains the policy to correct noise that inference never has. The default
+(``one_step``) keeps the rollouts on the noise-free path: each group of ``rollouts_per_object``
+trajectories shares a prior draw and follows the policy mean except at one random step, where
+each draws its action; the actor learns from that step, with the group's mean return from it as
+the baseline. The critic still learns from every state, for ranking.
+
 One Lightning ``training_step`` is one PPO update on a batch of objects: a rollout of
 ``rollouts_per_object`` trajectories each, then ``ppo_epochs`` passes over its transitions in
 minibatches, with separate actor and critic optimisers (manual optimisation), gradient
@@ -168,7 +175,8 @@ class PPOModule(FlowMatchingModule):
         target_kl: Stop an update's epochs once the approximate KL exceeds this (0: never).
         actor_lr: Learning rate of the policy.
         critic_lr: Learning rate of the critic.
-        critic_warmup_updates: Updates in which only the critic learns.
+        critic_warmup_updates: Updates in which only the critic learns (``every_step`` only:
+            ``one_step`` advantages do not use the critic).
         anchor_coef: Weight of ``mean ‖μθ − μ_ref‖²`` towards the frozen stage-1 policy.
         value_target: ``return`` (``Â + V_old``, default) or ``advantage`` (the paper's form).
         value_coef: Weight of the value loss.
@@ -187,8 +195,8 @@ class PPOModule(FlowMatchingModule):
             reaches the other's dimensions).
         reward_steps: ``every`` (the paper's: every step is rewarded for its end-point estimate)
             or ``final`` (only the last step, for the final pose; earlier steps get 0).
-        exploration: ``every_step`` (the paper's: every action of a rollout is drawn from
-            ``N(μ, σ² I)``) or ``one_step``: each group of ``rollouts_per_object`` trajectories
+        exploration: ``one_step`` (default) or ``every_step`` (the paper's: every action of a
+            rollout is drawn from ``N(μ, σ² I)``, GAE advantages). ``one_step``: each group of ``rollouts_per_object`` trajectories
             starts from one prior draw, follows the policy mean except at one random step where
             each draws its action, and the actor learns from that step alone, with the group's
             mean return from it as the baseline. The states are then those of the noise-free
@@ -206,14 +214,14 @@ class PPOModule(FlowMatchingModule):
         rollout_steps: int = 20,
         rollouts_per_object: int = 8,
         ppo_epochs: int = 5,
-        minibatch_size: int = 1024,
+        minibatch_size: int = 256,
         clip_range: float = 0.1,
         gae_lambda: float = 0.95,
         target_kl: float = 0.02,
         actor_lr: float = 1e-4,
         critic_lr: float = 1e-3,
         critic_warmup_updates: int = 10,
-        anchor_coef: float = 0.1,
+        anchor_coef: float = 1.0,
         value_target: str = "return",
         value_coef: float = 1.0,
         tau_rot_deg: float = 5.0,
@@ -226,7 +234,7 @@ class PPOModule(FlowMatchingModule):
         max_ratio: float = 100.0,
         advantage: str = "joint",
         reward_steps: str = "every",
-        exploration: str = "every_step",
+        exploration: str = "one_step",
         groups_per_object: int = 4,
     ) -> None:
         fm = dict(_plain(fm))
@@ -510,7 +518,8 @@ class PPOModule(FlowMatchingModule):
                 actor_set["mu_ref"] = roll["mu_ref"].reshape(n, -1)
         points = batch["points"]
         feature = roll["feature"]
-        train_actor = int(self.updates) >= int(hp.critic_warmup_updates)
+        # The warm-up is for GAE's critic; one_step's advantages do not use it.
+        train_actor = hp.exploration == "one_step" or int(self.updates) >= int(hp.critic_warmup_updates)
         mb = max(1, int(hp.minibatch_size))
 
         log = {"ratios": [], "clip_fracs": [], "kls": [], "vlosses": [], "plosses": [], "anchors": []}

@@ -114,7 +114,7 @@ def test_rewards_use_the_symmetric_error_for_symmetric_objects(tmp_path):
 def test_update_mechanics_and_first_ratio_is_one(tmp_path):
     _, path = _tiny_fm(tmp_path)
     ppo = PPOModule.from_fm_checkpoint(
-        str(path), rollouts_per_object=3, rollout_steps=4, minibatch_size=16, ppo_epochs=2,
+        str(path), exploration="every_step", rollouts_per_object=3, rollout_steps=4, minibatch_size=16, ppo_epochs=2,
         critic_warmup_updates=1, target_kl=0.0,
     )
     batch = _batch(["camera", "laptop", "bowl", "mug"])
@@ -167,9 +167,10 @@ def test_one_step_rollouts_share_their_group_path_up_to_the_one_noisy_step(tmp_p
 
 def test_one_step_update_trains_the_actor_on_the_noisy_steps(tmp_path):
     _, path = _tiny_fm(tmp_path)
+    # the critic warm-up does not hold back one_step's actor: its advantages do not use the critic
     ppo = PPOModule.from_fm_checkpoint(str(path), exploration="one_step", rollouts_per_object=4,
                                        groups_per_object=2, rollout_steps=4, minibatch_size=8, ppo_epochs=2,
-                                       critic_warmup_updates=0, target_kl=0.0)
+                                       critic_warmup_updates=5, target_kl=0.0)
     before = [p.detach().clone() for p in ppo.net["velocity"].parameters()]
     critic_before = [p.detach().clone() for p in ppo.critic.parameters()]
     stats = ppo.ppo_update(_batch(["camera", "laptop", "bowl"]))  # asserts ratio = 1 on the first minibatch
@@ -182,9 +183,11 @@ def test_one_step_update_trains_the_actor_on_the_noisy_steps(tmp_path):
         PPOModule.from_fm_checkpoint(str(path), exploration="sometimes")
 
 
-def test_ratio_assertion_catches_a_mismatched_recomputation(tmp_path, monkeypatch):
+@pytest.mark.parametrize("exploration", ["one_step", "every_step"])
+def test_ratio_assertion_catches_a_mismatched_recomputation(tmp_path, monkeypatch, exploration):
     _, path = _tiny_fm(tmp_path)
-    ppo = PPOModule.from_fm_checkpoint(str(path), rollouts_per_object=2, rollout_steps=3, critic_warmup_updates=0)
+    ppo = PPOModule.from_fm_checkpoint(str(path), exploration=exploration, rollouts_per_object=2, rollout_steps=3,
+                                       critic_warmup_updates=0)
     original = ppo.rollout
 
     def shifted(batch, generator=None):
@@ -197,9 +200,10 @@ def test_ratio_assertion_catches_a_mismatched_recomputation(tmp_path, monkeypatc
         ppo.ppo_update(_batch(["camera", "laptop"]))
 
 
-def test_exploding_ratio_stops_with_a_clear_message(tmp_path, monkeypatch):
+@pytest.mark.parametrize("exploration", ["one_step", "every_step"])
+def test_exploding_ratio_stops_with_a_clear_message(tmp_path, monkeypatch, exploration):
     _, path = _tiny_fm(tmp_path)
-    ppo = PPOModule.from_fm_checkpoint(str(path), rollouts_per_object=2, rollout_steps=3, critic_warmup_updates=0,
+    ppo = PPOModule.from_fm_checkpoint(str(path), exploration=exploration, rollouts_per_object=2, rollout_steps=3, critic_warmup_updates=0,
                                        minibatch_size=2, max_ratio=1.5, ppo_epochs=3, target_kl=0.0,
                                        actor_lr=10.0, actor_clip_grad_norm=0.0)
     with pytest.raises(FloatingPointError, match="ratio exploded|not finite"):
