@@ -6,6 +6,7 @@ num_points: 512          # CPU default; the protocol's 1024 for comparisons with
 batch_size: 32
 num_workers: 0
 val_split: test          # shapes unseen in training
+test_split: test         # what `rfmpose eval` scores; test_seen: new views of the training shapes (world.seen_test_scenes > 0)
 cache_points: 2048       # points kept per crop in the crop cache
 min_points: 50           # fewer points: instance skipped (and counted)
 seed: 0
@@ -31,4 +32,5 @@ world:
   distractors: [1, 2]
   color: false           # also write shaded NNNN_color.png files
   noise: true
+  seen_test_scenes: 0    # scenes of a test_seen split: new scenes of the training shapes (0: none)
   overwrite: false

@@ -85,6 +85,8 @@ class SynthDataModule(_ObjectDataModule):
         augment: Augmentation options (``rfmpose.data.augment.Augment``), training only.
         world: Generator parameters (``rfmpose.data.synth.generate_world``).
         val_split: Split used for validation (the test split: shapes unseen in training).
+        test_split: Split that ``rfmpose eval`` scores (``test``; ``test_seen``, new views of
+            the training shapes, in a world generated with ``seen_test_scenes``).
         cache_points: Points kept per crop in the crop cache.
         min_points: Instances with fewer points are skipped (and counted).
         seed: Seed of evaluation point sampling.
@@ -93,11 +95,12 @@ class SynthDataModule(_ObjectDataModule):
     def __init__(self, root: str = "data_cache/synth/default", num_points: int = 512,
                  batch_size: int = 32, num_workers: int = 0, augment: dict | None = None,
                  world: dict | None = None, val_split: str = "test", cache_points: int = 2048,
-                 min_points: int = 50, seed: int = 0) -> None:
+                 min_points: int = 50, seed: int = 0, test_split: str = "test") -> None:
         super().__init__(num_points, batch_size, num_workers, augment, seed)
         self.root = Path(str(root))
         self.world = dict(_plain(world) or {})
         self.val_split, self.cache_points, self.min_points = val_split, int(cache_points), int(min_points)
+        self.test_split = test_split
 
     def prepare_data(self) -> None:
         if (self.root / "world.json").exists():
@@ -125,7 +128,7 @@ class SynthDataModule(_ObjectDataModule):
         if stage in (None, "fit", "validate") and self.val_set is None:
             self.val_set = self._split(self.val_split, False)
         if stage in (None, "test", "predict") and self.test_set is None:
-            self.test_set = self._split("test", False)
+            self.test_set = self._split(self.test_split, False)
 
 
 @register("datamodule", "nocs")

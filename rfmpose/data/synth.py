@@ -6,9 +6,12 @@
     root/obj_models/<model>.npz          vertices, triangles, part_ids of every shape (metres)
     root/{train,test}/scene_k/NNNN_{depth,mask,color}.png, NNNN_meta.txt, NNNN_label.pkl
     root/seq/scene_k/...                 tracking sequences: a smooth camera path, static scene
+    root/test_seen/scene_k/...           optional: new scenes of the train shapes
 
 Train scenes use train shapes only and test/sequence scenes test shapes only (disjoint
-instances). Everything is a function of the seed; the world is generated in a temporary folder
+instances). The optional ``test_seen`` split renders new scenes and views of the *train*
+shapes: evaluated against ``test``, it separates how well a model generalises to new views
+from how well it generalises to new shapes. Everything is a function of the seed; the world is generated in a temporary folder
 next to ``root`` and renamed at the end, so an interrupted run leaves no half world.
 """
 
@@ -36,7 +39,7 @@ from rfmpose.data.render import (
 from rfmpose.errors import UserError
 
 WORLD_VERSION = 1
-SPLIT_KEYS = {"train": 0, "test": 1, "seq": 2}
+SPLIT_KEYS = {"train": 0, "test": 1, "seq": 2, "test_seen": 3}
 
 
 def _range(x: Any) -> tuple[float, float]:
@@ -178,6 +181,7 @@ def generate_world(
     distractors: int | tuple[int, int] = (1, 2),
     color: bool = False,
     noise: bool = True,
+    seen_test_scenes: int = 0,
     overwrite: bool = False,
     progress: bool = True,
 ) -> Path:
@@ -198,6 +202,8 @@ def generate_world(
         distractors: Distractor boxes/cylinders per scene (number or range).
         color: Also write a shaded ``_color.png``.
         noise: Apply the depth sensor model.
+        seen_test_scenes: Scene folders in the ``test_seen`` split (new scenes of the train
+            shapes, ``test_frames_per_scene`` views each; 0: no such split).
         overwrite: Replace an existing world.
         progress: Show a tqdm bar.
     """
@@ -207,10 +213,10 @@ def generate_world(
                         "(data.world.overwrite=true on the command line)")
     for name, val in (("train_scenes", train_scenes), ("test_scenes", test_scenes),
                       ("seq_count", seq_count), ("train_shapes", train_shapes),
-                      ("test_shapes", test_shapes)):
+                      ("test_shapes", test_shapes), ("seen_test_scenes", seen_test_scenes)):
         if int(val) < 0:
             raise UserError(f"world parameter {name}={val}; expected a non-negative integer")
-    if (train_scenes and train_shapes < 1) or ((test_scenes or seq_count) and test_shapes < 1):
+    if ((train_scenes or seen_test_scenes) and train_shapes < 1) or ((test_scenes or seq_count) and test_shapes < 1):
         raise UserError("world needs at least one shape per category for each split it renders")
     opr = tuple(int(x) for x in _range(objects_per_scene))
     dr = tuple(int(x) for x in _range(distractors))
@@ -222,12 +228,15 @@ def generate_world(
                   test_frames_per_scene=int(test_frames_per_scene), train_shapes=int(train_shapes),
                   test_shapes=int(test_shapes), distractors=list(dr), color=bool(color),
                   noise=bool(noise))
+    if seen_test_scenes:  # only then, so that worlds without the split keep their world.json
+        params["seen_test_scenes"] = int(seen_test_scenes)
     shapes = {"train": make_shape_set(seed, "train", train_shapes),
               "test": make_shape_set(seed, "test", test_shapes)}
     jobs: list[tuple[str, int, int]] = []  # (split, scene index, frames)
     jobs += [("train", k, frames_per_scene) for k in range(1, train_scenes + 1)]
     jobs += [("test", k, test_frames_per_scene) for k in range(1, test_scenes + 1)]
     jobs += [("seq", k, seq_frames) for k in range(1, seq_count + 1)]
+    jobs += [("test_seen", k, test_frames_per_scene) for k in range(1, int(seen_test_scenes) + 1)]
     total = sum(j[2] for j in jobs)
 
     root.parent.mkdir(parents=True, exist_ok=True)
@@ -236,7 +245,7 @@ def generate_world(
         shutil.rmtree(tmp)
     tmp.mkdir()
     t0 = time.perf_counter()
-    counts = {"train": 0, "test": 0, "seq": 0}
+    counts = {"train": 0, "test": 0, "seq": 0, **({"test_seen": 0} if seen_test_scenes else {})}
     try:
         models = tmp / "obj_models"
         models.mkdir()
@@ -250,7 +259,7 @@ def generate_world(
                    disable=not progress or None, file=sys.stderr)
         for split, k, nframes in jobs:
             rng = np.random.default_rng([seed, SPLIT_KEYS[split], k])
-            pool = shapes["train" if split == "train" else "test"]
+            pool = shapes["train" if split in ("train", "test_seen") else "test"]
             scene = build_scene(rng, pool, opr, dr)
             folder = tmp / split / f"scene_{k}"
             folder.mkdir(parents=True)
@@ -263,7 +272,7 @@ def generate_world(
         info = {
             "version": WORLD_VERSION, "generator": "rfmpose.data.synth.generate_world",
             "params": params, "intrinsics": REAL_INTRINSICS.__dict__,
-            "frames": {s: sum(j[2] for j in jobs if j[0] == s) for s in SPLIT_KEYS},
+            "frames": {s: sum(j[2] for j in jobs if j[0] == s) for s in SPLIT_KEYS if s in counts},
             "labelled_instances": counts,
             "shapes": {name: {"category": m.category, "split": split, "scale": m.scale,
                               "nocs_size": m.nocs_size.tolist(), "params": m.params}

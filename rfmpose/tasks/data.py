@@ -28,10 +28,10 @@ def _container(x: Any) -> Any:
 
 
 def split_dirs(root: Path) -> list[Path]:
-    """Split folders under ``root``: a world's train/test/seq, or NOCS CAMERA/*, Real/*, or
+    """Split folders under ``root``: a world's train/test/test_seen/seq, or NOCS CAMERA/*, Real/*, or
     Omni6DPose SOPE/ROPE."""
     out = []
-    for sub in ("train", "test", "seq", "CAMERA/train", "CAMERA/val", "Real/train", "Real/test",
+    for sub in ("train", "test", "test_seen", "seq", "CAMERA/train", "CAMERA/val", "Real/train", "Real/test",
                 "SOPE", "ROPE"):
         if (root / sub).is_dir():
             out.append(root / sub)

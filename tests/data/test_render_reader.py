@@ -152,3 +152,30 @@ def test_existing_world_is_not_overwritten(tmp_path):
     (tmp_path / "w").mkdir()
     with pytest.raises(UserError, match="exists"):
         generate_world(tmp_path / "w", **WORLD)
+
+
+def test_seen_test_split_renders_new_views_of_the_train_shapes(tmp_path):
+    import json
+
+    from rfmpose.data.datamodules import SynthDataModule
+
+    plain = generate_world(tmp_path / "plain", seed=4, **WORLD)
+    seen = generate_world(tmp_path / "seen", seed=4, seen_test_scenes=2, **WORLD)
+
+    def models(root, split):
+        return {m for p in (root / split).glob("*/*_label.pkl") for m in pickle.loads(p.read_bytes())["model_list"]}
+
+    shapes = json.loads((seen / "world.json").read_text())["shapes"]
+    train_shapes = {name for name, m in shapes.items() if m["split"] == "train"}
+    assert models(seen, "test_seen") and models(seen, "test_seen") <= train_shapes
+    # the other splits are the same world, byte for byte
+    for f in sorted(p.relative_to(plain) for p in (plain / "train").rglob("*") if p.is_file()):
+        assert (plain / f).read_bytes() == (seen / f).read_bytes(), f
+    assert (seen / "test_seen" / "scene_1").is_dir() and not (plain / "test_seen").exists()
+    # a world without the split keeps its world.json keys
+    info = json.loads((plain / "world.json").read_text())
+    assert "seen_test_scenes" not in info["params"] and "test_seen" not in info["frames"]
+    assert json.loads((seen / "world.json").read_text())["frames"]["test_seen"] == 2
+    dm = SynthDataModule(root=str(seen), num_points=64, batch_size=2, test_split="test_seen", min_points=10)
+    dm.setup("test")
+    assert len(dm.test_set) > 0
