@@ -20,6 +20,7 @@ def rank_and_aggregate(
     rot_scores: Tensor | None = None,
     trans_scores: Tensor | None = None,
     batch: Mapping[str, Any] | None = None,
+    size: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """One pose per object from candidates ``(B, K, 3, 3)`` and ``(B, K, 3)``.
 
@@ -32,7 +33,9 @@ def rank_and_aggregate(
         keep_ratio: ρ.
         rot_scores: Critic values ``V_rot`` ``(B, K)``, higher is better (None without a critic).
         trans_scores: Critic values ``V_trans`` ``(B, K)``.
-        batch: The object samples (ground truth for the oracle ranker).
+        batch: The object samples (ground truth for the oracle ranker, ``points`` for
+            ``needs_geometry`` rankers).
+        size: Predicted box sides ``(B, 3)`` in metres (``needs_geometry`` rankers).
 
     Raises:
         UserError: If the ranker needs scores the model does not have, or ground truth the
@@ -55,6 +58,14 @@ def rank_and_aggregate(
             rotations, translations, rep(batch["R"]), rep(batch["t"]), rep(batch["category"]), rep(handle)
         )
         rot_scores, trans_scores = -rot_err.float(), -trans_err.float()
+    elif getattr(ranker, "needs_geometry", False):
+        if size is None:
+            raise UserError("the box_fit ranker needs the object size, and this model has no size head "
+                            "(train one with model.size_head=mlp, the stage=fm default)")
+        if batch is None or "points" not in batch:
+            raise UserError("the box_fit ranker needs the observed points in the batch")
+        points = torch.as_tensor(batch["points"]).to(rotations)
+        rot_scores, trans_scores = ranker.geometric_scores(rotations, translations, points, size.to(rotations))
     elif getattr(ranker, "needs_scores", False):
         if rot_scores is None or trans_scores is None:
             raise UserError(

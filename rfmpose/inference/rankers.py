@@ -53,10 +53,13 @@ class Ranker:
     Attributes:
         needs_scores: Whether the ranker reads the critic's values.
         needs_ground_truth: Whether it reads ground truth (evaluation-only oracles).
+        needs_geometry: Whether it scores candidates from the cloud and the predicted size
+            (:meth:`BoxFitRanker.geometric_scores`) instead of the critic.
     """
 
     needs_scores = False
     needs_ground_truth = False
+    needs_geometry = False
 
     def __call__(
         self,
@@ -80,6 +83,46 @@ class ValueRanker(Ranker):
         """Top-ρ masks of the two score tables."""
         if rot_scores is None or trans_scores is None:
             raise ValueError("the value ranker needs critic scores; this model has no critic")
+        keep = keep_count(rot_scores.shape[-1], keep_ratio)
+        return top_k_mask(rot_scores, keep), top_k_mask(trans_scores, keep)
+
+
+@register("ranker", "box_fit", aliases=("box",))
+class BoxFitRanker(Ranker):
+    """Keep the top ρ by how well the observed cloud fits each candidate's box.
+
+    A candidate ``(R, t)`` maps the cloud into its object frame, ``p_c = Rᵀ(p − t)``; its score
+    is minus the mean distance of those points outside the box of the predicted size, widened
+    by ``margin`` (a partial, noisy cloud and an imperfect size never fit exactly). The same
+    score ranks rotations and translations. Needs a model with a size head. Not in the paper:
+    the critic sees only the global point feature the flow saw and ranks no better than chance
+    here, while this check reads the points themselves (``docs/results.md``).
+
+    Args:
+        margin: Relative widening of the box sides (0.2: 20 %).
+    """
+
+    needs_geometry = True
+
+    def __init__(self, margin: float = 0.2) -> None:
+        if not margin >= 0:
+            raise ValueError(f"box_fit margin must be >= 0, got {margin}")
+        self.margin = float(margin)
+
+    def geometric_scores(self, rotations: Tensor, translations: Tensor, points: Tensor, size: Tensor) -> tuple[Tensor, Tensor]:
+        """Scores ``(B, K)`` (higher is better) of candidates ``(B, K, 3, 3)``, ``(B, K, 3)`` for
+        clouds ``points (B, N, 3)`` and box sides ``size (B, 3)``, all in metres; returned for
+        rotation and translation alike."""
+        local = torch.einsum("bkji,bknj->bkni", rotations, points[:, None] - translations[:, :, None])
+        half = size[:, None, None] * (0.5 * (1.0 + self.margin))
+        outside = (local.abs() - half).clamp(min=0).norm(dim=-1)
+        score = -outside.mean(-1)
+        return score, score
+
+    def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
+        """Top-ρ masks of the two score tables (from :meth:`geometric_scores`)."""
+        if rot_scores is None or trans_scores is None:
+            raise ValueError("the box_fit ranker needs scores from geometric_scores")
         keep = keep_count(rot_scores.shape[-1], keep_ratio)
         return top_k_mask(rot_scores, keep), top_k_mask(trans_scores, keep)
 

@@ -186,7 +186,7 @@ class TrackingModule(L.LightningModule):
             values = model.critic(out["path"][-2], t, model.critic.condition(feature))
             rot_scores, trans_scores = values[..., 0], values[..., 1]
         R, t = rank_and_aggregate(out["R"], out["t"], self.ranker, self.aggregator,
-                                  float(s.keep_ratio), rot_scores, trans_scores, batch=batch)
+                                  float(s.keep_ratio), rot_scores, trans_scores, batch=batch, size=out.get("size"))
         return R, t, out.get("size")
 
     @torch.no_grad()

@@ -507,7 +507,7 @@ class FlowMatchingModule(L.LightningModule):
         rho = float(self.hparams.keep_ratio if keep_ratio is None else keep_ratio)
         cands = self.sample_candidates(points, num_candidates, steps, generator=generator)
         rot_c, trans_c = cands["R"], cands["t"]
-        rotation, translation = rank_and_aggregate(rot_c, trans_c, rank, agg, rho, batch=batch)
+        rotation, translation = rank_and_aggregate(rot_c, trans_c, rank, agg, rho, batch=batch, size=cands.get("size"))
         out = {"R": rotation, "t": translation}
         if "size" in cands:
             out["size"] = cands["size"]

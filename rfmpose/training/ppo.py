@@ -826,7 +826,7 @@ class PPOModule(FlowMatchingModule):
         rho = float(self.hparams.keep_ratio if keep_ratio is None else keep_ratio)
         cands = self.sample_with_values(points, num_candidates, steps, generator=generator)
         rotation, translation = rank_and_aggregate(
-            cands["R"], cands["t"], rank, agg, rho, cands["v_rot"], cands["v_trans"], batch
+            cands["R"], cands["t"], rank, agg, rho, cands["v_rot"], cands["v_trans"], batch, size=cands.get("size")
         )
         out = {"R": rotation, "t": translation}
         if "size" in cands:
