@@ -858,3 +858,9 @@ class PPOModule(FlowMatchingModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Mark the checkpoint as an rfmpose stage-2 checkpoint."""
         checkpoint["rfmpose"] = {"stage": "ppo", "version": rfmpose.__version__}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Checkpoints from before one-step exploration (no ``exploration`` hyper-parameter)
+        were trained, and resume, with ``every_step``."""
+        if "exploration" not in (checkpoint.get("hyper_parameters") or {}):
+            self.hparams.exploration = "every_step"

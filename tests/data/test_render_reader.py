@@ -169,7 +169,8 @@ def test_seen_test_split_renders_new_views_of_the_train_shapes(tmp_path):
     train_shapes = {name for name, m in shapes.items() if m["split"] == "train"}
     assert models(seen, "test_seen") and models(seen, "test_seen") <= train_shapes
     # the other splits are the same world, byte for byte
-    for f in sorted(p.relative_to(plain) for p in (plain / "train").rglob("*") if p.is_file()):
+    for f in sorted(p.relative_to(plain) for split in ("train", "test", "obj_models")
+                    for p in (plain / split).rglob("*") if p.is_file()):
         assert (plain / f).read_bytes() == (seen / f).read_bytes(), f
     assert (seen / "test_seen" / "scene_1").is_dir() and not (plain / "test_seen").exists()
     # a world without the split keeps its world.json keys

@@ -171,16 +171,45 @@ def test_one_step_update_trains_the_actor_on_the_noisy_steps(tmp_path):
     ppo = PPOModule.from_fm_checkpoint(str(path), exploration="one_step", rollouts_per_object=4,
                                        groups_per_object=2, rollout_steps=4, minibatch_size=8, ppo_epochs=2,
                                        critic_warmup_updates=5, target_kl=0.0)
+    seen = []
+    original = ppo._actor_step
+
+    def recording(opt, data, *args, **kwargs):
+        seen.append(data)
+        return original(opt, data, *args, **kwargs)
+
+    ppo._actor_step = recording
     before = [p.detach().clone() for p in ppo.net["velocity"].parameters()]
     critic_before = [p.detach().clone() for p in ppo.critic.parameters()]
     stats = ppo.ppo_update(_batch(["camera", "laptop", "bowl"]))  # asserts ratio = 1 on the first minibatch
     assert stats["actor_active"] == 1.0 and abs(stats["ratio_mean"] - 1) < 0.5
     assert any(not torch.equal(a, b) for a, b in zip(before, ppo.net["velocity"].parameters()))
     assert any(not torch.equal(a, b) for a, b in zip(critic_before, ppo.critic.parameters()))
+    # the actor learned from the noisy steps only: one per trajectory, each action off the
+    # (stage-1) policy mean at its state, with group-centred advantages
+    data = seen[0]
+    assert data["x"].shape[0] == 3 * 2 * 4
+    with torch.no_grad():
+        ref = ppo.reference
+        mu = ref["velocity"].velocity(data["x"], data["t"], ref["velocity"].condition(ref["encoder"](_batch(["camera", "laptop", "bowl"])["points"]))[data["obj"]])
+    assert ((data["a"] - mu).abs().amax(-1) > 1e-3).all()
+    assert torch.allclose(data["adv_rot"].view(3, 2, 4).sum(-1), torch.zeros(3, 2), atol=1e-5)
     with pytest.raises(ValueError, match="rollouts_per_object >= 2"):
         PPOModule.from_fm_checkpoint(str(path), exploration="one_step", rollouts_per_object=1)
     with pytest.raises(ValueError, match="exploration must be one of"):
         PPOModule.from_fm_checkpoint(str(path), exploration="sometimes")
+
+
+def test_checkpoints_from_before_one_step_exploration_load_as_every_step(tmp_path):
+    import lightning
+
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path), exploration="every_step", rollouts_per_object=2)
+    hp = {k: v for k, v in dict(ppo.hparams).items() if k not in ("exploration", "groups_per_object")}
+    old = tmp_path / "old_ppo.ckpt"
+    torch.save({"hyper_parameters": hp, "state_dict": ppo.state_dict(), "rfmpose": {"stage": "ppo"},
+                "pytorch-lightning_version": lightning.__version__}, old)
+    assert PPOModule.load_from_checkpoint(str(old), weights_only=False).hparams.exploration == "every_step"
 
 
 @pytest.mark.parametrize("exploration", ["one_step", "every_step"])
