@@ -38,6 +38,12 @@ def top_k_mask(scores: Tensor, keep: int) -> Tensor:
     return torch.zeros_like(scores, dtype=torch.float32).scatter_(-1, idx, 1.0)
 
 
+def _top_ratio_masks(rot_scores: Tensor, trans_scores: Tensor, keep_ratio: float) -> tuple[Tensor, Tensor]:
+    """Masks of the top ρ of each score table, independently."""
+    keep = keep_count(rot_scores.shape[-1], keep_ratio)
+    return top_k_mask(rot_scores, keep), top_k_mask(trans_scores, keep)
+
+
 def _shape(rot_scores, trans_scores, num_candidates, batch_size) -> tuple[tuple[int, int], torch.device]:
     ref = rot_scores if rot_scores is not None else trans_scores
     if ref is not None:
@@ -83,8 +89,7 @@ class ValueRanker(Ranker):
         """Top-ρ masks of the two score tables."""
         if rot_scores is None or trans_scores is None:
             raise ValueError("the value ranker needs critic scores; this model has no critic")
-        keep = keep_count(rot_scores.shape[-1], keep_ratio)
-        return top_k_mask(rot_scores, keep), top_k_mask(trans_scores, keep)
+        return _top_ratio_masks(rot_scores, trans_scores, keep_ratio)
 
 
 @register("ranker", "box_fit", aliases=("box",))
@@ -123,8 +128,7 @@ class BoxFitRanker(Ranker):
         """Top-ρ masks of the two score tables (from :meth:`geometric_scores`)."""
         if rot_scores is None or trans_scores is None:
             raise ValueError("the box_fit ranker needs scores from geometric_scores")
-        keep = keep_count(rot_scores.shape[-1], keep_ratio)
-        return top_k_mask(rot_scores, keep), top_k_mask(trans_scores, keep)
+        return _top_ratio_masks(rot_scores, trans_scores, keep_ratio)
 
 
 @register("ranker", "none", aliases=("all", "mean"))
