@@ -412,7 +412,13 @@ class PPOModule(FlowMatchingModule):
             ts.append(torch.full((b, k), t_h, dtype=x.dtype, device=x.device))
             acts.append(a)
             logps.append(self._log_probs(a, mu))
-            if ref_cond is not None:
+            if ref_cond is not None and one_step:
+                # the anchor only needs the reference mean where the actor learns: the noisy step
+                mu_ref, rows = torch.zeros_like(mu), (noisy_step == step).nonzero(as_tuple=True)
+                if rows[0].numel():
+                    mu_ref[rows] = self.reference["velocity"].velocity(x[rows], t_h, ref_cond[rows[0]])
+                mus_ref.append(mu_ref)
+            elif ref_cond is not None:
                 mus_ref.append(self.reference["velocity"].velocity(x, t_h, ref_cond))
             vals.append(self.critic(x, ts[-1], critic_cond))
             x_next = x + a / h

@@ -193,6 +193,7 @@ def test_one_step_update_trains_the_actor_on_the_noisy_steps(tmp_path):
         ref = ppo.reference
         mu = ref["velocity"].velocity(data["x"], data["t"], ref["velocity"].condition(ref["encoder"](_batch(["camera", "laptop", "bowl"])["points"]))[data["obj"]])
     assert ((data["a"] - mu).abs().amax(-1) > 1e-3).all()
+    assert torch.allclose(data["mu_ref"], mu, atol=1e-5)  # the anchor's target at those states
     assert torch.allclose(data["adv_rot"].view(3, 2, 4).sum(-1), torch.zeros(3, 2), atol=1e-5)
     with pytest.raises(ValueError, match="rollouts_per_object >= 2"):
         PPOModule.from_fm_checkpoint(str(path), exploration="one_step", rollouts_per_object=1)
