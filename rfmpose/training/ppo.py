@@ -240,16 +240,12 @@ class PPOModule(FlowMatchingModule):
         fm = dict(_plain(fm))
         # The policy is trained by PPO directly: no EMA copy in this stage.
         super().__init__(**{**fm, "ema_decay": 0.0})
-        if value_target not in VALUE_TARGETS:
-            raise ValueError(f"value_target must be one of {VALUE_TARGETS}, got {value_target!r}")
+        for name, value, choices in (("value_target", value_target, VALUE_TARGETS), ("reward_steps", reward_steps, REWARD_STEPS),
+                                     ("advantage", advantage, ADVANTAGES), ("exploration", exploration, EXPLORATIONS)):
+            if value not in choices:
+                raise ValueError(f"{name} must be one of {choices}, got {value!r}")
         if sigma <= 0:
             raise ValueError(f"sigma must be > 0, got {sigma}")
-        if reward_steps not in REWARD_STEPS:
-            raise ValueError(f"reward_steps must be one of {REWARD_STEPS}, got {reward_steps!r}")
-        if advantage not in ADVANTAGES:
-            raise ValueError(f"advantage must be one of {ADVANTAGES}, got {advantage!r}")
-        if exploration not in EXPLORATIONS:
-            raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
         if int(groups_per_object) < 1:
             raise ValueError(f"groups_per_object must be >= 1, got {groups_per_object}")
         if exploration == "one_step" and int(rollouts_per_object) < 2:
