@@ -84,8 +84,11 @@ def rot6d_to_matrix(x: Tensor) -> Tensor:
     a = torch.where(a.norm(dim=-1, keepdim=True) <= _EPS, eye[0].expand_as(a), a)
     a_hat = a / a.norm(dim=-1, keepdim=True).clamp_min(_EPS)
     b_perp = b - (a_hat * b).sum(-1, keepdim=True) * a_hat
+    # Projected twice: for b nearly parallel to a, one projection in float32 leaves a component
+    # along a of ~1e-7·|b|/|b_perp|, which the normalisation turns into a visibly skewed frame.
+    b_perp = b_perp - (a_hat * b_perp).sum(-1, keepdim=True) * a_hat
     least_aligned = eye[a_hat.detach().abs().argmin(dim=-1)]
-    b = torch.where(b_perp.norm(dim=-1, keepdim=True) <= _EPS, least_aligned, b)
+    b = torch.where(b_perp.norm(dim=-1, keepdim=True) <= _EPS, least_aligned, b_perp)
     cols = torch.stack([a, b], dim=-1)
     return roma.special_gramschmidt(cols, epsilon=_EPS)
 

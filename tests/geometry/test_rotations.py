@@ -171,3 +171,12 @@ def test_perturbation_has_the_requested_spread():
 def test_cuda_same_as_cpu():
     R = _rotations(0, 8)
     assert torch.allclose(rot.average_rotations(R[None].cuda()).cpu(), rot.average_rotations(R[None]))
+
+
+def test_rot6d_of_nearly_parallel_columns_is_still_orthonormal_in_float32():
+    """The falsifying example hypothesis found: the second column almost along the first."""
+    x = torch.tensor([[1.5620e-03, 2.4794e-03, 8.1451e+00, 8.7600e-06, 2.2921e-06, 8.4469e-03]])
+    R = rot.rot6d_to_matrix(x)
+    err = (R[0].T.double() @ R[0].double() - torch.eye(3, dtype=torch.float64)).abs().max()
+    assert err < 1e-5, f"orthonormality error {err:.2e}"
+    assert torch.allclose(R[0, :, 0], x[0, :3] / x[0, :3].norm(), atol=1e-6)
