@@ -5,8 +5,15 @@ from __future__ import annotations
 import os
 
 import pytest
+from hypothesis import settings
 
 from rfmpose.testing.fixtures import make_tiny_world
+
+# Property tests draw the same examples on every run, so that CI cannot go red on an example it
+# drew by chance; HYPOTHESIS_PROFILE=explore searches new examples (run it when changing geometry).
+settings.register_profile("ci", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 @pytest.fixture(scope="session", autouse=True)
