@@ -14,6 +14,9 @@ per evaluation goes to ``--out`` and stdout.
 * ``--shuffle-advantages``: the control: GAE (or, with ``exploration=one_step``, group)
   advantages permuted over the whole rollout, so the
   updates have the same sizes but carry no information about which actions were better.
+* ``--zero-advantages``: the other control: every advantage 0, so the actor follows only its
+  penalties (the anchor and, with ``fm_coef``, the flow-matching loss): what stage 2 does
+  without its reinforcement-learning signal.
 * ``--fixed-train N``: train on the same N training objects (no augmentation) every update and
   also evaluate on them, plus the median final errors of stochastic rollouts of those objects:
   does PPO improve the stochastic policy, the deterministic mean, or neither?
@@ -53,7 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val", type=int, default=448, help="test objects evaluated (multiple of 32)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--shuffle-advantages", action="store_true")
+    ap.add_argument("--zero-advantages", action="store_true")
     ap.add_argument("--fixed-train", type=int, default=0, metavar="N")
+    ap.add_argument("--batch-size", type=int, default=32, help="training objects per update")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
 
@@ -75,6 +80,12 @@ def main(argv: list[str] | None = None) -> int:
             return adv.flatten()[torch.randperm(adv.numel())].view_as(adv)
 
         ppo_mod.group_advantages = shuffled_groups
+    if args.shuffle_advantages and args.zero_advantages:
+        ap.error("--shuffle-advantages and --zero-advantages exclude each other")
+    if args.zero_advantages:
+        gae = ppo_mod.gae
+        ppo_mod.gae = lambda rewards, values, lam: (lambda adv, ret: (adv * 0, ret))(*gae(rewards, values, lam))
+        ppo_mod.group_advantages = lambda returns, group_size: returns * 0
     module = ppo_mod.PPOModule.from_fm_checkpoint(args.fm, **{k: _value(v) for k, v in settings.items()})
     augment = None if args.fixed_train else dict(enabled=True, rot_deg=15.0, scale_range=[0.8, 1.2],
                                                   jitter_std=0.002, jitter_clip=0.005)
@@ -82,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     dm.setup("fit")
     val = [b for _, b in zip(range(args.val // 32), dm.val_dataloader())]
     fixed = [b for _, b in zip(range(max(1, args.fixed_train // 32)), dm.train_dataloader())] if args.fixed_train else []
+    dm.batch_size = args.batch_size
 
     def accuracy(batches, ranker):
         acc, g = PoseAccuracy(), torch.Generator().manual_seed(1)
@@ -105,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         return rec
 
     keys = ("reward_rot", "reward_trans", "final_rot_err_deg", "final_trans_err_cm",
-            "explained_var_rot", "explained_var_trans", "approx_kl", "clip_frac")
+            "explained_var_rot", "explained_var_trans", "approx_kl", "clip_frac", "fm_loss", "anchor")
     with open(args.out, "w", encoding="utf-8") as log:
         def emit(rec):
             line = json.dumps(rec)

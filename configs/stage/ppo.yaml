@@ -38,6 +38,8 @@ ppo:
   # run it with ppo.exploration=every_step ppo.minibatch_size=1024 ppo.anchor_coef=0.1.
   exploration: one_step
   groups_per_object: 4       # one_step: groups (prior draw + noisy step) of rollouts_per_object trajectories per object
+  policy_ema_decay: 0.0      # per update: inference runs this moving average of the policy (0: the policy itself)
+  fm_coef: 0.0               # weight of the stage-1 flow-matching loss added to every actor step (0: off)
 trainer:
   val_check_interval: 0.25  # validate 4 times per epoch: points of the training curve
   log_every_n_steps: 1      # one CSV row per PPO update (tools/plot_ppo_curves.py)

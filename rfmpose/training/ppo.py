@@ -46,12 +46,14 @@ from rfmpose.inference.pipeline import rank_and_aggregate
 from rfmpose.metrics.errors import symmetric_mask
 from rfmpose.models.velocity import GaussianFourierProjection
 from rfmpose.registry import build
-from rfmpose.training.fm import FlowMatchingModule, _plain
+from rfmpose.training.fm import FlowMatchingModule, _plain, cfm_loss, sample_times
 
 VALUE_TARGETS = ("return", "advantage")
 ADVANTAGES = ("joint", "per_head")
 REWARD_STEPS = ("every", "final")
 EXPLORATIONS = ("every_step", "one_step")
+ACTOR_OPTIMIZERS = ("adam", "sgd")
+ACTOR_RETURNS = ("sample", "aggregate")
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -205,6 +207,21 @@ class PPOModule(FlowMatchingModule):
         groups_per_object: With ``one_step``: groups (prior draw and noisy step) per object and
             update; the rollout has ``groups_per_object · rollouts_per_object`` trajectories
             per object.
+        actor_optimizer: ``adam`` (default) or ``sgd`` (plain gradient steps of ``actor_lr`` times
+            the gradient: Adam's per-weight scaling turns the noise of weakly determined weights
+            into full-size steps, see docs/results.md).
+        actor_return: With ``one_step``: what the actor's advantages measure. ``sample`` (the
+            paper's) is the trajectory's own return from its noisy step; ``aggregate`` is the
+            reward of the chordal mean of its final pose with the other groups' mean final poses,
+            so the actor learns how its candidate moves the averaged estimate that inference
+            outputs rather than the candidate alone.
+        fm_coef: Weight of the stage-1 flow-matching loss on the update's objects, added to
+            every actor step (0: off). Like InstructGPT's "PPO-ptx", it keeps training the flow
+            on the data while PPO shapes its samples.
+        policy_ema_decay: Decay, per update, of an exponential moving average of the policy
+            that inference, validation and tracking use (0: they use the policy itself).
+            Rollouts always use the policy. The average keeps what successive updates agree
+            on and damps their noise, as the EMA of stage 1 does.
     """
 
     def __init__(
@@ -236,18 +253,30 @@ class PPOModule(FlowMatchingModule):
         reward_steps: str = "every",
         exploration: str = "one_step",
         groups_per_object: int = 4,
+        fm_coef: float = 0.0,
+        policy_ema_decay: float = 0.0,
+        actor_optimizer: str = "adam",
+        actor_return: str = "sample",
     ) -> None:
         fm = dict(_plain(fm))
         # The policy is trained by PPO directly: no EMA copy in this stage.
         super().__init__(**{**fm, "ema_decay": 0.0})
         for name, value, choices in (("value_target", value_target, VALUE_TARGETS), ("reward_steps", reward_steps, REWARD_STEPS),
-                                     ("advantage", advantage, ADVANTAGES), ("exploration", exploration, EXPLORATIONS)):
+                                     ("advantage", advantage, ADVANTAGES), ("exploration", exploration, EXPLORATIONS),
+                                     ("actor_optimizer", actor_optimizer, ACTOR_OPTIMIZERS),
+                                     ("actor_return", actor_return, ACTOR_RETURNS)):
             if value not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {value!r}")
         if sigma <= 0:
             raise ValueError(f"sigma must be > 0, got {sigma}")
+        if not 0.0 <= policy_ema_decay < 1.0:
+            raise ValueError(f"policy_ema_decay must be in [0, 1), got {policy_ema_decay}")
+        if not fm_coef >= 0:
+            raise ValueError(f"fm_coef must be >= 0, got {fm_coef}")
         if int(groups_per_object) < 1:
             raise ValueError(f"groups_per_object must be >= 1, got {groups_per_object}")
+        if actor_return == "aggregate" and exploration != "one_step":
+            raise ValueError("actor_return=aggregate needs exploration=one_step (its groups are the candidates)")
         if exploration == "one_step" and int(rollouts_per_object) < 2:
             raise ValueError(f"exploration=one_step needs rollouts_per_object >= 2 (a group baseline), got {rollouts_per_object}")
         self.save_hyperparameters(
@@ -281,6 +310,10 @@ class PPOModule(FlowMatchingModule):
                 "reward_steps": reward_steps,
                 "exploration": exploration,
                 "groups_per_object": int(groups_per_object),
+                "fm_coef": float(fm_coef),
+                "policy_ema_decay": float(policy_ema_decay),
+                "actor_optimizer": actor_optimizer,
+                "actor_return": actor_return,
             }
         )
         self.automatic_optimization = False
@@ -289,6 +322,8 @@ class PPOModule(FlowMatchingModule):
         self.critic = Critic(feature_dim, self.pose.dim, hidden_dim=critic_hidden_dim)
         # The frozen stage-1 policy: the anchor of the optional penalty.
         self.reference = copy.deepcopy(self.net).requires_grad_(False)
+        # What inference runs: the policy, or its moving average.
+        self.policy_ema = copy.deepcopy(self.net).requires_grad_(False) if policy_ema_decay > 0 else None
         self.register_buffer("updates", torch.zeros((), dtype=torch.long))
         self._euler = build("integrator", "euler")
 
@@ -320,6 +355,8 @@ class PPOModule(FlowMatchingModule):
             first = str(exc).strip().splitlines()[0]
             raise UserError(f"init_from={path}: its weights do not fit its own hyper-parameters ({first})") from None
         module.reference.load_state_dict(weights)
+        if module.policy_ema is not None:
+            module.policy_ema.load_state_dict(weights)
         return module
 
     @classmethod
@@ -445,16 +482,42 @@ class PPOModule(FlowMatchingModule):
             out["mu_ref"] = torch.stack(mus_ref, 2)
         if one_step:
             out["noisy_step"] = noisy_step
+            if hp.actor_return == "aggregate":
+                out["agg_r_rot"], out["agg_r_trans"] = self._aggregate_rewards(x, centroid, batch, symmetric, groups)
         return out
+
+    def _aggregate_rewards(self, x: Tensor, centroid: Tensor, batch: Mapping[str, Any], symmetric: Tensor,
+                           groups: int) -> tuple[Tensor, Tensor]:
+        """Rewards ``(B, G·K')`` of each trajectory's final pose averaged with the other groups'.
+
+        A group's stand-in candidate is the chordal mean of its ``K'`` final poses; trajectory
+        ``i`` of group ``g`` is scored by the projected mean of its own rotation and the other
+        ``G − 1`` groups' mean rotation matrices (translations likewise), the estimate that
+        ``aggregator=mean`` would output from ``G`` candidates with ``i`` as group ``g``'s.
+        """
+        hp = self.hparams
+        b, n = x.shape[:2]
+        R, t = self.pose.decode(x, centroid[:, None])  # (B, n, 3, 3), (B, n, 3)
+        k = n // groups
+        group_R = R.view(b, groups, k, 3, 3).mean(2)
+        group_t = t.view(b, groups, k, 3).mean(2)
+        others_R = (group_R.sum(1, keepdim=True) - group_R).repeat_interleave(k, dim=1)  # (B, n, 3, 3)
+        others_t = (group_t.sum(1, keepdim=True) - group_t).repeat_interleave(k, dim=1)
+        mean_R = rot.project_to_so3((others_R + R) / groups)
+        mean_t = (others_t + t) / groups
+        rot_err = torch.rad2deg(rot.rotation_error(mean_R, batch["R"][:, None].expand(-1, n, 3, 3), symmetric[:, None].expand(-1, n)))
+        trans_err = (mean_t - batch["t"][:, None]).norm(dim=-1) * 100.0
+        return step_rewards(rot_err, trans_err, hp.tau_rot_deg, hp.tau_trans_cm, hp.reward_bonus)
 
     # -- the update ------------------------------------------------------------------------------
     def configure_optimizers(self):
-        """Separate Adam optimisers for the actor (policy) and the critic."""
+        """Separate optimisers for the actor (policy; Adam or SGD) and the critic (Adam)."""
         actor = list(self.net["velocity"].parameters())
         if self.hparams.train_encoder:
             actor += list(self.net["encoder"].parameters())
+        actor_cls = torch.optim.SGD if self.hparams.actor_optimizer == "sgd" else torch.optim.Adam
         return [
-            torch.optim.Adam(actor, lr=float(self.hparams.actor_lr)),
+            actor_cls(actor, lr=float(self.hparams.actor_lr)),
             torch.optim.Adam(self.critic.parameters(), lr=float(self.hparams.critic_lr)),
         ]
 
@@ -497,14 +560,15 @@ class PPOModule(FlowMatchingModule):
             bi, ki, hi = torch.arange(b, device=device)[:, None], torch.arange(k, device=device)[None, :], roll["noisy_step"]
             to_go = lambda r: r.flip(-1).cumsum(-1).flip(-1)[bi, ki, hi]  # noqa: E731
             group = int(hp.rollouts_per_object)
+            aggregate = hp.actor_return == "aggregate"
             actor_set = {
                 "obj": torch.arange(b, device=device)[:, None].expand(b, k).reshape(-1),
                 "x": roll["x"][bi, ki, hi].reshape(b * k, -1),
                 "t": roll["t"][bi, ki, hi].reshape(b * k),
                 "a": roll["a"][bi, ki, hi].reshape(b * k, -1),
                 "logp": roll["logp"][bi, ki, hi].reshape(b * k, 2),
-                "adv_rot": group_advantages(to_go(roll["r_rot"]), group).reshape(b * k),
-                "adv_trans": group_advantages(to_go(roll["r_trans"]), group).reshape(b * k),
+                "adv_rot": group_advantages(roll["agg_r_rot"] if aggregate else to_go(roll["r_rot"]), group).reshape(b * k),
+                "adv_trans": group_advantages(roll["agg_r_trans"] if aggregate else to_go(roll["r_trans"]), group).reshape(b * k),
             }
             if "mu_ref" in roll:
                 actor_set["mu_ref"] = roll["mu_ref"][bi, ki, hi].reshape(b * k, -1)
@@ -520,11 +584,12 @@ class PPOModule(FlowMatchingModule):
                 actor_set["mu_ref"] = roll["mu_ref"].reshape(n, -1)
         points = batch["points"]
         feature = roll["feature"]
+        fm_target = self.encode_pose(batch["R"], batch["t"], points) if hp.fm_coef > 0 else None
         # The warm-up is for GAE's critic; one_step's advantages do not use it.
         train_actor = hp.exploration == "one_step" or int(self.updates) >= int(hp.critic_warmup_updates)
         mb = max(1, int(hp.minibatch_size))
 
-        log = {"ratios": [], "clip_fracs": [], "kls": [], "vlosses": [], "plosses": [], "anchors": []}
+        log = {"ratios": [], "clip_fracs": [], "kls": [], "vlosses": [], "plosses": [], "anchors": [], "fm_losses": []}
         stopped_early = False
         if hp.exploration == "one_step":
             # Critic and actor learn from different transitions: one pass each. The critic sees
@@ -539,7 +604,7 @@ class PPOModule(FlowMatchingModule):
                 perm = torch.randperm(n_actor, device=device)
                 for start in range(0, n_actor, mb):
                     first = epoch == 0 and start == 0
-                    if self._actor_step(actor_opt, actor_set, perm[start : start + mb], feature, points, first, log):
+                    if self._actor_step(actor_opt, actor_set, perm[start : start + mb], feature, points, first, log, fm_target):
                         stopped_early = True
                         break
                 if stopped_early:
@@ -552,7 +617,7 @@ class PPOModule(FlowMatchingModule):
                     self._critic_step(critic_opt, critic_set, idx, feature, log)
                     if not train_actor:
                         continue
-                    if self._actor_step(actor_opt, actor_set, idx, feature, points, epoch == 0 and start == 0, log):
+                    if self._actor_step(actor_opt, actor_set, idx, feature, points, epoch == 0 and start == 0, log, fm_target):
                         stopped_early = True
                         break
                 if stopped_early:
@@ -560,6 +625,7 @@ class PPOModule(FlowMatchingModule):
         ratios, clip_fracs, kls = log["ratios"], log["clip_fracs"], log["kls"]
         vlosses, plosses, anchors = log["vlosses"], log["plosses"], log["anchors"]
         self.updates += 1
+        self.update_policy_ema()
 
         with torch.no_grad():
             v_all = torch.stack([roll["v_rot"], roll["v_trans"]], -1)
@@ -588,7 +654,20 @@ class PPOModule(FlowMatchingModule):
                 )
             if anchors:
                 stats["anchor"] = sum(anchors) / len(anchors)
+            if log["fm_losses"]:
+                stats["fm_loss"] = sum(log["fm_losses"]) / len(log["fm_losses"])
         return stats
+
+    @torch.no_grad()
+    def update_policy_ema(self) -> None:
+        """One step of the policy's moving average towards the policy (no-op without one)."""
+        if self.policy_ema is None:
+            return
+        pairs = [(e, c) for e, c in zip(self.policy_ema.parameters(), self.net.parameters())]
+        torch._foreach_lerp_([e for e, _ in pairs], [c.detach() for _, c in pairs], 1.0 - float(self.hparams.policy_ema_decay))
+
+    def _nets(self, use_ema: bool) -> nn.ModuleDict:
+        return self.policy_ema if use_ema and self.policy_ema is not None else self.net
 
     def _critic_step(self, critic_opt, data: Mapping[str, Tensor], idx: Tensor, feature: Tensor, log: dict) -> None:
         """One critic gradient step on the transitions ``idx`` of ``data``."""
@@ -604,9 +683,15 @@ class PPOModule(FlowMatchingModule):
         log["vlosses"].append(float(vloss.detach()))
 
     def _actor_step(
-        self, actor_opt, data: Mapping[str, Tensor], idx: Tensor, feature: Tensor, points: Tensor, first: bool, log: dict
+        self, actor_opt, data: Mapping[str, Tensor], idx: Tensor, feature: Tensor, points: Tensor, first: bool, log: dict,
+        fm_target: Tensor | None = None,
     ) -> bool:
-        """One clipped-surrogate step on the transitions ``idx``; True when the KL stop trips."""
+        """One clipped-surrogate step on the transitions ``idx``; True when the KL stop trips.
+
+        With ``fm_target`` (the objects' pose vectors ``(B, D)``), the step also takes
+        ``fm_coef`` times the stage-1 flow-matching loss on fresh (t, x0) draws of all the
+        update's objects.
+        """
         hp = self.hparams
         o = data["obj"][idx]
         feat = self._features(points)[o] if hp.train_encoder else feature[o]
@@ -633,6 +718,11 @@ class PPOModule(FlowMatchingModule):
             anchor = (mu - data["mu_ref"][idx]).square().mean()
             loss = loss + hp.anchor_coef * anchor
             log["anchors"].append(float(anchor.detach()))
+        if fm_target is not None:
+            feat_all = self._features(points) if hp.train_encoder else feature
+            fm = self._fm_loss(fm_target, self.net["velocity"].condition(feat_all))
+            loss = loss + hp.fm_coef * fm
+            log["fm_losses"].append(float(fm.detach()))
         # Decided on every rank together, so that no rank raises while the others wait in the
         # next gradient all-reduce.
         not_one, exploded, nan_loss = self._any_rank([
@@ -664,6 +754,14 @@ class PPOModule(FlowMatchingModule):
         log["kls"].append(approx_kl)
         log["plosses"].append(float(ploss.detach()))
         return bool(hp.target_kl) and approx_kl > hp.target_kl
+
+    def _fm_loss(self, x1: Tensor, cond: Tensor) -> Tensor:
+        """The stage-1 CFM loss of the policy on ``repeats`` fresh (t, x0) draws per object."""
+        hp = self.hparams
+        b, r = x1.shape[0], int(hp.repeats)
+        t = sample_times((b, r), hp.time_sampling, hp.logit_normal_mean, hp.logit_normal_std, device=x1.device)
+        x0 = torch.randn(b, r, x1.shape[-1], device=x1.device, dtype=x1.dtype)
+        return cfm_loss(lambda x, tt: self.net["velocity"].velocity(x, tt, cond), x1, x0, t)
 
     def _log_probs(self, action: Tensor, mean: Tensor) -> Tensor:
         """Gaussian log-probabilities ``(..., 2)``: means over the rotation and translation blocks."""
@@ -774,14 +872,15 @@ class PPOModule(FlowMatchingModule):
             "v_trans": (B, K)}`` (+ ``"size" (B, 3)`` with a size head, which this stage keeps
             frozen: its rewards carry no size signal).
         """
-        feature = self.net["encoder"](points)
-        cond = self.net["velocity"].condition(feature)
+        nets = self._nets(use_ema=True)
+        feature = nets["encoder"](points)
+        cond = nets["velocity"].condition(feature)
         centroid = points.mean(1)
         b, k, d = points.shape[0], int(num_candidates), self.pose.dim
         x = torch.randn(b, k, d, generator=generator, dtype=points.dtype).to(points.device)
         # The MDP's transitions are Euler steps on this grid, and the critic was trained on its
         # states: whatever integrator the config names, the policy is rolled out with Euler.
-        path = self._euler(lambda xx, tt: self.net["velocity"].velocity(xx, tt, cond), x, 0.0, 1.0, steps=int(steps), return_path=True)
+        path = self._euler(lambda xx, tt: nets["velocity"].velocity(xx, tt, cond), x, 0.0, 1.0, steps=int(steps), return_path=True)
         t_last = (int(steps) - 1) / int(steps)
         values = self.critic(path[-2], torch.full((b, k), t_last, dtype=x.dtype, device=x.device), self.critic.condition(feature))
         R, t = self.pose.decode(path[-1], centroid[:, None])
@@ -789,9 +888,9 @@ class PPOModule(FlowMatchingModule):
         if self.has_size_head:
             # The head is frozen; with a fine-tuned encoder its input would drift, so it then
             # reads the frozen stage-1 encoder it was trained with.
-            nets = self.reference if self.hparams.train_encoder else self.net
-            size_feature = nets["encoder"](points) if self.hparams.train_encoder else feature
-            out["size"] = nets["size"](size_feature)
+            size_nets = self.reference if self.hparams.train_encoder else nets
+            size_feature = size_nets["encoder"](points) if self.hparams.train_encoder else feature
+            out["size"] = size_nets["size"](size_feature)
         return out
 
     @torch.no_grad()

@@ -201,6 +201,136 @@ def test_one_step_update_trains_the_actor_on_the_noisy_steps(tmp_path):
         PPOModule.from_fm_checkpoint(str(path), exploration="sometimes")
 
 
+def _cfm_on(ppo, batch, seed=0):
+    with torch.no_grad():
+        torch.manual_seed(seed)
+        x1 = ppo.encode_pose(batch["R"], batch["t"], batch["points"])
+        return float(ppo._fm_loss(x1, ppo.net["velocity"].condition(ppo.net["encoder"](batch["points"]))))
+
+
+@pytest.mark.parametrize("exploration", ["one_step", "every_step"])
+def test_fm_coef_adds_the_flow_matching_loss_to_the_actor_steps(tmp_path, monkeypatch, exploration):
+    """With every advantage 0 and no anchor, only ``fm_coef`` moves the policy, and it lowers
+    the flow-matching loss of the update's objects; with ``fm_coef=0`` nothing moves."""
+    import rfmpose.training.ppo as ppo_mod
+
+    monkeypatch.setattr(ppo_mod, "group_advantages", lambda returns, group_size: returns * 0)
+    gae = ppo_mod.gae
+    monkeypatch.setattr(ppo_mod, "gae", lambda r, v, lam: (gae(r, v, lam)[0] * 0, gae(r, v, lam)[1]))
+    _, path = _tiny_fm(tmp_path)
+    batch = _batch(["camera", "laptop", "bowl", "mug"])
+    settings = dict(exploration=exploration, rollouts_per_object=2, groups_per_object=1, rollout_steps=3,
+                    minibatch_size=4, ppo_epochs=2, critic_warmup_updates=0, target_kl=0.0, anchor_coef=0.0,
+                    actor_lr=1e-3, sigma=1.0)
+    still = PPOModule.from_fm_checkpoint(str(path), **settings)
+    before = [p.detach().clone() for p in still.net["velocity"].parameters()]
+    stats = still.ppo_update(batch)
+    assert "fm_loss" not in stats
+    assert all(torch.equal(a, b) for a, b in zip(before, still.net["velocity"].parameters()))
+
+    ppo = PPOModule.from_fm_checkpoint(str(path), **settings, fm_coef=1.0)
+    start = _cfm_on(ppo, batch)
+    for _ in range(5):
+        stats = ppo.ppo_update(batch)
+    assert math.isfinite(stats["fm_loss"])
+    assert _cfm_on(ppo, batch) < 0.97 * start
+    with pytest.raises(ValueError, match="fm_coef must be >= 0"):
+        PPOModule.from_fm_checkpoint(str(path), fm_coef=-1.0)
+
+
+def test_policy_ema_is_what_inference_runs_and_survives_a_checkpoint(tmp_path):
+    import lightning
+
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path), policy_ema_decay=0.75, rollouts_per_object=2, groups_per_object=1,
+                                       rollout_steps=3, minibatch_size=4, target_kl=0.0, actor_lr=1e-3, sigma=1.0)
+    start = [p.detach().clone() for p in ppo.net.parameters()]
+    assert all(torch.equal(a, b) for a, b in zip(start, ppo.policy_ema.parameters()))
+    batch = _batch(["camera", "laptop", "mug"])
+    ppo.ppo_update(batch)
+    # one update: the average moved a quarter of the way from the start to the policy
+    for s0, e, c in zip(start, ppo.policy_ema.parameters(), ppo.net.parameters()):
+        assert torch.allclose(e, 0.75 * s0 + 0.25 * c, atol=1e-6)
+    assert any(not torch.equal(e, c) for e, c in zip(ppo.policy_ema.parameters(), ppo.net.parameters()))
+
+    def sampled(module):
+        return module.sample_with_values(batch["points"], 4, 3, generator=torch.Generator().manual_seed(3))["x"]
+
+    plain = PPOModule.from_fm_checkpoint(str(path))  # no average: inference runs its policy
+    plain.net.load_state_dict(ppo.policy_ema.state_dict())
+    plain.critic.load_state_dict(ppo.critic.state_dict())
+    assert torch.allclose(sampled(ppo), sampled(plain), atol=1e-6)
+    assert not torch.allclose(sampled(ppo), sampled(PPOModule.from_fm_checkpoint(str(path))), atol=1e-6)
+
+    ckpt = tmp_path / "ppo.ckpt"
+    torch.save({"hyper_parameters": dict(ppo.hparams), "state_dict": ppo.state_dict(), "rfmpose": {"stage": "ppo"},
+                "pytorch-lightning_version": lightning.__version__}, ckpt)
+    loaded = PPOModule.load_from_checkpoint(str(ckpt), weights_only=False)
+    assert torch.allclose(sampled(loaded), sampled(ppo), atol=1e-6)
+    with pytest.raises(ValueError, match="policy_ema_decay must be in"):
+        PPOModule.from_fm_checkpoint(str(path), policy_ema_decay=1.0)
+
+
+def test_sgd_actor_takes_plain_gradient_steps(tmp_path):
+    _, path = _tiny_fm(tmp_path)
+    settings = dict(rollouts_per_object=2, groups_per_object=2, rollout_steps=3, ppo_epochs=1, minibatch_size=10_000,
+                    target_kl=0.0, anchor_coef=0.0, actor_clip_grad_norm=0.0, sigma=1.0)
+    ppo = PPOModule.from_fm_checkpoint(str(path), actor_optimizer="sgd", actor_lr=0.5, **settings)
+    actor_opt, critic_opt = ppo.configure_optimizers()
+    assert type(actor_opt) is torch.optim.SGD and type(critic_opt) is torch.optim.Adam
+    grads = []
+    original = ppo._clip
+
+    def record(optimizer, max_norm):  # the actor's gradient, as its one step will use it
+        if optimizer is ppo._optimizers()[0]:
+            grads.append([p.grad.detach().clone() for p in ppo.net["velocity"].parameters()])
+        return original(optimizer, max_norm)
+
+    ppo._clip = record
+    before = [p.detach().clone() for p in ppo.net["velocity"].parameters()]
+    ppo.ppo_update(_batch(["camera", "laptop", "mug"]))
+    assert len(grads) == 1  # one minibatch holding every transition, one epoch: one step
+    for b, g, p in zip(before, grads[0], ppo.net["velocity"].parameters()):
+        assert torch.allclose(p, b - 0.5 * g, atol=1e-6)
+    with pytest.raises(ValueError, match="actor_optimizer must be one of"):
+        PPOModule.from_fm_checkpoint(str(path), actor_optimizer="lbfgs")
+
+
+def test_aggregate_rewards_score_each_trajectory_averaged_with_the_other_groups(tmp_path):
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path), actor_return="aggregate", rollouts_per_object=2, groups_per_object=3)
+    batch = _batch(["camera", "can"])
+    sym = ppo._symmetric_for(batch)
+    centroid = batch["points"].mean(1)
+    g = torch.Generator().manual_seed(0)
+    R = rot.rot6d_to_matrix(torch.randn(2, 6, 6, generator=g))
+    t = batch["t"][:, None] + 0.02 * torch.randn(2, 6, 3, generator=g)
+    x = ppo.pose.encode(R, t, centroid[:, None])
+    r_rot, r_trans = ppo._aggregate_rewards(x, centroid, batch, sym, groups=3)
+    R, t = ppo.pose.decode(x, centroid[:, None])
+    for o in range(2):
+        for i in range(6):
+            others = [j for j in range(3) if j != i // 2]
+            mats = [R[o, 2 * j : 2 * j + 2].mean(0) for j in others] + [R[o, i]]
+            trans = [t[o, 2 * j : 2 * j + 2].mean(0) for j in others] + [t[o, i]]
+            mean_R = rot.project_to_so3(torch.stack(mats).mean(0))
+            e_rot = torch.rad2deg(rot.rotation_error(mean_R, batch["R"][o], bool(sym[o])))
+            e_trans = (torch.stack(trans).mean(0) - batch["t"][o]).norm() * 100
+            want_rot, want_trans = step_rewards(e_rot, e_trans, 5.0, 2.0, 1.0)
+            assert r_rot[o, i] == pytest.approx(float(want_rot), abs=1e-5)
+            assert r_trans[o, i] == pytest.approx(float(want_trans), abs=1e-5)
+    # every candidate at the truth: the best reward for all
+    x_true = ppo.pose.encode(batch["R"][:, None].expand(2, 6, 3, 3), batch["t"][:, None].expand(2, 6, 3), centroid[:, None])
+    best = ppo._aggregate_rewards(x_true, centroid, batch, sym, groups=3)
+    # (float32 arccos near 1 resolves the can's axis angle to ~0.03°)
+    assert torch.allclose(best[0], torch.full((2, 6), 2.0), atol=1e-2) and torch.allclose(best[1], torch.full((2, 6), 2.0), atol=1e-4)
+    # and an update uses them: the actor's advantages are their group-centred values
+    stats = ppo.ppo_update(batch)
+    assert math.isfinite(stats["ratio_mean"])
+    with pytest.raises(ValueError, match="actor_return=aggregate needs exploration=one_step"):
+        PPOModule.from_fm_checkpoint(str(path), actor_return="aggregate", exploration="every_step")
+
+
 def test_checkpoints_from_before_one_step_exploration_load_as_every_step(tmp_path):
     import lightning
 
