@@ -48,6 +48,17 @@ def test_stage_is_an_ordinary_override():
     assert compose_config("fit", ["stage=ppo"]).stage.name == "ppo"
 
 
+def test_ppo_defaults_and_the_papers_form():
+    cfg = compose_config("fit", ["stage=ppo"])
+    assert (cfg.data.batch_size, cfg.ppo.actor_optimizer, cfg.ppo.exploration, cfg.ppo.ppo_epochs) == (256, "sgd", "one_step", 1)
+    assert compose_config("fit", []).data.batch_size == 32  # stage 1 keeps its batch
+    paper = compose_config("fit", ["stage=ppo", "experiment=ppo_paper"])
+    assert (paper.data.batch_size, paper.ppo.actor_optimizer, paper.ppo.exploration, paper.ppo.minibatch_size,
+            paper.ppo.anchor_coef) == (32, "adam", "every_step", 1024, 0.1)
+    # the command line still wins over both
+    assert compose_config("fit", ["stage=ppo", "data.batch_size=64"]).data.batch_size == 64
+
+
 def test_wheel_ships_the_config_tree(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = subprocess.run(

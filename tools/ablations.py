@@ -36,18 +36,19 @@ K_MAX = 50
 
 @torch.no_grad()
 def sample(module, batch, steps: int, critic: PPOModule, seed: int):
-    """K_MAX candidates of ``module`` for ``batch`` and the critic's values at s_{H−1}."""
+    """K_MAX candidates of ``module`` for ``batch``, the critic's values at s_{H−1} and the
+    predicted sizes (None without a size head)."""
     g = torch.Generator().manual_seed(seed)
     points = batch["points"]
     if isinstance(module, PPOModule):
         out = module.sample_with_values(points, K_MAX, steps, generator=g)
-        return out["R"], out["t"], out["v_rot"], out["v_trans"]
+        return out["R"], out["t"], out["v_rot"], out["v_trans"], out.get("size")
     cands = module.sample_candidates(points, K_MAX, steps, generator=g, return_path=True)
     b = points.shape[0]
     feature = critic.net["encoder"](points)
     t_last = torch.full((b, K_MAX), (steps - 1) / steps)
     values = critic.critic(cands["path"][-2], t_last, critic.critic.condition(feature))
-    return cands["R"], cands["t"], values[..., 0], values[..., 1]
+    return cands["R"], cands["t"], values[..., 0], values[..., 1], cands.get("size")
 
 
 def accuracy(rows):
@@ -82,9 +83,9 @@ def main(argv=None) -> int:
     ppo = PPOModule.load_from_checkpoint(args.ppo, map_location="cpu").eval()
     steps_list = [int(s) for s in args.steps.split(",")]
     markley = build("aggregator", "markley")
-    rankers = {name: build("ranker", name) for name in ("none", "value", "random", "oracle")}
+    rankers = {name: build("ranker", name) for name in ("none", "value", "random", "oracle", "box_fit")}
 
-    cands = {}  # (model, H) -> list of (R, t, v_rot, v_trans, batch)
+    cands = {}  # (model, H) -> list of (R, t, v_rot, v_trans, size, batch)
     for model_name, module in (("Flow", fm), ("RL", ppo)):
         for h in steps_list:
             cands[model_name, h] = [
@@ -93,9 +94,9 @@ def main(argv=None) -> int:
 
     def variant(model: str, h: int, ranker: str, rho: float, k: int = K_MAX):
         rows = []
-        for R, t, vr, vt, b in cands[model, h]:
+        for R, t, vr, vt, size, b in cands[model, h]:
             rr, tt = rank_and_aggregate(
-                R[:, :k], t[:, :k], rankers[ranker], markley, rho, vr[:, :k], vt[:, :k], b
+                R[:, :k], t[:, :k], rankers[ranker], markley, rho, vr[:, :k], vt[:, :k], b, size=size
             )
             rows.append((rr, tt, b))
         return accuracy(rows)
@@ -111,9 +112,13 @@ def main(argv=None) -> int:
         ("RL + mean", variant("RL", h_main, "none", 1.0)),
         ("RL + value", variant("RL", h_main, "value", 0.6)),
     ]
+    if all(c[4] is not None for model in ("Flow", "RL") for c in cands[model, h_main]):  # size heads
+        t1 += [("Flow + box fit", variant("Flow", h_main, "box_fit", 0.6)),
+               ("RL + box fit", variant("RL", h_main, "box_fit", 0.6))]
     tables.append(format_table(t1, title=f"### 1. Effect of RL refinement (K = {K_MAX}, H = {h_main}, ρ = 60%, accuracy %)"))
     t2 = [
         ("random single sample", variant("RL", h_main, "random", 1.0 / K_MAX)),
+        ("random single sample, Flow (reference)", variant("Flow", h_main, "random", 1.0 / K_MAX)),
         ("random + mean (ρ = 60%)", variant("RL", h_main, "random", 0.6)),
         ("value + mean (ρ = 60%)", variant("RL", h_main, "value", 0.6)),
         ("ground-truth oracle + mean (ρ = 60%)", variant("RL", h_main, "oracle", 0.6)),

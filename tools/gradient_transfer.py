@@ -67,8 +67,11 @@ def main(argv: list[str] | None = None) -> int:
             bb, k, _ = roll["r_rot"].shape
             bi, ki, hi = torch.arange(bb)[:, None], torch.arange(k)[None, :], roll["noisy_step"]
             to_go = lambda r: r.flip(-1).cumsum(-1).flip(-1)[bi, ki, hi]  # noqa: E731
-            adv = 0.5 * (ppo_mod.group_advantages(to_go(roll["r_rot"]), group)
-                         + ppo_mod.group_advantages(to_go(roll["r_trans"]), group))
+            if hp.actor_return == "aggregate":
+                ret_rot, ret_trans = roll["agg_r_rot"], roll["agg_r_trans"]
+            else:
+                ret_rot, ret_trans = to_go(roll["r_rot"]), to_go(roll["r_trans"])
+            adv = 0.5 * (ppo_mod.group_advantages(ret_rot, group) + ppo_mod.group_advantages(ret_trans, group))
             xs.append(roll["x"][bi, ki, hi].reshape(bb * k, -1))
             ts.append(roll["t"][bi, ki, hi].reshape(bb * k))
             acts.append(roll["a"][bi, ki, hi].reshape(bb * k, -1))

@@ -207,9 +207,9 @@ class PPOModule(FlowMatchingModule):
         groups_per_object: With ``one_step``: groups (prior draw and noisy step) per object and
             update; the rollout has ``groups_per_object · rollouts_per_object`` trajectories
             per object.
-        actor_optimizer: ``adam`` (default) or ``sgd`` (plain gradient steps of ``actor_lr`` times
-            the gradient: Adam's per-weight scaling turns the noise of weakly determined weights
-            into full-size steps, see docs/results.md).
+        actor_optimizer: ``sgd`` (default: plain gradient steps of ``actor_lr`` times the
+            gradient) or ``adam`` (the paper's; its per-weight scaling turns the noise of weakly
+            determined weights into full-size steps, see docs/results.md).
         actor_return: With ``one_step``: what the actor's advantages measure. ``sample`` (the
             paper's) is the trajectory's own return from its noisy step; ``aggregate`` is the
             reward of the chordal mean of its final pose with the other groups' mean final poses,
@@ -230,22 +230,22 @@ class PPOModule(FlowMatchingModule):
         sigma: float = 0.2,
         rollout_steps: int = 20,
         rollouts_per_object: int = 8,
-        ppo_epochs: int = 5,
-        minibatch_size: int = 256,
+        ppo_epochs: int = 1,
+        minibatch_size: int = 8192,
         clip_range: float = 0.1,
         gae_lambda: float = 0.95,
         target_kl: float = 0.02,
-        actor_lr: float = 1e-4,
+        actor_lr: float = 0.07,
         critic_lr: float = 1e-3,
         critic_warmup_updates: int = 10,
-        anchor_coef: float = 1.0,
+        anchor_coef: float = 0.0,
         value_target: str = "return",
         value_coef: float = 1.0,
         tau_rot_deg: float = 5.0,
         tau_trans_cm: float = 2.0,
         reward_bonus: float = 1.0,
         train_encoder: bool = False,
-        actor_clip_grad_norm: float = 1.0,
+        actor_clip_grad_norm: float = 0.35,
         critic_clip_grad_norm: float = 1.0,
         critic_hidden_dim: int = 256,
         max_ratio: float = 100.0,
@@ -255,7 +255,7 @@ class PPOModule(FlowMatchingModule):
         groups_per_object: int = 4,
         fm_coef: float = 0.0,
         policy_ema_decay: float = 0.0,
-        actor_optimizer: str = "adam",
+        actor_optimizer: str = "sgd",
         actor_return: str = "sample",
     ) -> None:
         fm = dict(_plain(fm))

@@ -170,7 +170,7 @@ def test_one_step_update_trains_the_actor_on_the_noisy_steps(tmp_path):
     # the critic warm-up does not hold back one_step's actor: its advantages do not use the critic
     ppo = PPOModule.from_fm_checkpoint(str(path), exploration="one_step", rollouts_per_object=4,
                                        groups_per_object=2, rollout_steps=4, minibatch_size=8, ppo_epochs=2,
-                                       critic_warmup_updates=5, target_kl=0.0)
+                                       critic_warmup_updates=5, target_kl=0.0, anchor_coef=1.0)
     seen = []
     original = ppo._actor_step
 
@@ -221,7 +221,7 @@ def test_fm_coef_adds_the_flow_matching_loss_to_the_actor_steps(tmp_path, monkey
     batch = _batch(["camera", "laptop", "bowl", "mug"])
     settings = dict(exploration=exploration, rollouts_per_object=2, groups_per_object=1, rollout_steps=3,
                     minibatch_size=4, ppo_epochs=2, critic_warmup_updates=0, target_kl=0.0, anchor_coef=0.0,
-                    actor_lr=1e-3, sigma=1.0)
+                    actor_optimizer="adam", actor_lr=1e-3, sigma=1.0)
     still = PPOModule.from_fm_checkpoint(str(path), **settings)
     before = [p.detach().clone() for p in still.net["velocity"].parameters()]
     stats = still.ppo_update(batch)
