@@ -101,6 +101,12 @@ def main(argv=None) -> int:
             rows.append((rr, tt, b))
         return accuracy(rows)
 
+    def single_samples(model: str, h: int):
+        """Accuracy of one candidate alone, averaged over the K candidates (less noisy than one
+        random draw per object)."""
+        per_index = [accuracy([(R[:, j], t[:, j], b) for R, t, _, _, _, b in cands[model, h]]) for j in range(K_MAX)]
+        return {key: sum(acc[key] for acc in per_index) / K_MAX for key in per_index[0]}
+
     h_main = max(steps_list)
     baseline = build("estimator", "centroid")
     base = accuracy([(*(lambda o: (o["R"], o["t"]))(baseline.estimate(b)), b) for b in batches])
@@ -119,6 +125,8 @@ def main(argv=None) -> int:
     t2 = [
         ("random single sample", variant("RL", h_main, "random", 1.0 / K_MAX)),
         ("random single sample, Flow (reference)", variant("Flow", h_main, "random", 1.0 / K_MAX)),
+        (f"each single sample (mean over the {K_MAX})", single_samples("RL", h_main)),
+        ("each single sample, Flow (reference)", single_samples("Flow", h_main)),
         ("random + mean (ρ = 60%)", variant("RL", h_main, "random", 0.6)),
         ("value + mean (ρ = 60%)", variant("RL", h_main, "value", 0.6)),
         ("ground-truth oracle + mean (ρ = 60%)", variant("RL", h_main, "oracle", 0.6)),

@@ -21,7 +21,7 @@ per evaluation goes to ``--out`` and stdout.
   also evaluate on them, plus the median final errors of stochastic rollouts of those objects:
   does PPO improve the stochastic policy, the deterministic mean, or neither?
 
-The figures of ``docs/results.md`` ("Why RL does not help here yet") come from this script.
+The figures of ``docs/results.md`` ("Why RL does not improve the averaged estimate") come from this script.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 #   rfmpose fit stage=ppo init_from=outputs/fit/<run>/checkpoints/last.ckpt
 # One training step is one PPO update on a batch of objects (data.batch_size of them).
 # The defaults take one plain gradient step per update from 256 objects' rollouts (docs/results.md,
-# "Why RL does not help here yet", point 7); experiment=ppo_paper is the paper's form.
+# "Why RL does not improve the averaged estimate", point 7); experiment=ppo_paper is the paper's form.
 data:
   batch_size: 256            # objects per update: the policy gradient of fewer does not carry over to new objects
 stage:
@@ -38,7 +38,7 @@ ppo:
   # one_step (default): each group of rollouts_per_object trajectories shares a prior draw and
   # follows the policy mean except at one random step, where each draws its action; the actor
   # learns from that step with the group's mean return as baseline (docs/results.md, "Why RL
-  # does not help here yet"). every_step: the paper's form, every action noisy, GAE advantages;
+  # does not improve the averaged estimate"). every_step: the paper's form, every action noisy, GAE advantages;
   # run it with experiment=ppo_paper.
   exploration: one_step
   groups_per_object: 4       # one_step: groups (prior draw + noisy step) of rollouts_per_object trajectories per object
@@ -49,4 +49,4 @@ ppo:
 trainer:
   val_check_interval: 1.0   # validate after every epoch (11 updates): the points of the training curve
   log_every_n_steps: 1      # one CSV row per PPO update (tools/plot_ppo_curves.py)
-  max_epochs: 8             # 88 updates on the default world (~12 min on 2 CPU cores)
+  max_epochs: 2             # 22 updates on the default world (~3 min on 2 CPU cores); more tighten single samples further but cost the averaged estimate (docs/results.md)

@@ -962,6 +962,10 @@ class PPOModule(FlowMatchingModule):
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Checkpoints from before one-step exploration (no ``exploration`` hyper-parameter)
-        were trained, and resume, with ``every_step``."""
-        if "exploration" not in (checkpoint.get("hyper_parameters") or {}):
+        were trained with ``every_step``, and those from before plain-gradient steps (no
+        ``actor_optimizer``) with Adam: their hyper-parameters say so."""
+        saved = checkpoint.get("hyper_parameters") or {}
+        if "exploration" not in saved:
             self.hparams.exploration = "every_step"
+        if "actor_optimizer" not in saved:
+            self.hparams.actor_optimizer = "adam"

@@ -336,11 +336,12 @@ def test_checkpoints_from_before_one_step_exploration_load_as_every_step(tmp_pat
 
     _, path = _tiny_fm(tmp_path)
     ppo = PPOModule.from_fm_checkpoint(str(path), exploration="every_step", rollouts_per_object=2)
-    hp = {k: v for k, v in dict(ppo.hparams).items() if k not in ("exploration", "groups_per_object")}
+    hp = {k: v for k, v in dict(ppo.hparams).items() if k not in ("exploration", "groups_per_object", "actor_optimizer")}
     old = tmp_path / "old_ppo.ckpt"
     torch.save({"hyper_parameters": hp, "state_dict": ppo.state_dict(), "rfmpose": {"stage": "ppo"},
                 "pytorch-lightning_version": lightning.__version__}, old)
-    assert PPOModule.load_from_checkpoint(str(old), weights_only=False).hparams.exploration == "every_step"
+    loaded = PPOModule.load_from_checkpoint(str(old), weights_only=False)
+    assert (loaded.hparams.exploration, loaded.hparams.actor_optimizer) == ("every_step", "adam")
 
 
 @pytest.mark.parametrize("exploration", ["one_step", "every_step"])
