@@ -38,8 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fm", required=True, help="stage=fm checkpoint")
     ap.add_argument("--root", default="data_cache/synth/default", help="synthetic world")
-    ap.add_argument("--sizes", type=int, nargs="+", default=[64, 256, 1024], help="objects per PPO gradient")
-    ap.add_argument("--held-out", type=int, default=128, help="test objects scored (multiple of 32)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[64, 256, 1024], help="objects per PPO gradient (multiples of --batch)")
+    ap.add_argument("--held-out", type=int, default=128, help="test objects scored (a multiple of --batch)")
+    ap.add_argument("--batch", type=int, default=32, help="objects per rollout batch")
     ap.add_argument("--steps", type=float, nargs="+", default=[0.03, 0.1, 0.3, 1.0], help="step lengths (weight-space norm)")
     ap.add_argument("--out", default=None, help="also write the results as JSON here")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a PPOModule setting (JSON value)")
@@ -51,11 +52,13 @@ def main(argv: list[str] | None = None) -> int:
     settings = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     module = ppo_mod.PPOModule.from_fm_checkpoint(args.fm, **{"anchor_coef": 0.0, **settings})
     params = list(module.net["velocity"].parameters())
-    dm = SynthDataModule(root=args.root, batch_size=32, augment=dict(enabled=False))
+    dm = SynthDataModule(root=args.root, batch_size=args.batch, augment=dict(enabled=False))
     dm.setup("fit")
-    train_batches = [b for _, b in zip(range(max(args.sizes) // 32), dm.train_dataloader())]
-    held_out = [b for _, b in zip(range(args.held_out // 32), dm.val_dataloader())]
-    in_sample = train_batches[:2]
+    train_batches = [b for _, b in zip(range(max(args.sizes) // args.batch), dm.train_dataloader())]
+    held_out = [b for _, b in zip(range(args.held_out // args.batch), dm.val_dataloader())]
+    if len(train_batches) * args.batch < max(args.sizes) or len(held_out) * args.batch < args.held_out:
+        ap.error(f"{args.root}: fewer training or test objects than --sizes / --held-out ask for")
+    in_sample = train_batches[: max(1, 64 // args.batch)]
     none, mean = build("ranker", "none"), build("aggregator", "mean")
 
     def pg_gradient(batches):
@@ -125,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             p.copy_(s)
         return out
 
-    directions = {f"ppo_{n}": pg_gradient(train_batches[: n // 32]) for n in args.sizes}
+    directions = {f"ppo_{n}": pg_gradient(train_batches[: n // args.batch]) for n in args.sizes}
     directions[f"fm_{max(args.sizes)}"] = fm_gradient(train_batches)
     gen = torch.Generator().manual_seed(7)
     directions["random"] = [torch.randn(p.shape, generator=gen) for p in params]

@@ -67,6 +67,16 @@ def cfm_loss(velocity_fn: Callable[[Tensor, Tensor], Tensor], x1: Tensor, x0: Te
     return (velocity_fn(xt, t) - target).square().sum(-1).mean()
 
 
+@torch.no_grad()
+def ema_step(average: nn.Module, current: nn.Module, decay: float) -> None:
+    """Move ``average``'s floating-point parameters and buffers ``1 − decay`` of the way to ``current``'s."""
+    ema = list(average.parameters()) + list(average.buffers())
+    cur = list(current.parameters()) + list(current.buffers())
+    floats = [(e, c) for e, c in zip(ema, cur) if e.is_floating_point()]
+    if floats:
+        torch._foreach_lerp_([e for e, _ in floats], [c.detach() for _, c in floats], 1.0 - decay)
+
+
 def sample_times(shape: tuple[int, ...], method: str = "uniform", mean: float = 0.0, std: float = 1.0,
                  device: Any = None, generator: torch.Generator | None = None) -> Tensor:
     """Training times in (0, 1): ``uniform`` or ``logit_normal`` (sigmoid of N(mean, std²))."""
@@ -353,11 +363,7 @@ class FlowMatchingModule(L.LightningModule):
         n = int(self.ema_updates)
         if self.hparams.ema_warmup:
             decay = min(decay, (1.0 + n) / (10.0 + n))
-        ema = list(self.ema_net.parameters()) + list(self.ema_net.buffers())
-        cur = list(self.net.parameters()) + list(self.net.buffers())
-        floats = [(e, c) for e, c in zip(ema, cur) if e.is_floating_point()]
-        if floats:
-            torch._foreach_lerp_([e for e, _ in floats], [c.detach() for _, c in floats], 1.0 - decay)
+        ema_step(self.ema_net, self.net, decay)
         self.ema_updates += 1
 
     def configure_optimizers(self):

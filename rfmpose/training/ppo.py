@@ -46,7 +46,7 @@ from rfmpose.inference.pipeline import rank_and_aggregate
 from rfmpose.metrics.errors import symmetric_mask
 from rfmpose.models.velocity import GaussianFourierProjection
 from rfmpose.registry import build
-from rfmpose.training.fm import FlowMatchingModule, _plain, cfm_loss, sample_times
+from rfmpose.training.fm import FlowMatchingModule, _plain, cfm_loss, ema_step, sample_times
 
 VALUE_TARGETS = ("return", "advantage")
 ADVANTAGES = ("joint", "per_head")
@@ -658,13 +658,10 @@ class PPOModule(FlowMatchingModule):
                 stats["fm_loss"] = sum(log["fm_losses"]) / len(log["fm_losses"])
         return stats
 
-    @torch.no_grad()
     def update_policy_ema(self) -> None:
         """One step of the policy's moving average towards the policy (no-op without one)."""
-        if self.policy_ema is None:
-            return
-        pairs = [(e, c) for e, c in zip(self.policy_ema.parameters(), self.net.parameters())]
-        torch._foreach_lerp_([e for e, _ in pairs], [c.detach() for _, c in pairs], 1.0 - float(self.hparams.policy_ema_decay))
+        if self.policy_ema is not None:
+            ema_step(self.policy_ema, self.net, float(self.hparams.policy_ema_decay))
 
     def _nets(self, use_ema: bool) -> nn.ModuleDict:
         return self.policy_ema if use_ema and self.policy_ema is not None else self.net

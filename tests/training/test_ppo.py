@@ -469,3 +469,30 @@ def test_untrained_policy_samples_exactly_what_the_flow_samples(tmp_path):
 def test_oracle_ranker_is_refused_outside_evaluation():
     with pytest.raises(ValueError, match="ground truth"):
         FlowMatchingModule(encoder={"name": "pointnet"}, ranker="oracle")
+
+
+def test_gradient_transfer_tool_moves_along_each_direction(tmp_path, tiny_world, capsys):
+    """tools/gradient_transfer.py on the tiny world: every direction is scored, a step along
+    the PPO gradient changes the held-out score, a random one (spread over every weight) does
+    not measurably, and too few objects is a one-line error."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "gradient_transfer", Path(__file__).resolve().parents[2] / "tools" / "gradient_transfer.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    _, path = _tiny_fm(tmp_path)
+    out = tmp_path / "transfer.json"
+    assert tool.main(["--fm", str(path), "--root", str(tiny_world), "--sizes", "4", "8", "--held-out", "8",
+                      "--batch", "4", "--steps", "0.5", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["gradient_norms"]) == {"ppo_4", "ppo_8", "fm_8", "random"}
+    assert all(v > 0 for v in res["gradient_norms"].values())
+    base = res["base"]["held_out"]
+    assert res["moves"]["ppo_8@0.5"]["held_out"][0] != base[0]
+    assert res["moves"]["random@0.5"]["held_out"][0] == pytest.approx(base[0], abs=2e-3)
+    with pytest.raises(SystemExit):
+        tool.main(["--fm", str(path), "--root", str(tiny_world), "--sizes", "4000", "--held-out", "8", "--batch", "4"])
+    assert "fewer training or test objects" in capsys.readouterr().err
