@@ -24,7 +24,7 @@ import torch
 from rfmpose.cli import compose_config
 from rfmpose.fileio import write_text
 from rfmpose.inference.pipeline import rank_and_aggregate
-from rfmpose.metrics.errors import pose_errors
+from rfmpose.metrics.errors import rotation_error_deg
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
 from rfmpose.metrics.report import format_table
 from rfmpose.registry import build
@@ -148,6 +148,25 @@ def main(argv=None) -> int:
         for h in steps_list:
             t4.append((f"{model} + value, H = {h}", variant(model, h, "value", 0.6)))
     tables.append(format_table(t4, title=f"### 4. Integration steps H (K = {K_MAX}, accuracy %)"))
+
+    # Where the candidates are: near the truth, off, or in another basin (a flipped mug, a lid
+    # read as a base); stage 2 should tighten the first without emptying the last.
+    basin_lines = []
+    for model in ("Flow", "RL"):
+        errs = []
+        for R, _, _, _, _, b in cands[model, h_main]:
+            k = R.shape[1]
+            handle = b.get("handle_visible", True)
+            handle = handle[:, None].expand(-1, k) if torch.is_tensor(handle) else handle
+            category = torch.as_tensor(b["category"])[:, None].expand(-1, k)
+            errs.append(rotation_error_deg(R, b["R"][:, None].expand_as(R), category, handle).flatten())
+        e = torch.cat(errs)
+        near = e[e < 30]
+        basin_lines.append(f"| {model} | {100 * float((e < 5).float().mean()):.1f} | "
+                           f"{100 * float(((e >= 5) & (e < 30)).float().mean()):.1f} | {100 * float((e >= 30).float().mean()):.1f} | "
+                           f"{float(near.median()):.2f} |")
+    tables.append(f"### 5. Candidate rotation errors (K = {K_MAX}, H = {h_main}, % of all candidates)\n"
+                  "| model | < 5° | 5–30° | ≥ 30° | median of those < 30° (°) |\n|:--|--:|--:|--:|--:|\n" + "\n".join(basin_lines))
 
     n = sum(b["points"].shape[0] for b in batches)
     from rfmpose.machine import describe
