@@ -55,8 +55,24 @@ def test_ppo_defaults_and_the_papers_form():
     paper = compose_config("fit", ["stage=ppo", "experiment=ppo_paper"])
     assert (paper.data.batch_size, paper.ppo.actor_optimizer, paper.ppo.exploration, paper.ppo.minibatch_size,
             paper.ppo.anchor_coef) == (32, "adam", "every_step", 1024, 0.1)
+    assert (paper.ppo.actor_lr, paper.ppo.actor_clip_grad_norm, paper.ppo.ppo_epochs, paper.trainer.max_epochs,
+            paper.trainer.val_check_interval) == (1e-4, 1.0, 5, 1, 0.25)
     # the command line still wins over both
     assert compose_config("fit", ["stage=ppo", "data.batch_size=64"]).data.batch_size == 64
+
+
+def test_ppo_config_defaults_are_the_modules():
+    """`rfmpose fit stage=ppo` and `PPOModule.from_fm_checkpoint(path)` train the same way."""
+    import inspect
+
+    from rfmpose.training.ppo import PPOModule
+
+    cfg = compose_config("fit", ["stage=ppo"]).ppo
+    params = inspect.signature(PPOModule.__init__).parameters
+    for key, value in cfg.items():
+        if key == "rollout_steps":  # ${sampling.steps}
+            value = compose_config("fit", []).sampling.steps
+        assert params[key].default == value, key
 
 
 def test_wheel_ships_the_config_tree(tmp_path):

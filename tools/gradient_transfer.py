@@ -50,6 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     settings = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    if settings.get("exploration", "one_step") != "one_step" or settings.get("policy_ema_decay", 0):
+        ap.error("the directions are one-step policy gradients scored on the policy itself: "
+                 "exploration=every_step and policy_ema_decay are not supported")
     module = ppo_mod.PPOModule.from_fm_checkpoint(args.fm, **{"anchor_coef": 0.0, **settings})
     params = list(module.net["velocity"].parameters())
     dm = SynthDataModule(root=args.root, batch_size=args.batch, augment=dict(enabled=False))

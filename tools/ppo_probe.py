@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
             return adv.flatten()[torch.randperm(adv.numel())].view_as(adv)
 
         ppo_mod.group_advantages = shuffled_groups
+    if args.fixed_train and args.batch_size != 32:
+        ap.error("--fixed-train trains on batches of 32 fixed objects; --batch-size does not apply")
     if args.shuffle_advantages and args.zero_advantages:
         ap.error("--shuffle-advantages and --zero-advantages exclude each other")
     if args.zero_advantages:

@@ -15,7 +15,7 @@ ppo:
   rollout_steps: ${sampling.steps}  # H of the rollouts (the same H as at inference)
   rollouts_per_object: 8     # K' trajectories per object and update
   ppo_epochs: 1              # passes over each rollout (more fit the update's objects, not the task)
-  minibatch_size: 8192       # transitions per actor step: all of an update's (256 objects x 32), so one step
+  minibatch_size: 0          # transitions per actor step; 0: all of an update's (256 objects x 32 = 8192), one step
   clip_range: 0.1            # epsilon of the clipped surrogate (log-probs are means over dims)
   gae_lambda: 0.95           # GAE lambda, gamma = 1
   target_kl: 0.02            # approximate-KL early stop of an update (0: off)

@@ -171,7 +171,7 @@ class PPOModule(FlowMatchingModule):
         rollout_steps: Integration steps H of the rollouts.
         rollouts_per_object: Trajectories K' per training object and update.
         ppo_epochs: Passes over each rollout's transitions.
-        minibatch_size: Transitions per gradient step.
+        minibatch_size: Transitions per actor step (0: all of an update's, one step per epoch).
         clip_range: ε of the clipped surrogate.
         gae_lambda: λ of GAE (γ = 1).
         target_kl: Stop an update's epochs once the approximate KL exceeds this (0: never).
@@ -231,7 +231,7 @@ class PPOModule(FlowMatchingModule):
         rollout_steps: int = 20,
         rollouts_per_object: int = 8,
         ppo_epochs: int = 1,
-        minibatch_size: int = 8192,
+        minibatch_size: int = 0,
         clip_range: float = 0.1,
         gae_lambda: float = 0.95,
         target_kl: float = 0.02,
@@ -273,6 +273,8 @@ class PPOModule(FlowMatchingModule):
             raise ValueError(f"policy_ema_decay must be in [0, 1), got {policy_ema_decay}")
         if not fm_coef >= 0:
             raise ValueError(f"fm_coef must be >= 0, got {fm_coef}")
+        if int(minibatch_size) < 0:
+            raise ValueError(f"minibatch_size must be >= 0 (0: all transitions), got {minibatch_size}")
         if int(groups_per_object) < 1:
             raise ValueError(f"groups_per_object must be >= 1, got {groups_per_object}")
         if actor_return == "aggregate" and exploration != "one_step":
@@ -587,7 +589,8 @@ class PPOModule(FlowMatchingModule):
         fm_target = self.encode_pose(batch["R"], batch["t"], points) if hp.fm_coef > 0 else None
         # The warm-up is for GAE's critic; one_step's advantages do not use it.
         train_actor = hp.exploration == "one_step" or int(self.updates) >= int(hp.critic_warmup_updates)
-        mb = max(1, int(hp.minibatch_size))
+        # 0: every transition of the update in one minibatch
+        mb = int(hp.minibatch_size) or (actor_set["x"].shape[0])
 
         log = {"ratios": [], "clip_fracs": [], "kls": [], "vlosses": [], "plosses": [], "anchors": [], "fm_losses": []}
         stopped_early = False
@@ -964,5 +967,11 @@ class PPOModule(FlowMatchingModule):
         saved = checkpoint.get("hyper_parameters") or {}
         if "exploration" not in saved:
             self.hparams.exploration = "every_step"
-        if "actor_optimizer" not in saved:
-            self.hparams.actor_optimizer = "adam"
+        saved_optimizer = saved.get("actor_optimizer", "adam")
+        if self._trainer is not None and saved_optimizer != self.hparams.actor_optimizer:
+            # resuming: the optimiser was built from the current settings and cannot take the
+            # other kind's state
+            raise UserError(f"stage.resume: the run was trained with ppo.actor_optimizer={saved_optimizer}, "
+                            f"this config says {self.hparams.actor_optimizer}; pass the settings the run started "
+                            "with (docs/training.md, resuming)")
+        self.hparams.actor_optimizer = saved_optimizer

@@ -262,6 +262,14 @@ def test_policy_ema_is_what_inference_runs_and_survives_a_checkpoint(tmp_path):
     assert torch.allclose(sampled(ppo), sampled(plain), atol=1e-6)
     assert not torch.allclose(sampled(ppo), sampled(PPOModule.from_fm_checkpoint(str(path))), atol=1e-6)
 
+    # the rollouts stay on-policy: their mean actions are the policy's, not the average's
+    roll = ppo.rollout(batch, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        x0, feature = roll["x"][:, :, 0], ppo.net["encoder"](batch["points"])
+        mu = ppo.net["velocity"].velocity(x0, 0.0, ppo.net["velocity"].condition(feature))
+    off_mean = (roll["noisy_step"] == 0)[..., None]
+    assert torch.allclose(torch.where(off_mean, mu, roll["a"][:, :, 0]), mu, atol=1e-5)
+
     ckpt = tmp_path / "ppo.ckpt"
     torch.save({"hyper_parameters": dict(ppo.hparams), "state_dict": ppo.state_dict(), "rfmpose": {"stage": "ppo"},
                 "pytorch-lightning_version": lightning.__version__}, ckpt)
@@ -273,7 +281,7 @@ def test_policy_ema_is_what_inference_runs_and_survives_a_checkpoint(tmp_path):
 
 def test_sgd_actor_takes_plain_gradient_steps(tmp_path):
     _, path = _tiny_fm(tmp_path)
-    settings = dict(rollouts_per_object=2, groups_per_object=2, rollout_steps=3, ppo_epochs=1, minibatch_size=10_000,
+    settings = dict(rollouts_per_object=2, groups_per_object=2, rollout_steps=3, ppo_epochs=1, minibatch_size=0,
                     target_kl=0.0, anchor_coef=0.0, actor_clip_grad_norm=0.0, sigma=1.0)
     ppo = PPOModule.from_fm_checkpoint(str(path), actor_optimizer="sgd", actor_lr=0.5, **settings)
     actor_opt, critic_opt = ppo.configure_optimizers()
@@ -289,11 +297,28 @@ def test_sgd_actor_takes_plain_gradient_steps(tmp_path):
     ppo._clip = record
     before = [p.detach().clone() for p in ppo.net["velocity"].parameters()]
     ppo.ppo_update(_batch(["camera", "laptop", "mug"]))
-    assert len(grads) == 1  # one minibatch holding every transition, one epoch: one step
+    assert len(grads) == 1  # minibatch_size=0: every transition in one minibatch; one epoch: one step
     for b, g, p in zip(before, grads[0], ppo.net["velocity"].parameters()):
         assert torch.allclose(p, b - 0.5 * g, atol=1e-6)
     with pytest.raises(ValueError, match="actor_optimizer must be one of"):
         PPOModule.from_fm_checkpoint(str(path), actor_optimizer="lbfgs")
+    with pytest.raises(ValueError, match="minibatch_size must be >= 0"):
+        PPOModule.from_fm_checkpoint(str(path), minibatch_size=-1)
+
+
+def test_resuming_with_the_other_optimizer_is_a_clear_error(tmp_path):
+    from rfmpose.errors import UserError
+
+    _, path = _tiny_fm(tmp_path)
+    adam_run = PPOModule.from_fm_checkpoint(str(path), actor_optimizer="adam")
+    ckpt = {"hyper_parameters": dict(adam_run.hparams), "state_dict": adam_run.state_dict()}
+    resumed = PPOModule.from_fm_checkpoint(str(path))  # today's defaults: sgd
+    resumed._trainer = object()  # as during `stage.resume`: the optimisers exist already
+    with pytest.raises(UserError, match="ppo.actor_optimizer=adam"):
+        resumed.on_load_checkpoint(ckpt)
+    resumed._trainer = None  # loading for inference takes the checkpoint's setting
+    resumed.on_load_checkpoint(ckpt)
+    assert resumed.hparams.actor_optimizer == "adam"
 
 
 def test_aggregate_rewards_score_each_trajectory_averaged_with_the_other_groups(tmp_path):
@@ -325,8 +350,18 @@ def test_aggregate_rewards_score_each_trajectory_averaged_with_the_other_groups(
     # (float32 arccos near 1 resolves the can's axis angle to ~0.03°)
     assert torch.allclose(best[0], torch.full((2, 6), 2.0), atol=1e-2) and torch.allclose(best[1], torch.full((2, 6), 2.0), atol=1e-4)
     # and an update uses them: the actor's advantages are their group-centred values
-    stats = ppo.ppo_update(batch)
-    assert math.isfinite(stats["ratio_mean"])
+    import rfmpose.training.ppo as ppo_mod
+
+    rolls, seen = [], []
+    rollout = ppo.rollout
+    ppo.rollout = lambda b, generator=None: rolls.append(rollout(b, generator)) or rolls[-1]
+    original = ppo_mod.group_advantages
+    ppo_mod.group_advantages = lambda returns, group_size: seen.append(returns) or original(returns, group_size)
+    try:
+        ppo.ppo_update(batch)
+    finally:
+        ppo_mod.group_advantages = original
+    assert torch.equal(seen[0], rolls[0]["agg_r_rot"]) and torch.equal(seen[1], rolls[0]["agg_r_trans"])
     with pytest.raises(ValueError, match="actor_return=aggregate needs exploration=one_step"):
         PPOModule.from_fm_checkpoint(str(path), actor_return="aggregate", exploration="every_step")
 
