@@ -66,23 +66,15 @@ def main(argv: list[str] | None = None) -> int:
 
     def pg_gradient(batches):
         """Gradient of the PPO surrogate at ratio 1, advantages normalised over all batches."""
-        hp, group = module.hparams, int(module.hparams.rollouts_per_object)
         xs, ts, acts, feats, advs = [], [], [], [], []
         for b in batches:
             roll = module.rollout(b)
-            bb, k, _ = roll["r_rot"].shape
-            bi, ki, hi = torch.arange(bb)[:, None], torch.arange(k)[None, :], roll["noisy_step"]
-            to_go = lambda r: r.flip(-1).cumsum(-1).flip(-1)[bi, ki, hi]  # noqa: E731
-            if hp.actor_return == "aggregate":
-                ret_rot, ret_trans = roll["agg_r_rot"], roll["agg_r_trans"]
-            else:
-                ret_rot, ret_trans = to_go(roll["r_rot"]), to_go(roll["r_trans"])
-            adv = 0.5 * (ppo_mod.group_advantages(ret_rot, group) + ppo_mod.group_advantages(ret_trans, group))
-            xs.append(roll["x"][bi, ki, hi].reshape(bb * k, -1))
-            ts.append(roll["t"][bi, ki, hi].reshape(bb * k))
-            acts.append(roll["a"][bi, ki, hi].reshape(bb * k, -1))
-            feats.append(roll["feature"][:, None].expand(bb, k, -1).reshape(bb * k, -1))
-            advs.append(adv.reshape(bb * k))
+            data = module.one_step_actor_set(roll)
+            xs.append(data["x"])
+            ts.append(data["t"])
+            acts.append(data["a"])
+            feats.append(roll["feature"][data["obj"]])
+            advs.append(module.joint_advantage(data))
         adv = torch.cat(advs)
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         module.zero_grad(set_to_none=True)

@@ -557,23 +557,7 @@ class PPOModule(FlowMatchingModule):
             "tgt_trans": tgt_trans.reshape(n),
         }
         if hp.exploration == "one_step":
-            # The actor learns from the noisy step of each trajectory only; its advantage is the
-            # return from that step minus its group's mean (the group shares the state).
-            bi, ki, hi = torch.arange(b, device=device)[:, None], torch.arange(k, device=device)[None, :], roll["noisy_step"]
-            to_go = lambda r: r.flip(-1).cumsum(-1).flip(-1)[bi, ki, hi]  # noqa: E731
-            group = int(hp.rollouts_per_object)
-            aggregate = hp.actor_return == "aggregate"
-            actor_set = {
-                "obj": torch.arange(b, device=device)[:, None].expand(b, k).reshape(-1),
-                "x": roll["x"][bi, ki, hi].reshape(b * k, -1),
-                "t": roll["t"][bi, ki, hi].reshape(b * k),
-                "a": roll["a"][bi, ki, hi].reshape(b * k, -1),
-                "logp": roll["logp"][bi, ki, hi].reshape(b * k, 2),
-                "adv_rot": group_advantages(roll["agg_r_rot"] if aggregate else to_go(roll["r_rot"]), group).reshape(b * k),
-                "adv_trans": group_advantages(roll["agg_r_trans"] if aggregate else to_go(roll["r_trans"]), group).reshape(b * k),
-            }
-            if "mu_ref" in roll:
-                actor_set["mu_ref"] = roll["mu_ref"][bi, ki, hi].reshape(b * k, -1)
+            actor_set = self.one_step_actor_set(roll)
         else:
             actor_set = {
                 **critic_set,
@@ -661,6 +645,38 @@ class PPOModule(FlowMatchingModule):
                 stats["fm_loss"] = sum(log["fm_losses"]) / len(log["fm_losses"])
         return stats
 
+    def one_step_actor_set(self, roll: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """The actor's transitions of a ``one_step`` rollout, flattened to ``(B·G·K', ...)``.
+
+        Each trajectory contributes its noisy step only; its advantage is the return from that
+        step (or, with ``actor_return=aggregate``, its aggregate reward) minus its group's mean
+        (the group shares the state). Keys: ``obj`` (object index), ``x``, ``t``, ``a``,
+        ``logp``, ``adv_rot``, ``adv_trans`` (+ ``mu_ref`` with the anchor).
+        """
+        b, k, _ = roll["r_rot"].shape
+        device = roll["x"].device
+        bi, ki, hi = torch.arange(b, device=device)[:, None], torch.arange(k, device=device)[None, :], roll["noisy_step"]
+        to_go = lambda r: r.flip(-1).cumsum(-1).flip(-1)[bi, ki, hi]  # noqa: E731
+        group = int(self.hparams.rollouts_per_object)
+        aggregate = self.hparams.actor_return == "aggregate"
+        actor_set = {
+            "obj": torch.arange(b, device=device)[:, None].expand(b, k).reshape(-1),
+            "x": roll["x"][bi, ki, hi].reshape(b * k, -1),
+            "t": roll["t"][bi, ki, hi].reshape(b * k),
+            "a": roll["a"][bi, ki, hi].reshape(b * k, -1),
+            "logp": roll["logp"][bi, ki, hi].reshape(b * k, 2),
+            "adv_rot": group_advantages(roll["agg_r_rot"] if aggregate else to_go(roll["r_rot"]), group).reshape(b * k),
+            "adv_trans": group_advantages(roll["agg_r_trans"] if aggregate else to_go(roll["r_trans"]), group).reshape(b * k),
+        }
+        if "mu_ref" in roll:
+            actor_set["mu_ref"] = roll["mu_ref"][bi, ki, hi].reshape(b * k, -1)
+        return actor_set
+
+    @staticmethod
+    def joint_advantage(data: Mapping[str, Tensor]) -> Tensor:
+        """``½(Â_rot + Â_trans)``, the advantage of ``advantage=joint``."""
+        return 0.5 * (data["adv_rot"] + data["adv_trans"])
+
     def update_policy_ema(self) -> None:
         """One step of the policy's moving average towards the policy (no-op without one)."""
         if self.policy_ema is not None:
@@ -699,7 +715,7 @@ class PPOModule(FlowMatchingModule):
         log_ratio = self._log_probs(data["a"][idx], mu) - data["logp"][idx]  # (M, 2)
         if hp.advantage == "joint":
             log_ratio = self._joint(log_ratio)[:, None]
-            advs = [0.5 * (data["adv_rot"][idx] + data["adv_trans"][idx])]
+            advs = [self.joint_advantage(data)[idx]]
         else:
             advs = [data["adv_rot"][idx], data["adv_trans"][idx]]
         ratio = log_ratio.exp()
