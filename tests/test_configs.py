@@ -57,6 +57,9 @@ def test_ppo_defaults_and_the_papers_form():
             paper.ppo.anchor_coef) == (32, "adam", "every_step", 1024, 0.1)
     assert (paper.ppo.actor_lr, paper.ppo.actor_clip_grad_norm, paper.ppo.ppo_epochs, paper.trainer.max_epochs,
             paper.trainer.val_check_interval) == (1e-4, 1.0, 5, 1, 0.25)
+    # the point-reading critic in its own passes by default; the paper's critic in its form
+    assert (cfg.ppo.critic_points, cfg.ppo.critic_states, cfg.ppo.critic_epochs, cfg.trainer.max_epochs) == (64, "auto", 8, 4)
+    assert (paper.ppo.critic_points, paper.ppo.critic_states, paper.ppo.critic_epochs) == (0, "auto", 0)
     # the command line still wins over both
     assert compose_config("fit", ["stage=ppo", "data.batch_size=64"]).data.batch_size == 64
 

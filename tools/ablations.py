@@ -44,10 +44,8 @@ def sample(module, batch, steps: int, critic: PPOModule, seed: int):
         out = module.sample_with_values(points, K_MAX, steps, generator=g)
         return out["R"], out["t"], out["v_rot"], out["v_trans"], out.get("size")
     cands = module.sample_candidates(points, K_MAX, steps, generator=g, return_path=True)
-    b = points.shape[0]
     feature = critic.net["encoder"](points)
-    t_last = torch.full((b, K_MAX), (steps - 1) / steps)
-    values = critic.critic(cands["path"][-2], t_last, critic.critic.condition(feature))
+    values = critic.critic_values(cands["path"][-2], (steps - 1) / steps, critic.critic_context(feature, points))
     return cands["R"], cands["t"], values[..., 0], values[..., 1], cands.get("size")
 
 

@@ -118,8 +118,7 @@ class Staged:
         marks.append(time.perf_counter())
         v_rot = v_trans = None
         if self.ppo:
-            t_last = torch.full((b, k), (h - 1) / h, dtype=x.dtype, device=dev)
-            values = self.m.critic(out[-2], t_last, self.m.critic.condition(feature))
+            values = self.m.critic_values(out[-2], (h - 1) / h, self.m.critic_context(feature, points))
             v_rot, v_trans = values[..., 0], values[..., 1]
         Rf, tf = rank_and_aggregate(R, t, self.ranker, self.m.aggregator, self.keep_ratio, v_rot, v_trans)
         sync(dev)

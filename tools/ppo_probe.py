@@ -70,7 +70,12 @@ def main(argv: list[str] | None = None) -> int:
 
         def shuffled(rewards, values, lam):
             adv, ret = gae(rewards, values, lam)
-            return adv.flatten()[torch.randperm(adv.numel())].view_as(adv), ret
+            # shuffle the finite entries only: with critic_states=last the states the critic
+            # does not value have NaN advantages, which must stay where they are
+            flat = adv.flatten().clone()
+            ok = torch.isfinite(flat)
+            flat[ok] = flat[ok][torch.randperm(int(ok.sum()))]
+            return flat.view_as(adv), ret
 
         ppo_mod.gae = shuffled
         group_advantages = ppo_mod.group_advantages

@@ -32,6 +32,10 @@ ppo:
   actor_clip_grad_norm: 0.35 # the gradient's norm is ~0.3 at the start: caps a step's length at 0.025
   critic_clip_grad_norm: 1.0
   critic_hidden_dim: 256
+  critic_points: 64          # cloud points the critic reads in each candidate's frame (0: the paper's critic, global feature only)
+  critic_states: auto        # last: the critic learns the states s_{H-1} it ranks at (one_step only) | all: every state (the paper's, GAE) | auto: last with one_step, all with every_step
+  critic_epochs: 8           # critic passes over each update's states, apart from the actor (0: the paper's form, one critic step per actor step)
+  critic_minibatch_size: 1024  # states per critic step (0: all)
   max_ratio: 100.0           # numerical guard: stop if a ratio exceeds this
   advantage: joint           # joint (the paper's) | per_head: A_rot drives the rotation block, A_trans the translation block
   reward_steps: every        # every (the paper's: each step's end-point estimate) | final (the last step only)
@@ -49,4 +53,4 @@ ppo:
 trainer:
   val_check_interval: 1.0   # validate after every epoch (11 updates): the points of the training curve
   log_every_n_steps: 1      # one CSV row per PPO update (tools/plot_ppo_curves.py)
-  max_epochs: 2             # 22 updates on the default world (~3 min on 2 CPU cores); more tighten single samples further but cost the averaged estimate (docs/results.md)
+  max_epochs: 4             # 44 updates on the default world (~13 min on 2 CPU cores): the critic needs them (docs/results.md, Stage 2)

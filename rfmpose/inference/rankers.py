@@ -100,8 +100,9 @@ class BoxFitRanker(Ranker):
     is minus the mean distance of those points outside the box of the predicted size, widened
     by ``margin`` (a partial, noisy cloud and an imperfect size never fit exactly). The same
     score ranks rotations and translations. Needs a model with a size head. Not in the paper:
-    the critic sees only the global point feature the flow saw and ranks no better than chance
-    here, while this check reads the points themselves (``docs/results.md``).
+    a fixed geometric check that needs no training, where the paper's critic sees only the
+    global point feature the flow saw (``docs/results.md``); the default stage-2 critic reads
+    the points in each candidate's frame too, and learns what this check writes by hand.
 
     Args:
         margin: Relative widening of the box sides (0.2: 20 %).

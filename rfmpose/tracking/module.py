@@ -180,10 +180,8 @@ class TrackingModule(L.LightningModule):
         if self.has_critic:
             # The critic at s_{H'−1}, as PPOModule.sample_with_values scores single frames.
             feature = out["feature"]
-            b, k = out["x"].shape[:2]
             t_last = 1.0 - (1.0 - float(s.start_time)) / int(s.steps)
-            t = torch.full((b, k), t_last, dtype=points.dtype, device=points.device)
-            values = model.critic(out["path"][-2], t, model.critic.condition(feature))
+            values = model.critic_values(out["path"][-2], t_last, model.critic_context(feature, points))
             rot_scores, trans_scores = values[..., 0], values[..., 1]
         R, t = rank_and_aggregate(out["R"], out["t"], self.ranker, self.aggregator,
                                   float(s.keep_ratio), rot_scores, trans_scores, batch=batch, size=out.get("size"))

@@ -9,7 +9,8 @@ rotation and translation separately, by how close the end-point estimate
     r_rot = exp(−ΔR/τ_R) + b·1[ΔR < τ_R],   r_trans = exp(−ΔT/τ_T) + b·1[ΔT < τ_T]
 
 with the symmetry-aware rotation error. A critic with two heads ``V_rot``, ``V_trans`` on
-``(point feature, x_h, t_h)`` gives per-head GAE advantages (γ = 1, λ); their mean, normalised
+``(point feature, x_h, t_h)`` (and, by default, the cloud seen from the pose ``x_h``: see
+:class:`Critic`) gives per-head GAE advantages (γ = 1, λ); their mean, normalised
 per minibatch, drives a clipped PPO surrogate. Log-probabilities are means over the pose
 dimensions in float32, and the first minibatch of every update must give ratio = 1 exactly
 (asserted). At inference the policy mean runs deterministically and the critic, evaluated at
@@ -20,7 +21,8 @@ Gaussian, which trains the policy to correct noise that inference never has. The
 (``one_step``) keeps the rollouts on the noise-free path: each group of ``rollouts_per_object``
 trajectories shares a prior draw and follows the policy mean except at one random step, where
 each draws its action; the actor learns from that step, with the group's mean return from it as
-the baseline. The critic still learns from every state, for ranking.
+the baseline. The critic then serves ranking alone, so by default it learns only the states
+``s_{H−1}`` it ranks at, in passes of its own (``critic_epochs``).
 
 One Lightning ``training_step`` is one PPO update on a batch of objects: a rollout of
 ``rollouts_per_object`` trajectories each, then ``ppo_epochs`` passes over its transitions in
@@ -54,25 +56,38 @@ REWARD_STEPS = ("every", "final")
 EXPLORATIONS = ("every_step", "one_step")
 ACTOR_OPTIMIZERS = ("adam", "sgd")
 ACTOR_RETURNS = ("sample", "aggregate")
+CRITIC_STATES = ("auto", "all", "last")
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 class Critic(nn.Module):
-    """Two value heads ``V_rot`` and ``V_trans`` on ``(point feature, x_h, t_h)``.
+    """Two value heads ``V_rot`` and ``V_trans`` on ``(point feature, x_h, t_h)`` and, with
+    ``num_points``, the cloud seen from the state's pose.
 
     A critic that saw only the cloud could not tell the steps of one chain apart, so it gets the
-    state ``x_h`` and the time ``t_h`` as well.
+    state ``x_h`` and the time ``t_h`` as well. The global feature is the one the flow samples
+    from, so it cannot tell the flow's good candidates from its wrong ones well (a camera seen
+    front or back gives the same feature): with ``num_points > 0`` the critic also reads that
+    many cloud points mapped into the frame of the pose ``x_h`` decodes to (``local_points``,
+    built by :meth:`PPOModule.critic_values`), through a small PointNet (shared per-point MLP,
+    max and mean pooling), the way a box-fit check reads them.
 
     Args:
         feature_dim: Size of the encoder feature.
         pose_dim: Length of the pose vector.
         hidden_dim: Width of the trunk.
         time_embed_dim: Fourier features of t.
+        num_points: Cloud points read in the state's frame (0: the paper's critic, none).
+        point_dim: Width of the per-point MLP's output.
     """
 
-    def __init__(self, feature_dim: int, pose_dim: int, hidden_dim: int = 256, time_embed_dim: int = 64) -> None:
+    def __init__(self, feature_dim: int, pose_dim: int, hidden_dim: int = 256, time_embed_dim: int = 64,
+                 num_points: int = 0, point_dim: int = 128) -> None:
         super().__init__()
+        if int(num_points) < 0:
+            raise ValueError(f"critic_points must be >= 0 (0: no points), got {num_points}")
+        self.num_points = int(num_points)
         self.feature_proj = nn.Linear(feature_dim, hidden_dim)
         self.time_embed = GaussianFourierProjection(time_embed_dim, scale=4.0)
         self.state = nn.Sequential(nn.Linear(pose_dim + time_embed_dim, hidden_dim), nn.SiLU())
@@ -80,22 +95,35 @@ class Critic(nn.Module):
             nn.SiLU(), nn.Linear(hidden_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim), nn.SiLU()
         )
         self.heads = nn.Linear(hidden_dim, 2)
+        if self.num_points:
+            self.point_net = nn.Sequential(nn.Linear(3, 64), nn.SiLU(), nn.Linear(64, point_dim))
+            self.point_proj = nn.Linear(2 * point_dim, hidden_dim)
 
     def condition(self, feature: Tensor) -> Tensor:
         """Per-object part of the first layer, ``(B, hidden)``."""
         return self.feature_proj(feature)
 
-    def forward(self, x: Tensor, t: Tensor, cond: Tensor) -> Tensor:
-        """Values ``(..., 2)`` = ``[V_rot, V_trans]`` of states ``x (..., D)`` at times ``t (...)``.
+    def select_points(self, points: Tensor) -> Tensor:
+        """The ``num_points`` points ``(B, P, 3)`` of clouds ``(B, N, 3)`` the critic reads: an even
+        stride through the cloud (the clouds are random subsamples of the crop), deterministic so
+        that every candidate of an object is judged on the same points."""
+        n = points.shape[1]
+        idx = torch.div(torch.arange(self.num_points, device=points.device) * n, self.num_points, rounding_mode="floor")
+        return points[:, idx]
 
-        ``cond`` is :meth:`condition` of the objects' features, broadcastable to ``x``'s batch
-        shape after a singleton candidate axis is added (``(B, hidden)`` with ``x (B, K, D)``,
-        or ``(M, hidden)`` with ``x (M, D)``).
-        """
+    def forward(self, x: Tensor, t: Tensor | float, cond: Tensor, local_points: Tensor | None = None) -> Tensor:
+        """Values ``(M, 2)`` = ``[V_rot, V_trans]`` of states ``x (M, D)`` at times ``t`` (``(M,)`` or
+        a number), with ``cond`` the rows of :meth:`condition` of their objects ``(M, hidden)`` and,
+        when ``num_points > 0``, their objects' selected points in each state's frame
+        ``local_points (M, P, 3)`` (scaled by the cloud's mean radius)."""
         t = torch.as_tensor(t, dtype=x.dtype, device=x.device).expand(x.shape[:-1])
-        s = self.state(torch.cat([x, self.time_embed(t)], dim=-1))
-        c = cond if x.dim() == 2 else cond.view(cond.shape[0], *([1] * (x.dim() - 2)), -1)
-        return self.heads(self.trunk(s + c))
+        h = self.state(torch.cat([x, self.time_embed(t)], dim=-1)) + cond
+        if self.num_points:
+            if local_points is None:
+                raise ValueError("this critic reads the cloud in each state's frame: pass local_points")
+            f = self.point_net(local_points)
+            h = h + self.point_proj(torch.cat([f.amax(-2), f.mean(-2)], dim=-1))
+        return self.heads(self.trunk(h))
 
 
 def gaussian_log_prob(action: Tensor, mean: Tensor, sigma: float) -> Tensor:
@@ -189,6 +217,16 @@ class PPOModule(FlowMatchingModule):
         actor_clip_grad_norm: Gradient-norm clip of the actor.
         critic_clip_grad_norm: Gradient-norm clip of the critic.
         critic_hidden_dim: Width of the critic.
+        critic_points: Cloud points the critic reads in each state's frame (0: the paper's
+            critic, which sees only the global feature; see :class:`Critic`).
+        critic_states: ``last`` (``one_step`` only): the critic learns only the states
+            ``s_{H−1}`` it ranks candidates at (``one_step``'s advantages do not read it);
+            ``all``: every state of the rollouts (the paper's, needed by GAE); ``auto``
+            (default): ``last`` with ``one_step``, ``all`` with ``every_step``.
+        critic_epochs: Passes of the critic over an update's states, in minibatches of
+            ``critic_minibatch_size``, separate from the actor's steps (0: the paper's form, a
+            critic step next to each actor step).
+        critic_minibatch_size: States per critic step with ``critic_epochs > 0`` (0: all).
         max_ratio: Stop training with an error if a ratio leaves ``[1/max_ratio, max_ratio]``
             (a numerical guard).
         advantage: ``joint`` (the paper's: ``½(Â_rot + Â_trans)`` weights the log-probability of
@@ -248,6 +286,10 @@ class PPOModule(FlowMatchingModule):
         actor_clip_grad_norm: float = 0.35,
         critic_clip_grad_norm: float = 1.0,
         critic_hidden_dim: int = 256,
+        critic_points: int = 64,
+        critic_states: str = "auto",
+        critic_epochs: int = 8,
+        critic_minibatch_size: int = 1024,
         max_ratio: float = 100.0,
         advantage: str = "joint",
         reward_steps: str = "every",
@@ -264,7 +306,8 @@ class PPOModule(FlowMatchingModule):
         for name, value, choices in (("value_target", value_target, VALUE_TARGETS), ("reward_steps", reward_steps, REWARD_STEPS),
                                      ("advantage", advantage, ADVANTAGES), ("exploration", exploration, EXPLORATIONS),
                                      ("actor_optimizer", actor_optimizer, ACTOR_OPTIMIZERS),
-                                     ("actor_return", actor_return, ACTOR_RETURNS)):
+                                     ("actor_return", actor_return, ACTOR_RETURNS),
+                                     ("critic_states", critic_states, CRITIC_STATES)):
             if value not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {value!r}")
         if sigma <= 0:
@@ -275,6 +318,12 @@ class PPOModule(FlowMatchingModule):
             raise ValueError(f"fm_coef must be >= 0, got {fm_coef}")
         if int(minibatch_size) < 0:
             raise ValueError(f"minibatch_size must be >= 0 (0: all transitions), got {minibatch_size}")
+        if critic_states == "last" and exploration != "one_step":
+            raise ValueError("critic_states=last needs exploration=one_step (GAE reads the critic at every state)")
+        for name, value in (("critic_points", critic_points), ("critic_epochs", critic_epochs),
+                            ("critic_minibatch_size", critic_minibatch_size)):
+            if int(value) < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
         if int(groups_per_object) < 1:
             raise ValueError(f"groups_per_object must be >= 1, got {groups_per_object}")
         if actor_return == "aggregate" and exploration != "one_step":
@@ -307,6 +356,10 @@ class PPOModule(FlowMatchingModule):
                 "actor_clip_grad_norm": actor_clip_grad_norm,
                 "critic_clip_grad_norm": critic_clip_grad_norm,
                 "critic_hidden_dim": critic_hidden_dim,
+                "critic_points": int(critic_points),
+                "critic_states": critic_states,
+                "critic_epochs": int(critic_epochs),
+                "critic_minibatch_size": int(critic_minibatch_size),
                 "max_ratio": max_ratio,
                 "advantage": advantage,
                 "reward_steps": reward_steps,
@@ -321,7 +374,7 @@ class PPOModule(FlowMatchingModule):
         self.automatic_optimization = False
         self.ema_net = None
         feature_dim = self.net["encoder"].feature_dim
-        self.critic = Critic(feature_dim, self.pose.dim, hidden_dim=critic_hidden_dim)
+        self.critic = self._build_critic(int(critic_points))
         # The frozen stage-1 policy: the anchor of the optional penalty.
         self.reference = copy.deepcopy(self.net).requires_grad_(False)
         # What inference runs: the policy, or its moving average.
@@ -330,6 +383,10 @@ class PPOModule(FlowMatchingModule):
         self._euler = build("integrator", "euler")
 
     # -- construction ----------------------------------------------------------------------------
+    def _build_critic(self, num_points: int) -> Critic:
+        return Critic(self.net["encoder"].feature_dim, self.pose.dim, hidden_dim=int(self.hparams.critic_hidden_dim),
+                      num_points=num_points)
+
     @classmethod
     def from_fm_checkpoint(cls, path: str, **ppo_kwargs: Any) -> "PPOModule":
         """A PPO module whose policy and frozen reference are the stage-1 checkpoint's EMA weights."""
@@ -400,6 +457,42 @@ class PPOModule(FlowMatchingModule):
         trans_err = (t - gt_t[:, None]).norm(dim=-1) * 100.0
         return rot_err, trans_err
 
+    @property
+    def critic_learns_every_state(self) -> bool:
+        """Whether the critic learns (and rollouts evaluate it at) every state, not only ``s_{H−1}``."""
+        states = self.hparams.get("critic_states", "auto")
+        return states == "all" or (states == "auto" and self.hparams.exploration != "one_step")
+
+    def critic_context(self, feature: Tensor, points: Tensor) -> dict[str, Tensor]:
+        """What the critic needs of a batch of objects, from their features ``(B, F)`` and clouds
+        ``(B, N, 3)``: its condition ``cond`` and, when it reads points, the selected ``points``,
+        the clouds' ``centroid`` and mean radius ``scale``."""
+        ctx = {"cond": self.critic.condition(feature)}
+        if self.critic.num_points:
+            centroid = points.mean(1)
+            ctx["points"] = self.critic.select_points(points)
+            ctx["centroid"] = centroid
+            ctx["scale"] = (points - centroid[:, None]).norm(dim=-1).mean(1).clamp_min(1e-6)
+        return ctx
+
+    def critic_values(self, x: Tensor, t: Tensor | float, ctx: Mapping[str, Tensor], obj: Tensor | None = None) -> Tensor:
+        """Values ``(..., 2)`` = ``[V_rot, V_trans]`` of states ``x`` at times ``t``: ``(B, K, D)``
+        of the ``B`` objects of ``ctx`` (:meth:`critic_context`), or ``(M, D)`` with ``obj (M,)``
+        their object indices."""
+        if obj is None:
+            if x.dim() != 3:
+                raise ValueError(f"critic_values: states of shape {tuple(x.shape)} need obj, their object indices")
+            b, k = x.shape[:2]
+            obj = torch.arange(b, device=x.device).repeat_interleave(k)
+        flat = x.reshape(-1, x.shape[-1])
+        t = torch.as_tensor(t, dtype=x.dtype, device=x.device).expand(x.shape[:-1]).reshape(-1)
+        local = None
+        if self.critic.num_points:
+            # the cloud in the frame of each state's pose, the view a box-fit check takes
+            R, trans = self.pose.decode(flat, ctx["centroid"][obj])
+            local = torch.einsum("mji,mnj->mni", R, ctx["points"][obj] - trans[:, None]) / ctx["scale"][obj, None, None]
+        return self.critic(flat, t, ctx["cond"][obj], local).view(*x.shape[:-1], 2)
+
     @torch.no_grad()
     def rollout(self, batch: Mapping[str, Any], generator: torch.Generator | None = None) -> dict[str, Tensor]:
         """Sample ``rollouts_per_object`` stochastic trajectories per object of ``batch``.
@@ -411,7 +504,8 @@ class PPOModule(FlowMatchingModule):
         Returns a dict of per-step tensors shaped ``(B, K', H, ...)``: states ``x``, times
         ``t``, actions ``a``, log-probs ``logp`` (``(..., 2)``: rotation block, translation
         block; see :meth:`_log_probs`), reference means ``mu_ref``, rewards
-        ``r_rot``/``r_trans``, values ``v_rot``/``v_trans``, and per-object ``feature``, plus the
+        ``r_rot``/``r_trans``, values ``v_rot``/``v_trans`` (NaN
+        where ``critic_states=last`` skips them), and per-object ``feature``, plus the
         final rotation and translation errors ``final_rot_err``/``final_trans_err`` ``(B, K')``.
         """
         hp = self.hparams
@@ -423,7 +517,8 @@ class PPOModule(FlowMatchingModule):
         centroid = points.mean(1)
         cond = self.net["velocity"].condition(feature)
         ref_cond = self.reference["velocity"].condition(self.reference["encoder"](points)) if hp.anchor_coef > 0 else None
-        critic_cond = self.critic.condition(feature)
+        critic_ctx = self.critic_context(feature, points)
+        all_values = self.critic_learns_every_state
         symmetric = self._symmetric_for(batch)
         if one_step:
             # One prior draw and one noisy step per group; the group's K' trajectories share
@@ -455,7 +550,10 @@ class PPOModule(FlowMatchingModule):
                 mus_ref.append(mu_ref)
             elif ref_cond is not None:
                 mus_ref.append(self.reference["velocity"].velocity(x, t_h, ref_cond))
-            vals.append(self.critic(x, ts[-1], critic_cond))
+            if all_values or step == h - 1:
+                vals.append(self.critic_values(x, t_h, critic_ctx))
+            else:  # critic_states=last: nothing reads these
+                vals.append(torch.full((b, k, 2), float("nan"), dtype=x.dtype, device=x.device))
             x_next = x + a / h
             t_next = (step + 1) / h
             x_hat = x_next + (1.0 - t_next) * a
@@ -549,18 +647,30 @@ class PPOModule(FlowMatchingModule):
         n = b * k * h
         device = roll["x"].device
         obj = torch.arange(b, device=device)[:, None, None].expand(b, k, h).reshape(n)
-        critic_set = {
+        every_state = {
             "obj": obj,
             "x": roll["x"].reshape(n, -1),
             "t": roll["t"].reshape(n),
             "tgt_rot": tgt_rot.reshape(n),
             "tgt_trans": tgt_trans.reshape(n),
         }
+        # the states the critic learns, and its values of them (for the explained variance)
+        every = self.critic_learns_every_state
+        critic_rows = slice(None) if every else slice(h - 1, None)
+        hc = h if every else 1
+        critic_set = every_state if every else {
+            "obj": obj.view(b, k, h)[:, :, critic_rows].reshape(-1),
+            "x": roll["x"][:, :, critic_rows].reshape(b * k * hc, -1),
+            "t": roll["t"][:, :, critic_rows].reshape(-1),
+            "tgt_rot": tgt_rot[:, :, critic_rows].reshape(-1),
+            "tgt_trans": tgt_trans[:, :, critic_rows].reshape(-1),
+        }
+        n_critic = critic_set["x"].shape[0]
         if hp.exploration == "one_step":
             actor_set = self.one_step_actor_set(roll)
         else:
             actor_set = {
-                **critic_set,
+                **every_state,
                 "a": roll["a"].reshape(n, -1),
                 "logp": roll["logp"].reshape(n, 2),
                 "adv_rot": adv_rot.reshape(n),
@@ -578,15 +688,24 @@ class PPOModule(FlowMatchingModule):
 
         log = {"ratios": [], "clip_fracs": [], "kls": [], "vlosses": [], "plosses": [], "anchors": [], "fm_losses": []}
         stopped_early = False
+        separate_critic = int(hp.critic_epochs) > 0
+        if separate_critic:
+            # The critic's own passes: its states and step count do not depend on the actor's.
+            critic_mb = int(hp.critic_minibatch_size) or n_critic
+            for epoch in range(int(hp.critic_epochs)):
+                perm = torch.randperm(n_critic, device=device)
+                for start in range(0, n_critic, critic_mb):
+                    self._critic_step(critic_opt, critic_set, perm[start : start + critic_mb], feature, points, log)
         if hp.exploration == "one_step":
-            # Critic and actor learn from different transitions: one pass each. The critic sees
-            # all H steps of every trajectory in as many steps as the actor takes per epoch.
             n_actor = actor_set["x"].shape[0]
-            critic_mb = math.ceil(n / math.ceil(n_actor / mb))
-            for epoch in range(int(hp.ppo_epochs)):
-                perm = torch.randperm(n, device=device)
-                for start in range(0, n, critic_mb):
-                    self._critic_step(critic_opt, critic_set, perm[start : start + critic_mb], feature, log)
+            if not separate_critic:
+                # Critic and actor learn from different transitions: one pass each, the critic
+                # in as many steps as the actor takes per epoch.
+                critic_mb = math.ceil(n_critic / math.ceil(n_actor / mb))
+                for epoch in range(int(hp.ppo_epochs)):
+                    perm = torch.randperm(n_critic, device=device)
+                    for start in range(0, n_critic, critic_mb):
+                        self._critic_step(critic_opt, critic_set, perm[start : start + critic_mb], feature, points, log)
             for epoch in range(int(hp.ppo_epochs) if train_actor else 0):
                 perm = torch.randperm(n_actor, device=device)
                 for start in range(0, n_actor, mb):
@@ -601,7 +720,8 @@ class PPOModule(FlowMatchingModule):
                 perm = torch.randperm(n, device=device)
                 for start in range(0, n, mb):
                     idx = perm[start : start + mb]
-                    self._critic_step(critic_opt, critic_set, idx, feature, log)
+                    if not separate_critic:
+                        self._critic_step(critic_opt, critic_set, idx, feature, points, log)
                     if not train_actor:
                         continue
                     if self._actor_step(actor_opt, actor_set, idx, feature, points, epoch == 0 and start == 0, log, fm_target):
@@ -615,7 +735,7 @@ class PPOModule(FlowMatchingModule):
         self.update_policy_ema()
 
         with torch.no_grad():
-            v_all = torch.stack([roll["v_rot"], roll["v_trans"]], -1)
+            v_all = torch.stack([roll["v_rot"], roll["v_trans"]], -1)[:, :, critic_rows]
             stats = {
                 "reward_rot": float(roll["r_rot"].mean()),
                 "reward_trans": float(roll["r_trans"].mean()),
@@ -624,8 +744,8 @@ class PPOModule(FlowMatchingModule):
                 "final_rot_err_deg": float(roll["final_rot_err"].median()),
                 "final_trans_err_cm": float(roll["final_trans_err"].median()),
                 "value_loss": sum(vlosses) / max(len(vlosses), 1),
-                "explained_var_rot": explained_variance(v_all[..., 0].flatten(), tgt_rot.flatten()),
-                "explained_var_trans": explained_variance(v_all[..., 1].flatten(), tgt_trans.flatten()),
+                "explained_var_rot": explained_variance(v_all[..., 0].flatten(), critic_set["tgt_rot"]),
+                "explained_var_trans": explained_variance(v_all[..., 1].flatten(), critic_set["tgt_trans"]),
                 "actor_active": float(train_actor),
                 "early_stop": float(stopped_early),
             }
@@ -685,11 +805,11 @@ class PPOModule(FlowMatchingModule):
     def _nets(self, use_ema: bool) -> nn.ModuleDict:
         return self.policy_ema if use_ema and self.policy_ema is not None else self.net
 
-    def _critic_step(self, critic_opt, data: Mapping[str, Tensor], idx: Tensor, feature: Tensor, log: dict) -> None:
-        """One critic gradient step on the transitions ``idx`` of ``data``."""
+    def _critic_step(self, critic_opt, data: Mapping[str, Tensor], idx: Tensor, feature: Tensor, points: Tensor,
+                     log: dict) -> None:
+        """One critic gradient step on the states ``idx`` of ``data``."""
         hp = self.hparams
-        o = data["obj"][idx]
-        values = self.critic(data["x"][idx], data["t"][idx], self.critic.condition(feature)[o])
+        values = self.critic_values(data["x"][idx], data["t"][idx], self.critic_context(feature, points), obj=data["obj"][idx])
         vloss = (values[:, 0] - data["tgt_rot"][idx]).square().mean() + (values[:, 1] - data["tgt_trans"][idx]).square().mean()
         critic_opt.zero_grad(set_to_none=True)
         self.manual_backward(hp.value_coef * vloss)
@@ -898,7 +1018,7 @@ class PPOModule(FlowMatchingModule):
         # states: whatever integrator the config names, the policy is rolled out with Euler.
         path = self._euler(lambda xx, tt: nets["velocity"].velocity(xx, tt, cond), x, 0.0, 1.0, steps=int(steps), return_path=True)
         t_last = (int(steps) - 1) / int(steps)
-        values = self.critic(path[-2], torch.full((b, k), t_last, dtype=x.dtype, device=x.device), self.critic.condition(feature))
+        values = self.critic_values(path[-2], t_last, self.critic_context(feature, points))
         R, t = self.pose.decode(path[-1], centroid[:, None])
         out = {"R": R, "t": t, "x": path[-1], "v_rot": values[..., 0], "v_trans": values[..., 1]}
         if self.has_size_head:
@@ -978,8 +1098,9 @@ class PPOModule(FlowMatchingModule):
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Checkpoints from before one-step exploration (no ``exploration`` hyper-parameter)
-        were trained with ``every_step``, and those from before plain-gradient steps (no
-        ``actor_optimizer``) with Adam: their hyper-parameters say so."""
+        were trained with ``every_step``, those from before plain-gradient steps (no
+        ``actor_optimizer``) with Adam, and those from before the point-reading critic (no
+        ``critic_points``) have the paper's critic: their hyper-parameters say so."""
         saved = checkpoint.get("hyper_parameters") or {}
         if "exploration" not in saved:
             self.hparams.exploration = "every_step"
@@ -991,3 +1112,13 @@ class PPOModule(FlowMatchingModule):
                             f"this config says {self.hparams.actor_optimizer}; pass the settings the run started "
                             "with (docs/training.md, resuming)")
         self.hparams.actor_optimizer = saved_optimizer
+        # Checkpoints from before the point-reading critic have the paper's critic.
+        saved_points = int(saved.get("critic_points", 0))
+        if saved_points != int(self.hparams.critic_points):
+            if self._trainer is not None:
+                hint = " ppo.critic_epochs=0 ppo.critic_states=all" if "critic_points" not in saved else ""
+                raise UserError(f"stage.resume: the run's critic reads ppo.critic_points={saved_points}{hint}, this config "
+                                f"says {self.hparams.critic_points}; pass the settings the run started with "
+                                "(docs/training.md, resuming)")
+            self.hparams.critic_points = saved_points
+            self.critic = self._build_critic(saved_points)

@@ -232,9 +232,9 @@ def test_ppo_ranks_tracked_candidates_by_its_critic(fm_ckpt, frames, tmp_path, m
     seen = []
     original = ppo.critic.forward
 
-    def forward(x, t, cond):
-        seen.append((tuple(x.shape), float(t.reshape(-1)[0])))
-        return original(x, t, cond)
+    def forward(x, t, cond, local_points=None):
+        seen.append((tuple(x.shape), float(t.reshape(-1)[0]), None if local_points is None else tuple(local_points.shape)))
+        return original(x, t, cond, local_points)
 
     monkeypatch.setattr(ppo.critic, "forward", forward)
     ranked = []
@@ -247,8 +247,10 @@ def test_ppo_ranks_tracked_candidates_by_its_critic(fm_ckpt, frames, tmp_path, m
     track_sequence(ppo, frames[:3], tmp_path, TrackSettings(start_time=0.5, num_candidates=4, steps=2),
                    ranker=ranker)
     b = len(frames[0].samples)
-    # Two tracked frames, each: critic at s_{H'-1} on (B, K, D) states, t = 1 - (1 - t0)/H'.
-    assert seen == [((b, 4, ppo.pose.dim), 0.75)] * 2
+    # Two tracked frames, each: critic at s_{H'-1} on the B·K states, t = 1 - (1 - t0)/H', with
+    # each state's view of its object's points.
+    p = ppo.critic.num_points
+    assert seen == [((b * 4, ppo.pose.dim), 0.75, (b * 4, p, 3) if p else None)] * 2
     assert ranked == [True, True]
     assert all(r["status"] == "track" for r in _lines(tmp_path) if r["frame"] > 0)
 

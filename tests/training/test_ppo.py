@@ -531,3 +531,106 @@ def test_gradient_transfer_tool_moves_along_each_direction(tmp_path, tiny_world,
     with pytest.raises(SystemExit):
         tool.main(["--fm", str(path), "--root", str(tiny_world), "--sizes", "4000", "--held-out", "8", "--batch", "4"])
     assert "fewer training or test objects" in capsys.readouterr().err
+
+
+def test_critic_reads_the_cloud_in_each_states_frame(tmp_path, monkeypatch):
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path), critic_points=8)
+    batch = _batch(["camera", "mug"], n=40)
+    points = batch["points"]
+    picked = ppo.critic.select_points(points)
+    # an even, deterministic stride through the cloud
+    assert picked.shape == (2, 8, 3) and torch.equal(picked, points[:, ::5])
+    seen = {}
+    original = ppo.critic.forward
+
+    def forward(x, t, cond, local_points=None):
+        seen["local"] = local_points
+        return original(x, t, cond, local_points)
+
+    monkeypatch.setattr(ppo.critic, "forward", forward)
+    centroid = points.mean(1)
+    x = ppo.pose.encode(batch["R"], batch["t"], centroid)[:, None].repeat(1, 3, 1)  # 3 candidates at the truth
+    ctx = ppo.critic_context(ppo.net["encoder"](points), points)
+    values = ppo.critic_values(x, 0.5, ctx)
+    assert values.shape == (2, 3, 2)
+    scale = (points - centroid[:, None]).norm(dim=-1).mean(1)
+    expected = torch.einsum("bji,bnj->bni", batch["R"], picked - batch["t"][:, None]) / scale[:, None, None]
+    assert torch.allclose(seen["local"], expected.repeat_interleave(3, 0), atol=1e-5)
+    # the flat form, with object indices, gives the same values
+    flat = ppo.critic_values(x.reshape(6, -1), torch.full((6,), 0.5), ctx, obj=torch.arange(2).repeat_interleave(3))
+    assert torch.allclose(flat.view(2, 3, 2), values, atol=1e-6)
+    # the same states and global feature with another cloud: only the points branch can see it
+    turned = dict(ctx, points=torch.einsum("ij,bnj->bni", rot.rotation_about_y(torch.tensor(1.0)), picked - centroid[:, None])
+                  + centroid[:, None])
+    assert not torch.allclose(ppo.critic_values(x, 0.5, turned), values)
+    with pytest.raises(ValueError, match="need obj"):
+        ppo.critic_values(x.reshape(6, -1), 0.5, ctx)
+    with pytest.raises(ValueError, match="critic_points must be >= 0"):
+        PPOModule.from_fm_checkpoint(str(path), critic_points=-1)
+
+
+def test_critic_learns_the_ranked_states_in_its_own_passes(tmp_path, monkeypatch):
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path), rollouts_per_object=2, groups_per_object=2, rollout_steps=3,
+                                       critic_points=4, critic_epochs=3, critic_minibatch_size=3, target_kl=0.0)
+    assert not ppo.critic_learns_every_state  # auto with one_step: s_{H-1} only
+    batch = _batch(["camera", "laptop", "bowl", "mug"])
+    roll = ppo.rollout(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.isnan(roll["v_rot"][..., :2]).all() and torch.isfinite(roll["v_rot"][..., 2]).all()
+    steps = []
+    original = ppo._critic_step
+
+    def counted(opt, data, idx, feature, points, log):
+        steps.append((len(idx), set(data["t"][idx].tolist())))
+        return original(opt, data, idx, feature, points, log)
+
+    monkeypatch.setattr(ppo, "_critic_step", counted)
+    before = [p.detach().clone() for p in ppo.critic.parameters()]
+    stats = ppo.ppo_update(batch)
+    # 4 objects x 4 trajectories = 16 last states; minibatches of 3: 6 steps a pass, 3 passes
+    assert [n for n, _ in steps] == [3, 3, 3, 3, 3, 1] * 3
+    assert all(t == pytest.approx(2 / 3) for _, ts in steps for t in ts)
+    assert all(not torch.equal(a, b) for a, b in zip(before, ppo.critic.parameters()))
+    assert math.isfinite(stats["value_loss"]) and math.isfinite(stats["explained_var_rot"])
+    # the paper's form: every state, one critic step next to each actor step
+    paper = PPOModule.from_fm_checkpoint(str(path), exploration="every_step", rollouts_per_object=2, rollout_steps=3,
+                                         critic_points=0, critic_epochs=0)
+    assert paper.critic_learns_every_state
+    assert torch.isfinite(paper.rollout(batch)["v_rot"]).all()
+    # one_step with every state, and the paper's step count: one critic step per actor step
+    every = PPOModule.from_fm_checkpoint(str(path), rollouts_per_object=2, groups_per_object=2, rollout_steps=3,
+                                         critic_points=4, critic_states="all", critic_epochs=0, target_kl=0.0)
+    assert every.critic_learns_every_state and torch.isfinite(every.rollout(batch)["v_rot"]).all()
+    steps.clear()
+    monkeypatch.setattr(every, "_critic_step", lambda opt, data, idx, feature, points, log: steps.append(len(idx)))
+    every.ppo_update(batch)
+    assert steps == [4 * 4 * 3]  # all 48 states in the one step the actor takes (minibatch_size=0)
+    with pytest.raises(ValueError, match="critic_states=last needs exploration=one_step"):
+        PPOModule.from_fm_checkpoint(str(path), exploration="every_step", critic_states="last")
+    with pytest.raises(ValueError, match="critic_states must be one of"):
+        PPOModule.from_fm_checkpoint(str(path), critic_states="first")
+
+
+def test_checkpoints_from_before_the_point_critic_load_with_the_papers_critic(tmp_path):
+    import lightning
+
+    from rfmpose.errors import UserError
+
+    _, path = _tiny_fm(tmp_path)
+    ppo = PPOModule.from_fm_checkpoint(str(path), critic_points=0)
+    hp = {k: v for k, v in dict(ppo.hparams).items()
+          if k not in ("critic_points", "critic_states", "critic_epochs", "critic_minibatch_size")}
+    old = tmp_path / "old_ppo.ckpt"
+    ckpt = {"hyper_parameters": hp, "state_dict": ppo.state_dict(), "rfmpose": {"stage": "ppo"},
+            "pytorch-lightning_version": lightning.__version__}
+    torch.save(ckpt, old)
+    loaded = PPOModule.load_from_checkpoint(str(old), weights_only=False)
+    assert loaded.critic.num_points == 0 and loaded.hparams.critic_points == 0
+    batch = _batch(["camera", "mug"])
+    assert torch.equal(loaded.estimate(batch, 4, 3, generator=torch.Generator().manual_seed(0))["R"],
+                       ppo.estimate(batch, 4, 3, generator=torch.Generator().manual_seed(0))["R"])
+    resumed = PPOModule.from_fm_checkpoint(str(path))  # today's defaults: a point critic
+    resumed._trainer = object()  # as during `stage.resume`
+    with pytest.raises(UserError, match="ppo.critic_points=0"):
+        resumed.on_load_checkpoint(ckpt)
