@@ -657,10 +657,9 @@ class PPOModule(FlowMatchingModule):
         # the states the critic learns, and its values of them (for the explained variance)
         every = self.critic_learns_every_state
         critic_rows = slice(None) if every else slice(h - 1, None)
-        hc = h if every else 1
         critic_set = every_state if every else {
             "obj": obj.view(b, k, h)[:, :, critic_rows].reshape(-1),
-            "x": roll["x"][:, :, critic_rows].reshape(b * k * hc, -1),
+            "x": roll["x"][:, :, critic_rows].reshape(-1, roll["x"].shape[-1]),
             "t": roll["t"][:, :, critic_rows].reshape(-1),
             "tgt_rot": tgt_rot[:, :, critic_rows].reshape(-1),
             "tgt_trans": tgt_trans[:, :, critic_rows].reshape(-1),
