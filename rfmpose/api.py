@@ -123,27 +123,6 @@ def validate_inputs(points_list: Sequence[Any], categories: Sequence[Any] | str)
     return clouds, names
 
 
-def checkpoint_num_points(ckpt: Mapping[str, Any]) -> int | None:
-    """Points per object a checkpoint's model was trained with, if the checkpoint stores it.
-
-    Looked up in ``ckpt["rfmpose"]["num_points"]``, the hyper-parameters (``num_points`` or
-    ``data.num_points``) and Lightning's ``datamodule_hyper_parameters``.
-    """
-    places: list[Any] = [ckpt.get("rfmpose"), ckpt.get("hyper_parameters"),
-                         (ckpt.get("hyper_parameters") or {}).get("data")
-                         if isinstance(ckpt.get("hyper_parameters"), Mapping) else None,
-                         ckpt.get("datamodule_hyper_parameters")]
-    for place in places:
-        if isinstance(place, Mapping) and place.get("num_points") is not None:
-            try:
-                n = int(place["num_points"])
-            except (TypeError, ValueError):
-                continue
-            if n > 0:
-                return n
-    return None
-
-
 def _device(device: Any) -> Any:
     import torch
 
@@ -156,66 +135,56 @@ def _device(device: Any) -> Any:
     return dev
 
 
-def _build_option(kind: str, spec: Any) -> Any:
-    """A ranker/aggregator from a spec, built now so that a bad one is a one-line error."""
-    from collections.abc import Mapping
-
-    from rfmpose.registry import build
-
-    if spec is None or not isinstance(spec, (str, Mapping)):
-        return spec
-    try:
-        obj = build(kind, spec)
-    except (TypeError, ValueError) as exc:
-        raise UserError(f"{kind}: {exc}") from None
-    if getattr(obj, "needs_ground_truth", False):
-        raise UserError(f"{kind} {spec!r} reads ground truth; it is for `rfmpose eval` only")
-    return obj
-
-
 class PoseEstimator:
-    """6D poses of object point clouds with a trained RFM-Pose model.
+    """6D poses of object point clouds with a trained RFM-Pose model: the one inference facade.
 
-    Build it with :meth:`from_checkpoint`. Outputs are NumPy arrays: ``R`` ``(3, 3)``
-    (object → camera), ``t`` ``(3,)`` metres, ``size`` ``(3,)`` when the model predicts one.
+    Build it with :meth:`from_checkpoint`. :meth:`estimate` and :meth:`estimate_batch` take
+    clouds and return NumPy arrays: ``R`` ``(3, 3)`` (object → camera), ``t`` ``(3,)`` metres,
+    ``size`` ``(3,)`` when the model predicts one. :meth:`estimate_samples` takes collated
+    batches of the data pipeline (``rfmpose eval``).
 
     Args:
-        module: A loaded ``FlowMatchingModule`` or ``PPOModule`` (in eval mode, on ``device``).
-        device: Torch device of the module.
+        model: A :class:`~rfmpose.models.pose_model.PoseModel` (in eval mode).
+        device: Torch device the model is moved to.
         num_candidates: K, candidates per object.
         steps: H, integration steps.
-        keep_ratio: ρ, fraction of candidates the ranker keeps (PPO: by critic value).
+        keep_ratio: ρ, fraction of candidates the ranker keeps.
         num_points: Points each cloud is resampled to.
         seed: Seed of the point resampling and of the prior draws.
         max_batch: Objects per forward pass of :meth:`estimate_batch` (larger inputs are split).
-        ranker: Ranker spec overriding the model's default (e.g. ``"none"``, ``"random"``).
-        aggregator: Aggregator spec overriding the model's default (e.g. ``"mean"``).
+        ranker: Ranker spec (default ``auto``: by the critic's values when the model has one).
+        aggregator: Aggregator spec (default ``markley``).
         stage: ``"fm"`` or ``"ppo"``.
         source: Where the model came from (a path), for messages.
+        evaluation: Allow rankers that read ground truth (``rfmpose eval`` ablations only).
     """
 
-    def __init__(self, module: Any, device: Any = "cpu", num_candidates: int = 50, steps: int = 20,
+    def __init__(self, model: Any, device: Any = "cpu", num_candidates: int = 50, steps: int = 20,
                  keep_ratio: float = 0.6, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
-                 max_batch: int = 64, ranker: Any = None, aggregator: Any = None,
-                 stage: str = "fm", source: str = "") -> None:
+                 max_batch: int = 64, ranker: Any = "auto", aggregator: Any = "markley",
+                 stage: str = "fm", source: str = "", evaluation: bool = False) -> None:
+        from rfmpose.inference.pipeline import build_component, build_ranker
+
         for name, value in (("num_candidates", num_candidates), ("steps", steps), ("num_points", num_points),
                             ("max_batch", max_batch), ("seed", seed)):
             int_setting(name, value, minimum=0 if name == "seed" else 1)
         fraction_setting("keep_ratio", keep_ratio)
-        self.module = module
         self.device = _device(device)
+        self.model = model.to(self.device)
         self.num_candidates, self.steps = int(num_candidates), int(steps)
         self.keep_ratio, self.num_points = float(keep_ratio), int(num_points)
         self.seed, self.max_batch = int(seed), int(max_batch)
-        self.ranker, self.aggregator = _build_option("ranker", ranker), _build_option("aggregator", aggregator)
+        self.ranker = build_ranker("auto" if ranker is None else ranker, purpose=None if evaluation else "prediction")
+        self.aggregator = build_component("aggregator", "markley" if aggregator is None else aggregator)
         self.stage, self.source = stage, source
+        self.name = f"{stage}: {Path(source).stem}" if source else "model"
 
     # -- construction ------------------------------------------------------------------------
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: Any = "cpu", num_candidates: int = 50,
                         steps: int = 20, keep_ratio: float = 0.6, num_points: int | None = None,
-                        seed: int = 0, max_batch: int = 64, ranker: Any = None,
-                        aggregator: Any = None) -> "PoseEstimator":
+                        seed: int = 0, max_batch: int = 64, ranker: Any = "auto",
+                        aggregator: Any = "markley", evaluation: bool = False) -> "PoseEstimator":
         """An estimator from a checkpoint of ``rfmpose fit`` (stage ``fm`` or ``ppo``).
 
         Args:
@@ -227,14 +196,15 @@ class PoseEstimator:
             num_points: Points per resampled cloud (None: the checkpoint's, else 512).
             seed: Seed of resampling and sampling.
             max_batch: Objects per forward pass.
-            ranker: Ranker spec (None: the model's default; ``value`` for PPO).
-            aggregator: Aggregator spec (None: the model's default, Markley's mean).
+            ranker: Ranker spec (``auto``: the critic's values for a stage-2 model).
+            aggregator: Aggregator spec (``markley``: Markley's quaternion mean).
+            evaluation: Allow rankers that read ground truth.
 
         Raises:
             UserError: The bundled model is not installed, or the checkpoint is missing,
                 unreadable, corrupt or not an rfmpose checkpoint, or a setting is invalid.
         """
-        from rfmpose.inference.loading import load_estimator, read_checkpoint
+        from rfmpose.inference.loading import load_pose_model
 
         if path is None:
             if not DEFAULT_MODEL.is_file():
@@ -245,19 +215,13 @@ class PoseEstimator:
                     f"`rfmpose predict --ckpt PATH`"
                 )
             path = DEFAULT_MODEL
-        path = Path(str(path)).expanduser()
         dev = _device(device)
-        ckpt, _ = read_checkpoint(path)
-        stage = str(ckpt["rfmpose"].get("stage"))
-        n = int_setting("num_points", num_points) if num_points is not None else (checkpoint_num_points(ckpt) or DEFAULT_NUM_POINTS)
-        del ckpt
-        est = load_estimator(str(path), device=str(dev), cfg=None)
-        module = est.module
-        if not hasattr(module, "estimate"):
-            raise UserError(f"checkpoint {path} did not load a model with an estimate() method")
-        return cls(module, device=dev, num_candidates=num_candidates, steps=steps, keep_ratio=keep_ratio,
-                   num_points=n, seed=seed, max_batch=max_batch, ranker=ranker, aggregator=aggregator,
-                   stage=stage, source=str(path))
+        n = int_setting("num_points", num_points) if num_points is not None else None
+        model, info = load_pose_model(path, device=dev)
+        return cls(model, device=dev, num_candidates=num_candidates, steps=steps, keep_ratio=keep_ratio,
+                   num_points=n or info["num_points"] or DEFAULT_NUM_POINTS, seed=seed, max_batch=max_batch,
+                   ranker=ranker, aggregator=aggregator, stage=info["stage"], source=info["path"],
+                   evaluation=evaluation)
 
     # -- estimation ----------------------------------------------------------------------------
     def estimate(self, points: Any, category: str, return_candidates: bool = False) -> dict[str, Any]:
@@ -299,7 +263,7 @@ class PoseEstimator:
         """
         import torch
 
-        from rfmpose.data.nocs import sample_points
+        from rfmpose.data.dataset import sample_points
 
         clouds, names = validate_inputs(points_list, categories)
         rng = np.random.default_rng(self.seed)
@@ -342,14 +306,19 @@ class PoseEstimator:
             raise InputError(f"object {i}: the model returned a non-finite pose for this cloud (coordinates up "
                              f"to {reach:.3g}); check that the points are metres in the camera frame")
 
-    def _forward(self, batch: dict[str, Any], return_candidates: bool, generator: Any) -> dict[str, Any]:
+    def estimate_samples(self, batch: Mapping[str, Any], return_candidates: bool = False,
+                         generator: Any = None) -> dict[str, Any]:
+        """Poses of a collated batch of object samples (``points (B, N, 3)``; the ``oracle``
+        ranker also reads the ground truth), as tensors on the model's device."""
         import torch
 
-        with torch.no_grad():
-            return self.module.estimate(batch, num_candidates=self.num_candidates, steps=self.steps,
-                                        aggregator=self.aggregator, ranker=self.ranker,
-                                        keep_ratio=self.keep_ratio, return_candidates=return_candidates,
-                                        generator=generator)
+        moved = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        return self.model.estimate(moved, self.num_candidates, self.steps, ranker=self.ranker,
+                                   aggregator=self.aggregator, keep_ratio=self.keep_ratio,
+                                   return_candidates=return_candidates, generator=generator)
+
+    def _forward(self, batch: dict[str, Any], return_candidates: bool, generator: Any) -> dict[str, Any]:
+        return self.estimate_samples(batch, return_candidates, generator)
 
     def __repr__(self) -> str:
         return (f"PoseEstimator(stage={self.stage!r}, source={self.source!r}, device={str(self.device)!r}, "

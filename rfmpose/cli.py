@@ -192,16 +192,18 @@ def compose_config(task: str, overrides: Sequence[str] = (), check: Sequence[str
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
+    from rfmpose.training.settings import register_configs
+
+    register_configs()
+    if check:  # first: Hydra's own refusal of a typed section's value names no type
+        check_override_types(task, overrides, check)
     extra = list(overrides)
     search = plugin_search_path()
     if search:
         extra.append("hydra.searchpath=[" + ",".join(search) + "]")
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3", job_name=task):
-        cfg = compose(config_name="config", overrides=[f"task={task}", *extra])
-    if check:
-        check_override_types(task, overrides, check)
-    return cfg
+        return compose(config_name="config", overrides=[f"task={task}", *extra])
 
 
 #: Config keys whose values are handed to Lightning, which accepts several types for many of
@@ -399,6 +401,8 @@ def _run(name: str, opts: argparse.Namespace) -> int:
 
         print(OmegaConf.to_yaml(cfg))
         return 0
+    if hasattr(module, "check"):
+        module.check(cfg)  # refusals before the run folder gets anything
     if name in ("fit", "eval", "track"):
         make_run_dir(cfg)
     if name in ("fit", "track"):

@@ -41,6 +41,7 @@ BUILTIN_MODULES: dict[str, tuple[str, ...]] = {
     "datamodule": ("rfmpose.data.datamodules",),
     "estimator": ("rfmpose.inference.estimators",),
     "size_head": ("rfmpose.models.size_heads",),
+    "exploration": ("rfmpose.training.ppo.exploration",),
 }
 
 #: Entry-point group of each kind.
@@ -53,6 +54,7 @@ ENTRY_POINT_GROUPS: dict[str, str] = {
     "datamodule": "rfmpose.datamodules",
     "estimator": "rfmpose.estimators",
     "size_head": "rfmpose.size_heads",
+    "exploration": "rfmpose.explorations",
 }
 
 #: Entry-point group under which a plugin names its Hydra config package.

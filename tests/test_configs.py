@@ -53,31 +53,64 @@ def test_ppo_defaults_and_the_papers_form():
     assert (cfg.data.batch_size, cfg.ppo.actor_optimizer, cfg.ppo.exploration, cfg.ppo.ppo_epochs) == (256, "sgd", "one_step", 1)
     assert compose_config("fit", []).data.batch_size == 32  # stage 1 keeps its batch
     paper = compose_config("fit", ["stage=ppo", "experiment=ppo_paper"])
+    assert paper.preset.name == "ppo_paper" and paper.preset.stage == "ppo"
     assert (paper.data.batch_size, paper.ppo.actor_optimizer, paper.ppo.exploration, paper.ppo.minibatch_size,
-            paper.ppo.anchor_coef) == (32, "adam", "every_step", 1024, 0.1)
+            paper.ppo.value_target, paper.ppo.train_encoder) == (256, "adam", "every_step", 1024, "advantage", True)
+    assert (paper.ppo.sigma, paper.ppo.reward_bonus, paper.ppo.target_kl, paper.ppo.critic_warmup_updates) == (0.2, 1.0, 0.0, 0)
     assert (paper.ppo.actor_lr, paper.ppo.actor_clip_grad_norm, paper.ppo.ppo_epochs, paper.trainer.max_epochs,
-            paper.trainer.val_check_interval) == (1e-4, 1.0, 5, 1, 0.25)
+            paper.trainer.val_check_interval) == (1e-4, 1.0, 5, 4, 1.0)
     # the point-reading critic in its own passes by default; the paper's critic in its form
-    assert (cfg.ppo.critic_points, cfg.ppo.critic_states, cfg.ppo.critic_epochs, cfg.trainer.max_epochs) == (64, "auto", 8, 4)
-    assert (paper.ppo.critic_points, paper.ppo.critic_states, paper.ppo.critic_epochs) == (0, "auto", 0)
+    assert (cfg.ppo.critic_points, cfg.ppo.critic_epochs, cfg.trainer.max_epochs) == (64, 8, 4)
+    assert (paper.ppo.critic_points, paper.ppo.critic_epochs, paper.ppo.critic_minibatch_size) == (0, 5, 1024)
     # the command line still wins over both
     assert compose_config("fit", ["stage=ppo", "data.batch_size=64"]).data.batch_size == 64
+    assert compose_config("fit", ["stage=ppo", "experiment=ppo_paper", "ppo.sigma=0.3"]).ppo.sigma == 0.3
+
+
+def test_real275_presets_are_the_papers_setup_for_each_stage():
+    fm = compose_config("fit", ["experiment=real275"])
+    assert (fm.preset.name, fm.preset.stage, fm.stage.name) == ("real275", "fm", "fm")
+    ppo = compose_config("fit", ["stage=ppo", "experiment=real275_ppo"])
+    assert (ppo.preset.name, ppo.preset.stage, ppo.stage.name) == ("real275_ppo", "ppo", "ppo")
+    for cfg in (fm, ppo):
+        assert (cfg.data.name, cfg.encoder.name, cfg.data.num_points, cfg.data.batch_size) == ("nocs", "pointnet2", 1024, 256)
+        assert (cfg.sampling.num_candidates, cfg.sampling.steps) == (50, 20)
+        assert cfg.trainer.accelerator == compose_config("fit", ["trainer=gpu"]).trainer.accelerator
+    paper = compose_config("fit", ["stage=ppo", "experiment=ppo_paper"]).ppo
+    assert OmegaConf.to_container(ppo.ppo, resolve=True) == OmegaConf.to_container(paper, resolve=True)
 
 
 def test_ppo_config_defaults_are_the_modules():
-    """`rfmpose fit stage=ppo` and `PPOModule.from_fm_checkpoint(path)` train the same way."""
-    import inspect
+    """`rfmpose fit stage=ppo` and `PPOModule.from_fm_checkpoint(path)` train the same way: the
+    ppo section is PPOSettings, with the H of inference as the rollouts' H."""
+    import dataclasses
 
     from rfmpose.training.ppo import PPOModule
+    from rfmpose.training.settings import PPOSettings
 
-    cfg = compose_config("fit", ["stage=ppo"]).ppo
-    params = inspect.signature(PPOModule.__init__).parameters
-    for key, value in cfg.items():
-        if key == "rollout_steps":  # ${sampling.steps}
-            value = compose_config("fit", []).sampling.steps
-        assert params[key].default == value, key
+    cfg = compose_config("fit", ["stage=ppo"])
+    OmegaConf.resolve(cfg)
+    section = OmegaConf.to_container(cfg.ppo)
+    assert set(section) == {f.name for f in dataclasses.fields(PPOSettings)}
+    assert section["rollout_steps"] == cfg.sampling.steps
+    assert PPOSettings(**section) == PPOSettings()
+    module = PPOModule({"encoder": {"name": "pointnet", "widths": [16, 32]}})
+    assert module.settings == PPOSettings(**section)
 
 
+def test_fm_config_defaults_are_the_modules():
+    """`rfmpose fit stage=fm` trains with the loss and optim defaults of FlowMatchingModule."""
+    from rfmpose.training.fm import FlowMatchingModule
+    from rfmpose.training.settings import LossSettings, OptimSettings
+
+    cfg = compose_config("fit", [])
+    assert LossSettings(**OmegaConf.to_container(cfg.loss, resolve=True)) == LossSettings()
+    assert OptimSettings(**OmegaConf.to_container(cfg.optim, resolve=True)) == OptimSettings()
+    module = FlowMatchingModule({"encoder": {"name": "pointnet", "widths": [16, 32]}})
+    assert (module.loss_settings, module.optim_settings) == (LossSettings(), OptimSettings())
+
+
+@pytest.mark.e2e
 def test_wheel_ships_the_config_tree(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = subprocess.run(

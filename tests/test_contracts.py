@@ -20,6 +20,11 @@ def test_builtin_component_contract(kind, name):
     check_component(kind, name)
 
 
+def test_every_kind_has_a_contract_check():
+    missing = [kind for kind in registry.KINDS if kind not in CHECKS]
+    assert not missing, f"component kinds without a contract check in rfmpose.testing.contracts: {missing}"
+
+
 def test_every_kind_has_builtins():
     for kind in registry.KINDS:
         assert registry.names(kind), f"no built-in {kind}"

@@ -3,9 +3,12 @@
 import json
 import os
 
+import pytest
+
 from rfmpose import demo
 
 
+@pytest.mark.e2e
 def test_demo_trains_both_stages_and_evaluates(tiny_world, tmp_path, capsys):
     paths = demo.run(["debug=fast", "ppo.critic_warmup_updates=1", "ppo.rollouts_per_object=2"], root=str(tmp_path / "demo"))
     out = capsys.readouterr().out

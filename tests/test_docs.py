@@ -74,6 +74,7 @@ def _docs_tools_missing() -> list[str]:
     return out
 
 
+@pytest.mark.e2e
 def test_mkdocs_build_strict(tmp_path):
     missing = _docs_tools_missing()
     if missing:

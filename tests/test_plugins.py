@@ -7,6 +7,9 @@ import textwrap
 
 import pytest
 
+# pip-installs the example plugin and runs the CLI in subprocesses: the e2e tier.
+pytestmark = pytest.mark.e2e
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXAMPLE = os.path.join(ROOT, "plugins", "rfmpose-example")
 

@@ -23,29 +23,28 @@ import torch
 
 from rfmpose.cli import compose_config
 from rfmpose.fileio import write_text
+from rfmpose.inference.loading import load_pose_model
 from rfmpose.inference.pipeline import rank_and_aggregate
 from rfmpose.metrics.errors import rotation_error_deg
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
 from rfmpose.metrics.report import format_table
 from rfmpose.registry import build
-from rfmpose.training.fm import FlowMatchingModule
-from rfmpose.training.ppo import PPOModule
 
 K_MAX = 50
 
 
 @torch.no_grad()
-def sample(module, batch, steps: int, critic: PPOModule, seed: int):
-    """K_MAX candidates of ``module`` for ``batch``, the critic's values at s_{H−1} and the
-    predicted sizes (None without a size head)."""
+def sample(model, batch, steps: int, critic, seed: int):
+    """K_MAX candidates of ``model`` for ``batch``, the values at s_{H−1} of ``critic`` (the
+    stage-2 model) and the predicted sizes (None without a size head)."""
     g = torch.Generator().manual_seed(seed)
     points = batch["points"]
-    if isinstance(module, PPOModule):
-        out = module.sample_with_values(points, K_MAX, steps, generator=g)
+    if model.critic is not None:
+        out = model.sample(points, K_MAX, steps, generator=g, score=True)
         return out["R"], out["t"], out["v_rot"], out["v_trans"], out.get("size")
-    cands = module.sample_candidates(points, K_MAX, steps, generator=g, return_path=True)
-    feature = critic.net["encoder"](points)
-    values = critic.critic_values(cands["path"][-2], (steps - 1) / steps, critic.critic_context(feature, points))
+    cands = model.sample(points, K_MAX, steps, generator=g, return_path=True)
+    ctx = critic.critic_context(critic.encoder(points), points)
+    values = critic.critic_values(cands["path"][-2], (steps - 1) * (1.0 / steps), ctx)
     return cands["R"], cands["t"], values[..., 0], values[..., 1], cands.get("size")
 
 
@@ -77,8 +76,8 @@ def main(argv=None) -> int:
         if args.max_batches is not None and i >= args.max_batches:
             break
         batches.append(batch)
-    fm = FlowMatchingModule.load_from_checkpoint(args.fm, map_location="cpu").eval()
-    ppo = PPOModule.load_from_checkpoint(args.ppo, map_location="cpu").eval()
+    fm, _ = load_pose_model(args.fm, expect_stage="fm", option="--fm")
+    ppo, _ = load_pose_model(args.ppo, expect_stage="ppo", option="--ppo")
     steps_list = [int(s) for s in args.steps.split(",")]
     markley = build("aggregator", "markley")
     rankers = {name: build("ranker", name) for name in ("none", "value", "random", "oracle", "box_fit")}
@@ -107,7 +106,7 @@ def main(argv=None) -> int:
 
     h_main = max(steps_list)
     baseline = build("estimator", "centroid")
-    base = accuracy([(*(lambda o: (o["R"], o["t"]))(baseline.estimate(b)), b) for b in batches])
+    base = accuracy([(*(lambda o: (o["R"], o["t"]))(baseline.estimate_samples(b)), b) for b in batches])
     tables = []
     t1 = [
         ("baseline: centroid", base),

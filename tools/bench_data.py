@@ -53,7 +53,8 @@ def bench_render(scenes: int, views: int, tmp: Path) -> None:
 def bench_load(split: Path, num_points: int, batch_size: int, workers: int, tmp: Path) -> None:
     from torch.utils.data import DataLoader
 
-    from rfmpose.data.nocs import ObjectDataset, build_cropset
+    from rfmpose.data.crops import build_cropset
+    from rfmpose.data.dataset import ObjectDataset
 
     t0 = time.perf_counter()
     cs = build_cropset(split, min_points=50, cache_dir=tmp / "cache", progress=False)

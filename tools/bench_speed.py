@@ -19,9 +19,9 @@ writes it to a file):
 5. the pipeline's achieved GFLOP/s (matmul/conv FLOPs counted by
    ``torch.utils.flop_counter``) against a large matmul's GFLOP/s measured in the same run.
 
-The staged timing re-runs the module's own ``estimate`` steps one by one (encoder → Euler
+The staged timing re-runs the model's own ``estimate`` steps one by one (encoder → Euler
 integration → critic + ranker + aggregator); before timing it is checked to give the same poses
-as ``module.estimate`` with the same seed.
+as ``PoseModel.estimate`` with the same seed.
 """
 
 from __future__ import annotations
@@ -80,47 +80,44 @@ def build_untrained(stage: str, device: str) -> Any:
             for p in net.parameters():
                 if torch.count_nonzero(p) == 0:
                     p.normal_(0.0, 0.01)
-    module = fm
+    model = fm.ema_net
     if stage == "ppo":
         from rfmpose.training.ppo import PPOModule
 
-        module = PPOModule(fm=dict(fm.hparams))
-        module.net.load_state_dict(fm.ema_net.state_dict())
-    return module.eval().to(device), int(cfg.data.num_points)
+        ppo = PPOModule(fm.net.spec)
+        ppo.net.copy_networks(fm.ema_net)
+        model = ppo.net
+    return model.eval().to(device), int(cfg.data.num_points)
 
 
 class Staged:
-    """The steps of ``module.estimate`` one by one, each timed."""
+    """The steps of :meth:`PoseModel.estimate` one by one, each timed."""
 
-    def __init__(self, module: Any, keep_ratio: float) -> None:
-        self.m = module
-        self.ppo = hasattr(module, "critic")
-        self.nets = module.net if self.ppo else module._nets(True)
-        self.ranker = module._value_ranker() if self.ppo else module.ranker
-        self.keep_ratio = keep_ratio
+    def __init__(self, model: Any, ranker: Any, aggregator: Any, keep_ratio: float) -> None:
+        self.m, self.ranker, self.aggregator, self.keep_ratio = model, ranker, aggregator, keep_ratio
+        self.score = model.critic is not None and getattr(ranker, "uses_scores", False)
 
     @torch.no_grad()
     def __call__(self, points: torch.Tensor, k: int, h: int, gen: torch.Generator) -> tuple[dict, list[float]]:
-        dev = points.device
+        dev, m = points.device, self.m
         marks = [time.perf_counter()]
-        feature = self.nets["encoder"](points)
-        cond = self.nets["velocity"].condition(feature)
+        feature = m.encoder(points)
+        cond = m.velocity.condition(feature)
         centroid = points.mean(1)
         sync(dev)
         marks.append(time.perf_counter())
-        b, d = points.shape[0], self.m.pose.dim
+        b, d = points.shape[0], m.pose.dim
         x0 = torch.randn(b, k, d, generator=gen, dtype=points.dtype).to(dev)
-        vel = self.nets["velocity"]
-        out = self.m.integrator(lambda x, t: vel.velocity(x, t, cond), x0, 0.0, 1.0, steps=h, return_path=self.ppo)
-        x = out[-1] if self.ppo else out
-        R, t = self.m.pose.decode(x, centroid[:, None])
+        out = m.integrator(lambda x, t: m.velocity.velocity(x, t, cond), x0, 0.0, 1.0, steps=h, return_path=self.score)
+        x = out[-1] if self.score else out
+        R, t = m.pose.decode(x, centroid[:, None])
         sync(dev)
         marks.append(time.perf_counter())
         v_rot = v_trans = None
-        if self.ppo:
-            values = self.m.critic_values(out[-2], (h - 1) / h, self.m.critic_context(feature, points))
+        if self.score:
+            values = m.critic_values(out[-2], (h - 1) * (1.0 / h), m.critic_context(feature, points))
             v_rot, v_trans = values[..., 0], values[..., 1]
-        Rf, tf = rank_and_aggregate(R, t, self.ranker, self.m.aggregator, self.keep_ratio, v_rot, v_trans)
+        Rf, tf = rank_and_aggregate(R, t, self.ranker, self.aggregator, self.keep_ratio, v_rot, v_trans)
         sync(dev)
         marks.append(time.perf_counter())
         return {"R": Rf, "t": tf}, [1e3 * (b_ - a_) for a_, b_ in zip(marks, marks[1:])]
@@ -167,8 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     from rfmpose.api import PoseEstimator
 
     if args.untrained:
-        module, n_points = build_untrained(args.stage, args.device)
-        api = PoseEstimator(module, device=device, num_points=n_points, stage=args.stage, source="untrained")
+        model, n_points = build_untrained(args.stage, args.device)
+        api = PoseEstimator(model, device=device, num_points=n_points, stage=args.stage, source="untrained")
         source = f"untrained default config (stage {args.stage})"
     else:
         from rfmpose.errors import UserError
@@ -178,19 +175,18 @@ def main(argv: list[str] | None = None) -> int:
         except UserError as exc:
             print(f"bench_speed: error: {exc} (or time an untrained model with --untrained)", file=sys.stderr)
             return 2
-        module, n_points = api.module, api.num_points
+        model, n_points = api.model, api.num_points
         source = api.source
-    staged = Staged(module, keep_ratio=0.6)
-    n_params = sum(p.numel() for p in module.net.parameters()) + (
-        sum(p.numel() for p in module.critic.parameters()) if staged.ppo else 0)
+    staged = Staged(model, api.ranker, api.aggregator, keep_ratio=0.6)
+    n_params = sum(p.numel() for p in model.parameters())
 
-    # The staged pipeline must be the module's estimate.
+    # The staged pipeline must be the model's estimate.
     pts = clouds(3, n_points, device)
-    ref = module.estimate({"points": pts}, num_candidates=50, steps=5, keep_ratio=0.6,
-                          generator=torch.Generator().manual_seed(1))
+    ref = model.estimate({"points": pts}, 50, 5, ranker=api.ranker, aggregator=api.aggregator, keep_ratio=0.6,
+                         generator=torch.Generator().manual_seed(1))
     got, _ = staged(pts, 50, 5, torch.Generator().manual_seed(1))
     if not (torch.allclose(ref["R"], got["R"], atol=1e-5) and torch.allclose(ref["t"], got["t"], atol=1e-6)):
-        print("staged timing does not reproduce module.estimate; refusing to report", file=sys.stderr)
+        print("staged timing does not reproduce PoseModel.estimate; refusing to report", file=sys.stderr)
         return 1
 
     out: list[str] = ["## Inference speed (`tools/bench_speed.py" + (" --quick" if quick else "") + "`)", ""]

@@ -5,7 +5,7 @@ training checkpoint), so that the file is small enough to ship:
 
     python tools/export_model.py RUN/checkpoints/last.ckpt rfmpose/assets/default_model.ckpt
 
-The exported file loads with ``load_from_checkpoint``, ``rfmpose eval ckpt=...`` and
+The exported file loads with ``rfmpose eval ckpt=...``, ``load_pose_model`` and
 ``PoseEstimator.from_checkpoint(...)`` like the original, with ``weights_only=True``.
 """
 

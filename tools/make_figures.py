@@ -32,8 +32,7 @@ from rfmpose.machine import describe  # noqa: E402
 from rfmpose.metrics.errors import pose_errors  # noqa: E402
 from rfmpose.metrics.pose_accuracy import PoseAccuracy  # noqa: E402
 from rfmpose.registry import build  # noqa: E402
-from rfmpose.training.fm import FlowMatchingModule  # noqa: E402
-from rfmpose.training.ppo import PPOModule  # noqa: E402
+from rfmpose.inference.loading import load_pose_model  # noqa: E402
 
 
 def speed_accuracy(fm, batches, out: str) -> None:
@@ -67,7 +66,7 @@ def value_vs_error(ppo, batches, out: str) -> None:
     """Scatter of critic values against true errors, every candidate of the test split."""
     vr, vt, er, et = [], [], [], []
     for i, b in enumerate(batches):
-        c = ppo.sample_with_values(b["points"], 50, 20, generator=torch.Generator().manual_seed(i))
+        c = ppo.sample(b["points"], 50, 20, generator=torch.Generator().manual_seed(i), score=True)
         bsz, k = c["v_rot"].shape
         rep = lambda v: v[:, None].expand(bsz, k, *v.shape[1:])  # noqa: E731
         rot_err, trans_err = pose_errors(c["R"], c["t"], rep(b["R"]), rep(b["t"]), rep(b["category"]), rep(b["handle_visible"]))
@@ -113,9 +112,9 @@ def so3_candidates(fm, ppo, dataset, out: str) -> None:
         sample = dataset[idx]
         b = {k: (v[None] if torch.is_tensor(v) else [v]) for k, v in sample.items()}
         g = torch.Generator().manual_seed(0)
-        flow = fm.sample_candidates(b["points"], 100, 20, generator=g)["R"][0]
+        flow = fm.sample(b["points"], 100, 20, generator=g)["R"][0]
         g = torch.Generator().manual_seed(0)
-        rl = ppo.sample_with_values(b["points"], 100, 20, generator=g)["R"][0]
+        rl = ppo.sample(b["points"], 100, 20, generator=g)["R"][0]
         gt = b["R"][0]
         for col, axis in enumerate((1, 0)):
             ax = fig.add_subplot(2, 2, 2 * row + col + 1, projection="mollweide")
@@ -149,8 +148,8 @@ def main(argv=None) -> int:
     dm.prepare_data()
     dm.setup("test")
     batches = [b for i, b in enumerate(dm.test_dataloader()) if args.max_batches is None or i < args.max_batches]
-    fm = FlowMatchingModule.load_from_checkpoint(args.fm, map_location="cpu").eval()
-    ppo = PPOModule.load_from_checkpoint(args.ppo, map_location="cpu").eval()
+    fm, _ = load_pose_model(args.fm, expect_stage="fm", option="--fm")
+    ppo, _ = load_pose_model(args.ppo, expect_stage="ppo", option="--ppo")
     os.makedirs(args.out_dir, exist_ok=True)
     with torch.no_grad():
         speed_accuracy(fm, batches, os.path.join(args.out_dir, "speed_accuracy.png"))

@@ -29,7 +29,7 @@ def project(points: np.ndarray, k) -> np.ndarray:
 def predicted_poses(prefix: Path, estimator) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """``{instance_id: (R, t)}`` estimated by ``estimator`` for the objects of one frame."""
     from rfmpose.categories import CATEGORIES
-    from rfmpose.data.nocs import crop_frame
+    from rfmpose.data.crops import crop_frame
 
     crops, _ = crop_frame(prefix, "synth")
     if not crops:
@@ -92,7 +92,8 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rfmpose.data.nocs import REAL_INTRINSICS, read_depth
+    from rfmpose.data.camera import REAL_INTRINSICS
+    from rfmpose.data.readers import read_depth
 
     with tempfile.TemporaryDirectory() as d:
         root = Path(args.root) if args.root else None

@@ -15,7 +15,8 @@ from torch.utils.data import ConcatDataset, DataLoader
 
 from rfmpose.config import to_plain as _plain
 from rfmpose.data.augment import build_augment
-from rfmpose.data.nocs import ObjectDataset, build_cropset
+from rfmpose.data.crops import build_cropset
+from rfmpose.data.dataset import ObjectDataset
 from rfmpose.errors import UserError
 from rfmpose.registry import register
 

@@ -24,8 +24,9 @@ from typing import Any
 import numpy as np
 
 from rfmpose.categories import CATEGORIES
-from rfmpose.data.nocs import (
-    FIELD_KEYS, MIN_POINTS, CropSet, Intrinsics, _settings_hash, load_cropset, save_cropset,
+from rfmpose.data.camera import Intrinsics
+from rfmpose.data.crops import (
+    FIELD_KEYS, MIN_POINTS, CropSet, load_cropset, save_cropset, settings_hash,
 )
 from rfmpose.errors import UserError
 
@@ -181,7 +182,7 @@ def build_omni_cropset(split_dir: str | Path, obj_meta: str | Path | list | None
                 "seed": seed}
     cache_file = None
     if cache_dir is not None:
-        h = _settings_hash(split_dir, [], {**settings, "n": len(frames)})
+        h = settings_hash(split_dir, [], {**settings, "n": len(frames)})
         cache_file = Path(cache_dir) / f"omni_{split_dir.name}_{h}.npz"
         if cache_file.exists():
             cs = load_cropset(cache_file)

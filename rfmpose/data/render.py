@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rfmpose.data.meshes import Mesh, box, cylinder, merge
-from rfmpose.data.nocs import REAL_INTRINSICS, Intrinsics
+from rfmpose.data.camera import REAL_INTRINSICS, Intrinsics
 
 BACKGROUND = 255
 
@@ -194,6 +194,58 @@ def sample_camera(
     return look_at(eye, target)
 
 
+def _camera_rays(k: Intrinsics, R_cw: np.ndarray, t_cw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame directions ``(H, W, 3)`` of every pixel's ray and the rays ``(H, W, 6)``
+    (origin, direction) as float32."""
+    u, v = np.meshgrid(np.arange(k.width, dtype=np.float64), np.arange(k.height, dtype=np.float64))
+    dirs_c = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u)], -1)
+    dirs_w = dirs_c @ R_cw  # (R_cwᵀ d)ᵀ = dᵀ R_cw
+    eye = -R_cw.T @ t_cw
+    rays = np.concatenate([np.broadcast_to(eye, dirs_w.shape), dirs_w], -1).astype(np.float32)
+    return dirs_w, rays
+
+
+def _handle_pixels(geometry: list[SceneObject], gid: np.ndarray, prim: np.ndarray) -> dict[int, int]:
+    """Visible handle pixels (part id > 0) per instance id, for the meshes with parts."""
+    out: dict[int, int] = {}
+    for g, obj in enumerate(geometry):
+        if obj.inst_id > 0 and obj.mesh.part_ids.size and obj.mesh.part_ids.max() > 0:
+            sel = (gid == g)
+            out[obj.inst_id] = int((obj.mesh.part_ids[prim[sel]] > 0).sum())
+    return out
+
+
+def _sensor_depth(z: np.ndarray, valid: np.ndarray, dirs_w: np.ndarray, normals: np.ndarray,
+                  rng: np.random.Generator, edge_drop: float, random_drop: float) -> np.ndarray:
+    """Depth in metres with the sensor model's noise and drop-outs (0 = dropped)."""
+    depth_m = np.where(valid, z, 0.0)
+    sigma = 0.0012 + 0.0019 * (depth_m - 0.4) ** 2
+    depth_m = depth_m + rng.normal(size=depth_m.shape) * sigma
+    zf = np.where(valid, z, 1e3)
+    jump = np.zeros_like(valid)
+    for axis, shift in ((0, 1), (0, -1), (1, 1), (1, -1)):
+        jump |= np.abs(zf - np.roll(zf, shift, axis)) > 0.02
+    ray_len = np.linalg.norm(dirs_w, axis=-1)
+    cos_inc = np.abs((normals * dirs_w).sum(-1)) / ray_len
+    drop = (jump & (rng.uniform(size=z.shape) < edge_drop))
+    drop |= (cos_inc < 0.12) & (rng.uniform(size=z.shape) < 0.7)
+    drop |= rng.uniform(size=z.shape) < random_drop
+    return np.where(drop, 0.0, depth_m)
+
+
+def _shade(geometry: list[SceneObject], gid: np.ndarray, normals: np.ndarray,
+           dirs_w: np.ndarray) -> np.ndarray:
+    """The ``(H, W, 3)`` uint8 colour image: Lambert and head-light shading of the base colours."""
+    base = np.array([g.color for g in geometry] + [(0.1, 0.1, 0.1)], np.float64)[gid]
+    light = np.array([0.3, 1.0, 0.4])
+    light /= np.linalg.norm(light)
+    lam = np.abs(normals @ light)
+    head = np.abs((normals * dirs_w).sum(-1)) / np.linalg.norm(dirs_w, axis=-1)
+    shade = 0.25 + 0.5 * lam + 0.25 * head
+    img = base * shade[..., None]
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
 def render(
     scene: Scene,
     R_cw: np.ndarray,
@@ -209,14 +261,8 @@ def render(
     import open3d as o3d
 
     rng = rng if rng is not None else np.random.default_rng(0)
-    k = intrinsics
-    u, v = np.meshgrid(np.arange(k.width, dtype=np.float64), np.arange(k.height, dtype=np.float64))
-    dirs_c = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u)], -1)
-    dirs_w = dirs_c @ R_cw  # (R_cwᵀ d)ᵀ = dᵀ R_cw
-    eye = -R_cw.T @ t_cw
-    rays = np.concatenate([np.broadcast_to(eye, dirs_w.shape), dirs_w], -1).astype(np.float32)
-    rc = scene.raycaster()
-    hit = rc.cast_rays(o3d.core.Tensor(rays))
+    dirs_w, rays = _camera_rays(intrinsics, R_cw, t_cw)
+    hit = scene.raycaster().cast_rays(o3d.core.Tensor(rays))
     z = hit["t_hit"].numpy()
     gid = hit["geometry_ids"].numpy().astype(np.int64)
     prim = hit["primitive_ids"].numpy().astype(np.int64)
@@ -227,39 +273,13 @@ def render(
     gid_safe = np.where(valid, gid, len(geometry))
     inst = inst_of[gid_safe]
     mask = np.where(inst > 0, inst, BACKGROUND).astype(np.uint8)
-
-    handle_pixels: dict[int, int] = {}
-    for g, obj in enumerate(geometry):
-        if obj.inst_id > 0 and obj.mesh.part_ids.size and obj.mesh.part_ids.max() > 0:
-            sel = (gid_safe == g)
-            handle_pixels[obj.inst_id] = int((obj.mesh.part_ids[prim[sel]] > 0).sum())
-
+    handle_pixels = _handle_pixels(geometry, gid_safe, prim)
     clean = np.where(valid, z, np.inf).astype(np.float32)
-    depth_m = np.where(valid, z, 0.0)
     if noise:
-        sigma = 0.0012 + 0.0019 * (depth_m - 0.4) ** 2
-        depth_m = depth_m + rng.normal(size=depth_m.shape) * sigma
-        zf = np.where(valid, z, 1e3)
-        jump = np.zeros_like(valid)
-        for axis, shift in ((0, 1), (0, -1), (1, 1), (1, -1)):
-            jump |= np.abs(zf - np.roll(zf, shift, axis)) > 0.02
-        ray_len = np.linalg.norm(dirs_w, axis=-1)
-        cos_inc = np.abs((normals * dirs_w).sum(-1)) / ray_len
-        drop = (jump & (rng.uniform(size=z.shape) < edge_drop))
-        drop |= (cos_inc < 0.12) & (rng.uniform(size=z.shape) < 0.7)
-        drop |= rng.uniform(size=z.shape) < random_drop
-        depth_m = np.where(drop, 0.0, depth_m)
+        depth_m = _sensor_depth(z, valid, dirs_w, normals, rng, edge_drop, random_drop)
+    else:
+        depth_m = np.where(valid, z, 0.0)
     depth = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
     depth[~valid] = 0
-
-    image = None
-    if color:
-        base = np.array([g.color for g in geometry] + [(0.1, 0.1, 0.1)], np.float64)[gid_safe]
-        light = np.array([0.3, 1.0, 0.4])
-        light /= np.linalg.norm(light)
-        lam = np.abs(normals @ light)
-        head = np.abs((normals * dirs_w).sum(-1)) / np.linalg.norm(dirs_w, axis=-1)
-        shade = 0.25 + 0.5 * lam + 0.25 * head
-        img = base * shade[..., None]
-        image = (np.clip(img, 0, 1) * 255).astype(np.uint8)
+    image = _shade(geometry, gid_safe, normals, dirs_w) if color else None
     return Render(depth, mask, image, handle_pixels, clean)

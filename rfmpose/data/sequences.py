@@ -14,9 +14,10 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from rfmpose.data.nocs import (
-    FIELD_KEYS, MIN_POINTS, crop_frame, detect_kind, read_meta, sample_points, to_sample,
-)
+from rfmpose.data.crops import FIELD_KEYS, MIN_POINTS, crop_frame
+from rfmpose.data.dataset import sample_points, to_sample
+from rfmpose.data.frames import detect_kind
+from rfmpose.data.readers import read_meta
 from rfmpose.errors import UserError
 
 

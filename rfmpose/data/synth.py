@@ -31,7 +31,7 @@ import numpy as np
 
 from rfmpose.categories import CATEGORIES, HANDLE_CATEGORY
 from rfmpose.data.meshes import Mesh, make_shape_set
-from rfmpose.data.nocs import REAL_INTRINSICS
+from rfmpose.data.camera import REAL_INTRINSICS
 from rfmpose.data.render import (
     CATEGORY_COLORS, Scene, SceneObject, distractor_mesh, hemisphere_eye, look_at,
     place_on_table, render, sample_camera, table_geometry,
@@ -166,6 +166,133 @@ def sequence_cameras(rng: np.random.Generator, frames: int, distance=(0.5, 1.0),
     return out
 
 
+def _target_folder(root: str | Path, overwrite: bool) -> Path:
+    """``root`` as a path; an existing folder is refused unless ``overwrite``."""
+    root = Path(root)
+    if root.exists() and not overwrite:
+        raise UserError(f"world folder {root} exists; remove it or pass overwrite=true "
+                        "(data.world.overwrite=true on the command line)")
+    return root
+
+
+def _world_params(train_scenes, test_scenes, seq_count, seq_frames, objects_per_scene, seed,
+                  frames_per_scene, test_frames_per_scene, train_shapes, test_shapes, distractors,
+                  color, noise, seen_test_scenes) -> dict[str, Any]:
+    """The checked generator parameters, as ``world.json`` records them."""
+    for name, val in (("train_scenes", train_scenes), ("test_scenes", test_scenes),
+                      ("seq_count", seq_count), ("train_shapes", train_shapes),
+                      ("test_shapes", test_shapes), ("seen_test_scenes", seen_test_scenes)):
+        if int(val) < 0:
+            raise UserError(f"world parameter {name}={val}; expected a non-negative integer")
+    if ((train_scenes or seen_test_scenes) and train_shapes < 1) or ((test_scenes or seq_count) and test_shapes < 1):
+        raise UserError("world needs at least one shape per category for each split it renders")
+    opr = tuple(int(x) for x in _range(objects_per_scene))
+    dr = tuple(int(x) for x in _range(distractors))
+    if opr[0] < 1 or opr[1] < opr[0]:
+        raise UserError(f"objects_per_scene={objects_per_scene}; expected n ≥ 1 or [lo, hi]")
+    params = dict(train_scenes=int(train_scenes), test_scenes=int(test_scenes),
+                  seq_count=int(seq_count), seq_frames=int(seq_frames), objects_per_scene=list(opr),
+                  seed=int(seed), frames_per_scene=int(frames_per_scene),
+                  test_frames_per_scene=int(test_frames_per_scene), train_shapes=int(train_shapes),
+                  test_shapes=int(test_shapes), distractors=list(dr), color=bool(color),
+                  noise=bool(noise))
+    if seen_test_scenes:  # only then, so that worlds without the split keep their world.json
+        params["seen_test_scenes"] = int(seen_test_scenes)
+    return params
+
+
+def _world_jobs(train_scenes, test_scenes, seq_count, seq_frames, frames_per_scene,
+                test_frames_per_scene, seen_test_scenes) -> list[tuple[str, int, int]]:
+    """``(split, scene index, frames)`` of every scene folder, in generation order."""
+    jobs: list[tuple[str, int, int]] = []
+    jobs += [("train", k, frames_per_scene) for k in range(1, train_scenes + 1)]
+    jobs += [("test", k, test_frames_per_scene) for k in range(1, test_scenes + 1)]
+    jobs += [("seq", k, seq_frames) for k in range(1, seq_count + 1)]
+    jobs += [("test_seen", k, test_frames_per_scene) for k in range(1, int(seen_test_scenes) + 1)]
+    return jobs
+
+
+def _partial_folder(root: Path) -> Path:
+    """A fresh, empty folder next to ``root`` to generate the world in."""
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = root.parent / f".{root.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    return tmp
+
+
+def _write_models(folder: Path, shapes: dict[str, dict[str, Mesh]]) -> None:
+    folder.mkdir()
+    for split_shapes in shapes.values():
+        for name, m in split_shapes.items():
+            np.savez(folder / f"{name}.npz", vertices=m.vertices.astype(np.float32),
+                     triangles=m.triangles, part_ids=m.part_ids)
+
+
+def _render_scenes(tmp: Path, jobs: list[tuple[str, int, int]], shapes: dict[str, dict[str, Mesh]],
+                   params: dict[str, Any], seed: int, color: bool, noise: bool, bar) -> dict[str, int]:
+    """Render every job's scene folder under ``tmp``; labelled instances per split."""
+    opr, dr = tuple(params["objects_per_scene"]), tuple(params["distractors"])
+    counts = {"train": 0, "test": 0, "seq": 0, **({"test_seen": 0} if "seen_test_scenes" in params else {})}
+    for split, k, nframes in jobs:
+        rng = np.random.default_rng([seed, SPLIT_KEYS[split], k])
+        pool = shapes["train" if split in ("train", "test_seen") else "test"]
+        scene = build_scene(rng, pool, opr, dr)
+        folder = tmp / split / f"scene_{k}"
+        folder.mkdir(parents=True)
+        cams = (sequence_cameras(rng, nframes) if split == "seq"
+                else [sample_camera(rng) for _ in range(nframes)])
+        for i, (R_cw, t_cw) in enumerate(cams):
+            counts[split] += write_frame(folder, i, scene, R_cw, t_cw, rng, color, noise)
+            bar.update(1)
+    return counts
+
+
+def _world_info(params: dict[str, Any], jobs: list[tuple[str, int, int]], counts: dict[str, int],
+                shapes: dict[str, dict[str, Mesh]]) -> dict[str, Any]:
+    """The ``world.json`` record."""
+    return {
+        "version": WORLD_VERSION, "generator": "rfmpose.data.synth.generate_world",
+        "params": params, "intrinsics": REAL_INTRINSICS.__dict__,
+        "frames": {s: sum(j[2] for j in jobs if j[0] == s) for s in SPLIT_KEYS if s in counts},
+        "labelled_instances": counts,
+        "shapes": {name: {"category": m.category, "split": split, "scale": m.scale,
+                          "nocs_size": m.nocs_size.tolist(), "params": m.params}
+                   for split, ss in shapes.items() for name, m in ss.items()},
+    }
+
+
+def _replace_world(root: Path, tmp: Path) -> None:
+    """Move the finished world ``tmp`` to ``root``, replacing what is there."""
+    if root.exists():
+        trash = root.parent / f".{root.name}.old-{os.getpid()}"
+        os.replace(root, trash)
+        os.replace(tmp, root)
+        shutil.rmtree(trash)
+    else:
+        os.replace(tmp, root)
+
+
+def _fill_world(tmp: Path, root: Path, jobs, shapes, params, seed, color, noise, progress) -> None:
+    """Write models, scenes and ``world.json`` into ``tmp``, then move it to ``root``."""
+    _write_models(tmp / "obj_models", shapes)
+    from tqdm import tqdm
+
+    bar = tqdm(total=sum(j[2] for j in jobs), desc=f"synth world {root.name}", unit="frame",
+               disable=not progress or None, file=sys.stderr)
+    counts = _render_scenes(tmp, jobs, shapes, params, seed, color, noise, bar)
+    bar.close()
+    info = _world_info(params, jobs, counts, shapes)
+    (tmp / "world.json").write_text(json.dumps(info, indent=1, sort_keys=True))
+    _replace_world(root, tmp)
+
+
+def _print_speed(root: Path, total: int, dt: float) -> None:
+    print(f"[rfmpose.data] wrote {root}: {total} frames in {dt:.1f} s "
+          f"({total / max(dt, 1e-9):.1f} frames/s)", file=sys.stderr)
+
+
 def generate_world(
     root: str | Path,
     train_scenes: int = 150,
@@ -207,92 +334,23 @@ def generate_world(
         overwrite: Replace an existing world.
         progress: Show a tqdm bar.
     """
-    root = Path(root)
-    if root.exists() and not overwrite:
-        raise UserError(f"world folder {root} exists; remove it or pass overwrite=true "
-                        "(data.world.overwrite=true on the command line)")
-    for name, val in (("train_scenes", train_scenes), ("test_scenes", test_scenes),
-                      ("seq_count", seq_count), ("train_shapes", train_shapes),
-                      ("test_shapes", test_shapes), ("seen_test_scenes", seen_test_scenes)):
-        if int(val) < 0:
-            raise UserError(f"world parameter {name}={val}; expected a non-negative integer")
-    if ((train_scenes or seen_test_scenes) and train_shapes < 1) or ((test_scenes or seq_count) and test_shapes < 1):
-        raise UserError("world needs at least one shape per category for each split it renders")
-    opr = tuple(int(x) for x in _range(objects_per_scene))
-    dr = tuple(int(x) for x in _range(distractors))
-    if opr[0] < 1 or opr[1] < opr[0]:
-        raise UserError(f"objects_per_scene={objects_per_scene}; expected n ≥ 1 or [lo, hi]")
-    params = dict(train_scenes=int(train_scenes), test_scenes=int(test_scenes),
-                  seq_count=int(seq_count), seq_frames=int(seq_frames), objects_per_scene=list(opr),
-                  seed=int(seed), frames_per_scene=int(frames_per_scene),
-                  test_frames_per_scene=int(test_frames_per_scene), train_shapes=int(train_shapes),
-                  test_shapes=int(test_shapes), distractors=list(dr), color=bool(color),
-                  noise=bool(noise))
-    if seen_test_scenes:  # only then, so that worlds without the split keep their world.json
-        params["seen_test_scenes"] = int(seen_test_scenes)
+    root = _target_folder(root, overwrite)
+    params = _world_params(train_scenes, test_scenes, seq_count, seq_frames, objects_per_scene, seed,
+                           frames_per_scene, test_frames_per_scene, train_shapes, test_shapes,
+                           distractors, color, noise, seen_test_scenes)
     shapes = {"train": make_shape_set(seed, "train", train_shapes),
               "test": make_shape_set(seed, "test", test_shapes)}
-    jobs: list[tuple[str, int, int]] = []  # (split, scene index, frames)
-    jobs += [("train", k, frames_per_scene) for k in range(1, train_scenes + 1)]
-    jobs += [("test", k, test_frames_per_scene) for k in range(1, test_scenes + 1)]
-    jobs += [("seq", k, seq_frames) for k in range(1, seq_count + 1)]
-    jobs += [("test_seen", k, test_frames_per_scene) for k in range(1, int(seen_test_scenes) + 1)]
-    total = sum(j[2] for j in jobs)
-
-    root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = root.parent / f".{root.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
+    jobs = _world_jobs(train_scenes, test_scenes, seq_count, seq_frames, frames_per_scene,
+                       test_frames_per_scene, seen_test_scenes)
+    tmp = _partial_folder(root)
     t0 = time.perf_counter()
-    counts = {"train": 0, "test": 0, "seq": 0, **({"test_seen": 0} if seen_test_scenes else {})}
     try:
-        models = tmp / "obj_models"
-        models.mkdir()
-        for split_shapes in shapes.values():
-            for name, m in split_shapes.items():
-                np.savez(models / f"{name}.npz", vertices=m.vertices.astype(np.float32),
-                         triangles=m.triangles, part_ids=m.part_ids)
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, desc=f"synth world {root.name}", unit="frame",
-                   disable=not progress or None, file=sys.stderr)
-        for split, k, nframes in jobs:
-            rng = np.random.default_rng([seed, SPLIT_KEYS[split], k])
-            pool = shapes["train" if split in ("train", "test_seen") else "test"]
-            scene = build_scene(rng, pool, opr, dr)
-            folder = tmp / split / f"scene_{k}"
-            folder.mkdir(parents=True)
-            cams = (sequence_cameras(rng, nframes) if split == "seq"
-                    else [sample_camera(rng) for _ in range(nframes)])
-            for i, (R_cw, t_cw) in enumerate(cams):
-                counts[split] += write_frame(folder, i, scene, R_cw, t_cw, rng, color, noise)
-                bar.update(1)
-        bar.close()
-        info = {
-            "version": WORLD_VERSION, "generator": "rfmpose.data.synth.generate_world",
-            "params": params, "intrinsics": REAL_INTRINSICS.__dict__,
-            "frames": {s: sum(j[2] for j in jobs if j[0] == s) for s in SPLIT_KEYS if s in counts},
-            "labelled_instances": counts,
-            "shapes": {name: {"category": m.category, "split": split, "scale": m.scale,
-                              "nocs_size": m.nocs_size.tolist(), "params": m.params}
-                       for split, ss in shapes.items() for name, m in ss.items()},
-        }
-        (tmp / "world.json").write_text(json.dumps(info, indent=1, sort_keys=True))
-        if root.exists():
-            trash = root.parent / f".{root.name}.old-{os.getpid()}"
-            os.replace(root, trash)
-            os.replace(tmp, root)
-            shutil.rmtree(trash)
-        else:
-            os.replace(tmp, root)
+        _fill_world(tmp, root, jobs, shapes, params, seed, color, noise, progress)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     if progress:
-        dt = time.perf_counter() - t0
-        print(f"[rfmpose.data] wrote {root}: {total} frames in {dt:.1f} s "
-              f"({total / max(dt, 1e-9):.1f} frames/s)", file=sys.stderr)
+        _print_speed(root, sum(j[2] for j in jobs), time.perf_counter() - t0)
     return root
 
 

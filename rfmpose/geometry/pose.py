@@ -20,7 +20,7 @@ class PoseParameterisation:
     """Base class: a rotation block of ``rot_dim`` numbers followed by 3 translation numbers.
 
     Args:
-        translation_scale: Metres per unit of the translation block (s_t in method.md).
+        translation_scale: Metres per unit of the translation block (s_t in docs/concepts.md).
     """
 
     rot_dim: int = 0

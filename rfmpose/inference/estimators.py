@@ -1,9 +1,9 @@
 """Registered estimators (kind ``estimator``): baselines that turn a batch into poses.
 
-Interface: ``estimate(batch) -> {"R": (B,3,3), "t": (B,3)}`` (plus ``"size": (B,3)`` when
-predicted), ``batch`` being a collated batch of object samples
-(``docs/developer/contracts.md``). Estimators are also callable. ``name`` is the row label of
-reports.
+Interface: ``estimate_samples(batch) -> {"R": (B,3,3), "t": (B,3)}`` (plus ``"size": (B,3)``
+when predicted), ``batch`` being a collated batch of object samples
+(``docs/developer/contracts.md``), the interface :class:`rfmpose.PoseEstimator` also has for
+trained models. ``name`` is the row label of reports.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ class CentroidEstimator:
 
     name = "baseline: centroid"
 
-    def estimate(self, batch: Mapping[str, Any]) -> dict[str, Tensor]:
+    def estimate_samples(self, batch: Mapping[str, Any]) -> dict[str, Tensor]:
         """Identity rotations and the centroids of ``batch["points"]`` ``(B, N, 3)``."""
         points = torch.as_tensor(batch["points"])
         if points.ndim != 3 or points.shape[-1] != 3:
@@ -34,5 +34,3 @@ class CentroidEstimator:
         b = points.shape[0]
         rot = torch.eye(3, dtype=points.dtype, device=points.device).expand(b, 3, 3).clone()
         return {"R": rot, "t": points.mean(dim=1)}
-
-    __call__ = estimate

@@ -1,17 +1,15 @@
-"""Estimators from a checkpoint path or a registered baseline name.
+"""Models and estimators from checkpoint files (either stage, any rfmpose version).
 
-``load_estimator("baseline:centroid")`` builds the registered estimator ``centroid``;
-``load_estimator("runs/fm/last.ckpt")`` reads the checkpoint, checks
-``checkpoint["rfmpose"]["stage"]`` and loads the Lightning module of that stage
-(``fm``: :class:`rfmpose.training.fm.FlowMatchingModule`, ``ppo``:
-:class:`rfmpose.training.ppo.PPOModule`), wrapped so that ``estimate(batch)`` uses the
-inference settings of ``cfg.sampling``.
+:func:`load_pose_model` reads a checkpoint once and returns its
+:class:`~rfmpose.models.pose_model.PoseModel` with the weights inference uses (stage 1: the
+moving average); :func:`load_estimator` wraps it in a :class:`rfmpose.PoseEstimator` with the
+inference settings of a composed config, or builds a registered baseline (``baseline:NAME``).
+Checkpoints written before the model/recipe split (no ``model`` spec in ``checkpoint["rfmpose"]``)
+are read through :func:`model_spec` and :func:`inference_state`.
 """
 
 from __future__ import annotations
 
-import importlib
-import inspect
 import pickle
 from collections.abc import Mapping
 from pathlib import Path
@@ -25,70 +23,10 @@ from rfmpose.errors import UserError
 
 BASELINE_PREFIX = "baseline:"
 
-#: Stage → (module, class) of the Lightning module that loads it.
-STAGES: dict[str, tuple[str, str]] = {
-    "fm": ("rfmpose.training.fm", "FlowMatchingModule"),
-    "ppo": ("rfmpose.training.ppo", "PPOModule"),
-}
+#: The stages a checkpoint can come from.
+STAGES = ("fm", "ppo")
 
 _EXPECTED = "a .ckpt file written by `rfmpose fit` (or ckpt=baseline:NAME, e.g. baseline:centroid)"
-
-
-class ModuleEstimator:
-    """A trained Lightning module as an estimator: ``estimate(batch)`` on its device, no grad.
-
-    Args:
-        module: A module with ``estimate(batch, num_candidates=, steps=, **options)``.
-        num_candidates: K, candidates sampled per object.
-        steps: H, integration steps.
-        device: Where the batch is moved.
-        name: Row label of reports.
-        options: Further keyword arguments of ``module.estimate`` (``ranker``, ``aggregator``,
-            ``keep_ratio``); only those its signature accepts are passed.
-    """
-
-    def __init__(self, module: Any, num_candidates: int, steps: int, device: str = "cpu",
-                 name: str = "model", options: Mapping[str, Any] | None = None) -> None:
-        self.module = module
-        self.num_candidates = int(num_candidates)
-        self.steps = int(steps)
-        self.device = torch.device(device)
-        self.name = name
-        try:
-            params = inspect.signature(module.estimate).parameters
-            accepts_all = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-        except (TypeError, ValueError):
-            params, accepts_all = {}, False
-        self.options = {k: v for k, v in (options or {}).items()
-                        if v is not None and (accepts_all or k in params)}
-        # Build the ranker and aggregator now, so a bad setting is a one-line error before any
-        # work is done rather than a stack trace in the first batch.
-        from rfmpose.inference.rankers import keep_count
-        from rfmpose.registry import build
-
-        for kind in ("ranker", "aggregator"):
-            spec = self.options.get(kind)
-            if isinstance(spec, (str, Mapping)):
-                try:
-                    self.options[kind] = build(kind, spec)
-                except (TypeError, ValueError) as exc:
-                    raise UserError(f"{kind}: {exc}") from None
-        if "keep_ratio" in self.options:
-            try:
-                keep_count(self.num_candidates, float(self.options["keep_ratio"]))
-            except (TypeError, ValueError) as exc:
-                raise UserError(f"sampling.keep_ratio: {exc}") from None
-
-    def estimate(self, batch: Mapping[str, Any]) -> dict[str, Any]:
-        """Poses of a batch of object samples."""
-        moved = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v
-                 for k, v in batch.items()}
-        with torch.no_grad():
-            return self.module.estimate(moved, num_candidates=self.num_candidates,
-                                        steps=self.steps, **self.options)
-
-    __call__ = estimate
-
 
 
 def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
@@ -108,7 +46,7 @@ def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
     h = int_setting("sampling.steps", sampling.get("steps", 20))
     if options["keep_ratio"] is not None:
         options["keep_ratio"] = fraction_setting("sampling.keep_ratio", options["keep_ratio"])
-    return k, h, options
+    return k, h, {key: value for key, value in options.items() if value is not None}
 
 
 def _build_baseline(name: str) -> Any:
@@ -161,6 +99,137 @@ def read_checkpoint(path: Path) -> tuple[dict[str, Any], bool]:
     return dict(ckpt), weights_only
 
 
+def checkpoint_num_points(ckpt: Mapping[str, Any]) -> int | None:
+    """Points per object a checkpoint's model was trained with, if the checkpoint stores it
+    (in ``ckpt["rfmpose"]``, the hyper-parameters, their ``data`` or Lightning's
+    ``datamodule_hyper_parameters``)."""
+    hp = ckpt.get("hyper_parameters")
+    places = [ckpt.get("rfmpose"), hp, hp.get("data") if isinstance(hp, Mapping) else None,
+              ckpt.get("datamodule_hyper_parameters")]
+    for place in places:
+        if isinstance(place, Mapping) and place.get("num_points") is not None:
+            try:
+                n = int(place["num_points"])
+            except (TypeError, ValueError):
+                continue
+            if n > 0:
+                return n
+    return None
+
+
+def legacy_ppo_settings(hp: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``ppo`` settings of a stage-2 checkpoint's hyper-parameters (nested since the
+    model/recipe split; flat before, where a missing ``critic_points`` meant the paper's critic
+    and a missing ``actor_optimizer`` Adam)."""
+    if isinstance(hp.get("ppo"), Mapping):
+        return dict(hp["ppo"])
+    return {"critic_points": 0, "actor_optimizer": "adam", **hp}
+
+
+def model_spec(ckpt: Mapping[str, Any]) -> dict[str, Any]:
+    """The :class:`~rfmpose.models.pose_model.PoseModel` spec of a checkpoint.
+
+    Checkpoints from before the model/recipe split store flat hyper-parameters (stage 2 nests
+    stage 1's under ``fm``); their critic (``critic_points``, absent before the point-reading
+    critic: the paper's critic) and frozen size encoder (``train_encoder``) follow from them.
+    """
+    meta, hp = ckpt["rfmpose"], ckpt.get("hyper_parameters") or {}
+    for place in (meta, hp):
+        if isinstance(place.get("model"), Mapping):
+            return dict(place["model"])
+    stage = meta.get("stage")
+    flat = hp["fm"] if stage == "ppo" and isinstance(hp.get("fm"), Mapping) else hp
+    spec = {"encoder": flat.get("encoder", "pointnet"), "pose": flat.get("pose", "rot6d"),
+            "velocity": flat.get("velocity"), "size_head": flat.get("size_head"),
+            "integrator": flat.get("integrator", "euler")}
+    if stage == "ppo":
+        spec.update(integrator="euler", critic={"hidden_dim": int(hp.get("critic_hidden_dim", 256)),
+                                                "num_points": int(hp.get("critic_points", 0))},
+                    size_encoder=bool(hp.get("train_encoder")) and spec["size_head"] is not None)
+    return spec
+
+
+def upgrade_ppo_state(state: Mapping[str, Any], for_inference: bool, size_encoder: bool = False) -> dict[str, Any]:
+    """A stage-2 state dict in today's layout (``net.*`` holds the critic and size encoder).
+
+    Before the model/recipe split the critic was ``critic.*``, the frozen stage-1 network
+    ``reference.*`` (its encoder fed the size head under ``train_encoder``) and an optional
+    moving average of the policy ``policy_ema.*``, which inference ran.
+    """
+    if not any(key.startswith("critic.") for key in state):
+        return dict(state)
+    policy = "policy_ema." if for_inference and any(k.startswith("policy_ema.") for k in state) else "net."
+    out: dict[str, Any] = {}
+    for key, value in state.items():
+        if key.startswith(policy):
+            out["net." + key[len(policy):]] = value
+        elif key.startswith("critic."):
+            out["net." + key] = value
+        elif size_encoder and key.startswith("reference.encoder."):
+            out["net.size_encoder." + key[len("reference.encoder."):]] = value
+        elif key == "updates":
+            out[key] = value
+    return out
+
+
+def inference_state(ckpt: Mapping[str, Any], spec: Mapping[str, Any]) -> dict[str, Any]:
+    """The :class:`~rfmpose.models.pose_model.PoseModel` state dict inference uses: stage 1's
+    moving average (``ema_net``, unless it was switched off), stage 2's policy and critic."""
+    state, hp = ckpt["state_dict"], ckpt.get("hyper_parameters") or {}
+    if ckpt["rfmpose"].get("stage") == "ppo":
+        state = upgrade_ppo_state(state, for_inference=True, size_encoder=bool(spec.get("size_encoder")))
+        prefix = "net."
+    else:
+        ema_decay = (hp.get("optim") or {}).get("ema_decay", hp.get("ema_decay", 0.999))
+        has_ema = any(key.startswith("ema_net.") for key in state)
+        prefix = "ema_net." if has_ema and float(ema_decay) > 0 else "net."
+    return {key[len(prefix):]: value for key, value in state.items() if key.startswith(prefix)}
+
+
+def load_pose_model(path: str | Path, device: Any = "cpu", expect_stage: str | None = None,
+                    option: str = "checkpoint") -> tuple[Any, dict[str, Any]]:
+    """The model of a checkpoint, in eval mode on ``device``, and what the checkpoint says of it.
+
+    Args:
+        path: The ``.ckpt`` file.
+        device: Torch device of the model.
+        expect_stage: Refuse a checkpoint of another stage (``fm``: ``init_from``).
+        option: The setting that named the file, for messages (``init_from``, ``ckpt``).
+
+    Returns:
+        ``(model, {"stage", "num_points", "path"})``.
+
+    Raises:
+        UserError: Missing, unreadable, foreign or other-stage file, or weights that do not fit
+            the model the file describes.
+    """
+    from rfmpose.models.pose_model import PoseModel
+    from rfmpose.registry import RegistryError
+
+    path = Path(str(path)).expanduser()
+    ckpt, _ = read_checkpoint(path)
+    stage = ckpt["rfmpose"].get("stage")
+    who = f"checkpoint {path}" if option == "checkpoint" else f"{option}={path}"
+    if stage not in STAGES or (expect_stage and stage != expect_stage):
+        expected = f"stage={expect_stage}" if expect_stage else f"stage {' or '.join(STAGES)}"
+        raise UserError(f"{who}: expected a {expected} checkpoint, got stage {stage!r}")
+    try:
+        spec = model_spec(ckpt)
+        with torch.random.fork_rng(devices=[]):  # loading leaves the caller's random stream alone
+            model = PoseModel(**spec)
+        state = inference_state(ckpt, spec)
+    except (KeyError, TypeError, ValueError, AttributeError, RegistryError) as exc:
+        raise UserError(f"{who}: its model cannot be built ({type(exc).__name__}: {exc}); "
+                        f"expected {_EXPECTED}") from None
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0][:200]
+        raise UserError(f"{who}: its weights do not fit its own model ({first}); expected {_EXPECTED}") from None
+    model.eval().to(device)
+    return model, {"stage": stage, "num_points": checkpoint_num_points(ckpt), "path": str(path)}
+
+
 def load_estimator(ckpt: str | Path | None, device: str = "cpu", cfg: Any = None) -> Any:
     """An estimator from ``baseline:NAME`` or a checkpoint path.
 
@@ -169,10 +238,11 @@ def load_estimator(ckpt: str | Path | None, device: str = "cpu", cfg: Any = None
         device: Device of the model.
         cfg: The composed config: ``cfg.sampling.num_candidates`` / ``.steps`` / ``.keep_ratio``
             set K, H and ρ; ``cfg.ranker`` and ``cfg.aggregator`` the ranker and aggregator
-            (passed when the module's ``estimate`` takes them).
+            (ground-truth rankers are allowed: this is for ``rfmpose eval``).
 
     Returns:
-        An object with ``estimate(batch) -> {"R", "t"[, "size"]}`` and a ``name``.
+        An object with ``estimate_samples(batch) -> {"R", "t"[, "size"]}`` and a ``name``: a
+        :class:`rfmpose.PoseEstimator` for a checkpoint.
 
     Raises:
         UserError: No ckpt, unknown baseline, or a missing / unreadable / corrupt / foreign
@@ -184,40 +254,6 @@ def load_estimator(ckpt: str | Path | None, device: str = "cpu", cfg: Any = None
     k, h, options = _sampling(cfg)  # a bad setting is an error for baselines too
     if text.startswith(BASELINE_PREFIX):
         return _build_baseline(text[len(BASELINE_PREFIX):].strip())
-    path = Path(text).expanduser()
-    meta, weights_only = read_checkpoint(path)
-    stage = meta["rfmpose"].get("stage")
-    if stage not in STAGES:
-        raise UserError(
-            f"checkpoint {path} has unknown stage {stage!r}; expected one of "
-            f"{', '.join(STAGES)}"
-        )
-    module_name, class_name = STAGES[stage]
-    try:
-        cls = getattr(importlib.import_module(module_name), class_name)
-    except (ImportError, AttributeError) as exc:
-        raise UserError(
-            f"checkpoint {path} is a stage-{stage} checkpoint but {module_name}.{class_name} "
-            f"is not available in this install ({exc})"
-        ) from None
-    kwargs: dict[str, Any] = {"map_location": device}
-    try:
-        if "weights_only" in inspect.signature(cls.load_from_checkpoint).parameters:
-            kwargs["weights_only"] = weights_only
-    except (TypeError, ValueError):
-        pass
-    try:
-        module = cls.load_from_checkpoint(str(path), **kwargs)
-    except UserError:
-        raise
-    except (KeyError, RuntimeError, TypeError) as exc:
-        raise UserError(
-            f"checkpoint {path} does not fit {class_name} ({type(exc).__name__}: "
-            f"{str(exc).splitlines()[0][:200] if str(exc) else ''}); expected {_EXPECTED}"
-        ) from None
-    if hasattr(module, "eval"):
-        module.eval()
-    if hasattr(module, "to"):
-        module = module.to(device)
-    return ModuleEstimator(module, k, h, device=device, name=f"{stage}: {path.stem}",
-                           options=options)
+    from rfmpose.api import PoseEstimator
+
+    return PoseEstimator.from_checkpoint(text, device=device, num_candidates=k, steps=h, evaluation=True, **options)

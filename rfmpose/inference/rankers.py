@@ -57,13 +57,16 @@ class Ranker:
     """Base class of rankers.
 
     Attributes:
-        needs_scores: Whether the ranker reads the critic's values.
+        needs_scores: Whether the ranker cannot work without the critic's values.
+        uses_scores: Whether it reads the critic's values when the model has a critic (the
+            model computes them only then).
         needs_ground_truth: Whether it reads ground truth (evaluation-only oracles).
         needs_geometry: Whether it scores candidates from the cloud and the predicted size
             (:meth:`BoxFitRanker.geometric_scores`) instead of the critic.
     """
 
     needs_scores = False
+    uses_scores = False
     needs_ground_truth = False
     needs_geometry = False
 
@@ -84,6 +87,7 @@ class ValueRanker(Ranker):
     """Keep the top ρ by the critic: rotations by V_rot, translations by V_trans."""
 
     needs_scores = True
+    uses_scores = True
 
     def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
         """Top-ρ masks of the two score tables."""
@@ -100,9 +104,7 @@ class BoxFitRanker(Ranker):
     is minus the mean distance of those points outside the box of the predicted size, widened
     by ``margin`` (a partial, noisy cloud and an imperfect size never fit exactly). The same
     score ranks rotations and translations. Needs a model with a size head. Not in the paper:
-    a fixed geometric check that needs no training, where the paper's critic sees only the
-    global point feature the flow saw (``docs/results.md``); the default stage-2 critic reads
-    the points in each candidate's frame too, and learns what this check writes by hand.
+    a fixed geometric check that needs no training.
 
     Args:
         margin: Relative widening of the box sides (0.2: 20 %).
@@ -149,6 +151,8 @@ class AutoRanker(Ranker):
 
     The default of the configs, so that one command evaluates either stage sensibly.
     """
+
+    uses_scores = True
 
     def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
         """Value ranking with scores, all-ones masks without."""

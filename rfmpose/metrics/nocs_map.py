@@ -28,8 +28,8 @@ in the same ``update`` call; the states are the per-prediction match results (ga
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Mapping, Sequence
-from typing import Any
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -149,6 +149,78 @@ def _np(x: Any, dtype: Any = np.float64) -> np.ndarray:
     return np.asarray(x, dtype=dtype)
 
 
+class _Instances(NamedTuple):
+    """One ``update`` call's predictions (``p_*``) and targets (``g_*``) as numpy arrays."""
+
+    p_frame: list[Any]
+    g_frame: list[Any]
+    p_cat: np.ndarray
+    g_cat: np.ndarray
+    p_score: np.ndarray
+    p_rot: np.ndarray
+    p_t: np.ndarray
+    g_rot: np.ndarray
+    g_t: np.ndarray
+    g_handle: np.ndarray
+    p_size: np.ndarray | None
+    g_size: np.ndarray | None
+
+
+def _instances(preds: Mapping[str, Any], target: Mapping[str, Any], sized: bool) -> _Instances:
+    """Flatten the inputs of :meth:`NocsMAP.update` (sizes only when ``sized``)."""
+    p_frame = _keys(preds["frame_id"])
+    g_frame = _keys(target["frame_id"])
+    p_cat = _np(preds["category"], np.int64).reshape(-1)
+    g_cat = _np(target["category"], np.int64).reshape(-1)
+    p_score = _np(preds["score"]).reshape(-1)
+    p_rot, p_t = _np(preds["R"]).reshape(-1, 3, 3), _np(preds["t"]).reshape(-1, 3)
+    g_rot, g_t = _np(target["R"]).reshape(-1, 3, 3), _np(target["t"]).reshape(-1, 3)
+    g_handle = np.broadcast_to(
+        _np(target.get("handle_visible", True), bool).reshape(-1), g_cat.shape
+    ).copy()
+    p_size = _np(preds["size"]).reshape(-1, 3) if sized else None
+    g_size = _np(target["size"]).reshape(-1, 3) if sized else None
+    return _Instances(p_frame, g_frame, p_cat, g_cat, p_score, p_rot, p_t, g_rot, g_t,
+                      g_handle, p_size, g_size)
+
+
+def _frame_class_groups(
+    x: _Instances, num_classes: int
+) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """``(class, prediction indices, ground-truth indices)`` of every non-empty frame and class.
+
+    Frames come in order of first appearance (predictions first), classes in index order.
+    """
+    p_by_frame: dict[Any, list[int]] = defaultdict(list)
+    g_by_frame: dict[Any, list[int]] = defaultdict(list)
+    for i, f in enumerate(x.p_frame):
+        p_by_frame[f].append(i)
+    for j, f in enumerate(x.g_frame):
+        g_by_frame[f].append(j)
+    for frame in list(dict.fromkeys(list(p_by_frame) + list(g_by_frame))):
+        pf = np.asarray(p_by_frame.get(frame, []), dtype=np.int64)
+        gf = np.asarray(g_by_frame.get(frame, []), dtype=np.int64)
+        for c in range(num_classes):
+            pi = pf[x.p_cat[pf] == c] if len(pf) else pf
+            gi = gf[x.g_cat[gf] == c] if len(gf) else gf
+            if len(pi) or len(gi):
+                yield c, pi, gi
+
+
+class _Hits:
+    """Match results of one ``update`` call, per (frame, class) group, before the states."""
+
+    def __init__(self, num_classes: int) -> None:
+        self.pose_score: list[np.ndarray] = []
+        self.pose_class: list[np.ndarray] = []
+        self.pose_hit: list[np.ndarray] = []
+        self.iou_score: list[np.ndarray] = []
+        self.iou_class: list[np.ndarray] = []
+        self.iou_hit: list[np.ndarray] = []
+        self.pose_num_gt = np.zeros(num_classes, dtype=np.int64)
+        self.iou_num_gt = np.zeros(num_classes, dtype=np.int64)
+
+
 class NocsMAP(Metric):
     """NOCS-style pose mAP (and IoU mAP when sizes are predicted) with detection scores.
 
@@ -216,80 +288,62 @@ class NocsMAP(Metric):
         sized = preds.get("size") is not None
         if sized and target.get("size") is None:
             raise ValueError("NocsMAP: predictions have 'size' but the targets do not")
-        p_frame = _keys(preds["frame_id"])
-        g_frame = _keys(target["frame_id"])
-        p_cat = _np(preds["category"], np.int64).reshape(-1)
-        g_cat = _np(target["category"], np.int64).reshape(-1)
-        p_score = _np(preds["score"]).reshape(-1)
-        p_rot, p_t = _np(preds["R"]).reshape(-1, 3, 3), _np(preds["t"]).reshape(-1, 3)
-        g_rot, g_t = _np(target["R"]).reshape(-1, 3, 3), _np(target["t"]).reshape(-1, 3)
-        g_handle = np.broadcast_to(
-            _np(target.get("handle_visible", True), bool).reshape(-1), g_cat.shape
-        ).copy()
-        p_size = _np(preds["size"]).reshape(-1, 3) if sized else None
-        g_size = _np(target["size"]).reshape(-1, 3) if sized else None
-        for name, n, ref in (("predictions", len(p_frame), len(p_cat)),
-                             ("targets", len(g_frame), len(g_cat))):
+        x = _instances(preds, target, sized)
+        for name, n, ref in (("predictions", len(x.p_frame), len(x.p_cat)),
+                             ("targets", len(x.g_frame), len(x.g_cat))):
             if n != ref:
                 raise ValueError(f"NocsMAP: {n} frame ids for {ref} {name}")
-        if len(g_cat) and (g_cat.min() < 0 or g_cat.max() >= self.num_classes):
-            raise ValueError(f"NocsMAP: target category out of range: {g_cat.tolist()}")
+        if len(x.g_cat) and (x.g_cat.min() < 0 or x.g_cat.max() >= self.num_classes):
+            raise ValueError(f"NocsMAP: target category out of range: {x.g_cat.tolist()}")
+        hits = _Hits(self.num_classes)
+        for c, pi, gi in _frame_class_groups(x, self.num_classes):
+            self._match_group(x, c, pi, gi, hits)
+        self._append_states(hits, sized)
 
-        p_by_frame: dict[Any, list[int]] = defaultdict(list)
-        g_by_frame: dict[Any, list[int]] = defaultdict(list)
-        for i, f in enumerate(p_frame):
-            p_by_frame[f].append(i)
-        for j, f in enumerate(g_frame):
-            g_by_frame[f].append(j)
+    def _match_group(self, x: _Instances, c: int, pi: np.ndarray, gi: np.ndarray,
+                     hits: _Hits) -> None:
+        """Match one frame's predictions ``pi`` of class ``c`` to its ground truths ``gi``."""
+        pi = pi[np.argsort(-x.p_score[pi], kind="stable")]
+        if x.p_size is not None:
+            overlaps = self._overlaps(x.p_rot[pi], x.p_t[pi], x.p_size[pi], x.g_rot[gi],
+                                      x.g_t[gi], x.g_size[gi], c, x.g_handle[gi])
+            iou_hit = np.zeros((len(pi), len(self.iou_thresholds)), dtype=bool)
+            for k, th in enumerate(self.iou_thresholds):
+                iou_hit[:, k] = _iou_greedy(overlaps, th)[0] > -1
+            hits.iou_score.append(x.p_score[pi])
+            hits.iou_class.append(np.full(len(pi), c, dtype=np.int64))
+            hits.iou_hit.append(iou_hit)
+            hits.iou_num_gt[c] += len(gi)
+            if self.use_matches_for_pose:
+                pm, gm = _iou_greedy(overlaps, self.match_iou)
+                pi, gi = pi[pm > -1], gi[gm > -1]
+        rot_err, trans_err = self._errors(pi, gi, x.p_rot, x.p_t, x.g_rot, x.g_t, c, x.g_handle)
+        hits.pose_score.append(x.p_score[pi])
+        hits.pose_class.append(np.full(len(pi), c, dtype=np.int64))
+        hits.pose_hit.append(_pose_greedy(rot_err, trans_err, self.degrees, self.shifts))
+        hits.pose_num_gt[c] += len(gi)
 
-        pose_score, pose_class, pose_hit = [], [], []
-        iou_score, iou_class, iou_hit = [], [], []
-        pose_num_gt = np.zeros(self.num_classes, dtype=np.int64)
-        iou_num_gt = np.zeros(self.num_classes, dtype=np.int64)
-        for frame in list(dict.fromkeys(list(p_by_frame) + list(g_by_frame))):
-            pf = np.asarray(p_by_frame.get(frame, []), dtype=np.int64)
-            gf = np.asarray(g_by_frame.get(frame, []), dtype=np.int64)
-            for c in range(self.num_classes):
-                pi = pf[p_cat[pf] == c] if len(pf) else pf
-                gi = gf[g_cat[gf] == c] if len(gf) else gf
-                if len(pi) == 0 and len(gi) == 0:
-                    continue
-                pi = pi[np.argsort(-p_score[pi], kind="stable")]
-                if sized:
-                    overlaps = self._overlaps(p_rot[pi], p_t[pi], p_size[pi], g_rot[gi],
-                                              g_t[gi], g_size[gi], c, g_handle[gi])
-                    hits = np.zeros((len(pi), len(self.iou_thresholds)), dtype=bool)
-                    for k, th in enumerate(self.iou_thresholds):
-                        hits[:, k] = _iou_greedy(overlaps, th)[0] > -1
-                    iou_score.append(p_score[pi])
-                    iou_class.append(np.full(len(pi), c, dtype=np.int64))
-                    iou_hit.append(hits)
-                    iou_num_gt[c] += len(gi)
-                    if self.use_matches_for_pose:
-                        pm, gm = _iou_greedy(overlaps, self.match_iou)
-                        pi, gi = pi[pm > -1], gi[gm > -1]
-                rot_err, trans_err = self._errors(pi, gi, p_rot, p_t, g_rot, g_t, c, g_handle)
-                pose_score.append(p_score[pi])
-                pose_class.append(np.full(len(pi), c, dtype=np.int64))
-                pose_hit.append(_pose_greedy(rot_err, trans_err, self.degrees, self.shifts))
-                pose_num_gt[c] += len(gi)
-
+    def _append_states(self, hits: _Hits, sized: bool) -> None:
+        """Append one ``update`` call's match results to the metric states."""
         dev = self.pose_num_gt.device
         grid = (len(self.degrees), len(self.shifts))
-        self.pose_score.append(torch.as_tensor(_cat(pose_score, (0,), np.float64), device=dev))
-        self.pose_class.append(torch.as_tensor(_cat(pose_class, (0,), np.int64), device=dev))
+        self.pose_score.append(
+            torch.as_tensor(_cat(hits.pose_score, (0,), np.float64), device=dev))
+        self.pose_class.append(torch.as_tensor(_cat(hits.pose_class, (0,), np.int64), device=dev))
         self.pose_hit.append(
-            torch.as_tensor(_cat(pose_hit, (0,) + grid, bool).astype(np.uint8), device=dev)
+            torch.as_tensor(_cat(hits.pose_hit, (0,) + grid, bool).astype(np.uint8), device=dev)
         )
-        self.pose_num_gt += torch.as_tensor(pose_num_gt, device=dev)
+        self.pose_num_gt += torch.as_tensor(hits.pose_num_gt, device=dev)
         if sized:
             n_iou = len(self.iou_thresholds)
-            self.iou_score.append(torch.as_tensor(_cat(iou_score, (0,), np.float64), device=dev))
-            self.iou_class.append(torch.as_tensor(_cat(iou_class, (0,), np.int64), device=dev))
+            self.iou_score.append(
+                torch.as_tensor(_cat(hits.iou_score, (0,), np.float64), device=dev))
+            self.iou_class.append(
+                torch.as_tensor(_cat(hits.iou_class, (0,), np.int64), device=dev))
             self.iou_hit.append(
-                torch.as_tensor(_cat(iou_hit, (0, n_iou), bool).astype(np.uint8), device=dev)
+                torch.as_tensor(_cat(hits.iou_hit, (0, n_iou), bool).astype(np.uint8), device=dev)
             )
-            self.iou_num_gt += torch.as_tensor(iou_num_gt, device=dev)
+            self.iou_num_gt += torch.as_tensor(hits.iou_num_gt, device=dev)
             self.sized_updates += 1
 
     def _overlaps(self, p_rot, p_t, p_size, g_rot, g_t, g_size, c, g_handle) -> np.ndarray:

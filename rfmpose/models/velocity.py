@@ -1,6 +1,6 @@
 """The velocity network Γθ(x_t, t | O) of the flow (GenPose's ScoreNet layout).
 
-Layout (method.md, Stage 1)::
+Layout (docs/concepts.md, stage 1)::
 
     t      → Gaussian Fourier features (128) → Linear 128→128 → act           (time embedding)
     x_t    → Linear D→256 → act → Linear 256→256 → act                        (pose embedding)

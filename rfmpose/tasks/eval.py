@@ -76,6 +76,10 @@ def _listify(x: Any, n: int) -> list[Any]:
     return [x] * n
 
 
+_COLUMNS = ("frame_id", "category", "score", "R_pred", "t_pred", "size_pred", "R_gt", "t_gt",
+            "size_gt", "handle_visible")
+
+
 def evaluate(
     estimator: Any,
     batches: Iterable[Mapping[str, Any]],
@@ -83,10 +87,10 @@ def evaluate(
     compute_map: bool = True,
     strict: bool = False,
 ) -> EvalResult:
-    """Run ``estimator.estimate`` over batches of object samples and score the poses.
+    """Run ``estimator.estimate_samples`` over batches of object samples and score the poses.
 
     Args:
-        estimator: Has ``estimate(batch) -> {"R", "t"[, "size"]}``.
+        estimator: Has ``estimate_samples(batch) -> {"R", "t"[, "size"]}``.
         batches: Collated batches of object samples (a dataloader).
         max_batches: Stop after this many batches.
         compute_map: Also compute the NOCS-style mAP (every frame's instances are gathered
@@ -98,57 +102,12 @@ def evaluate(
     """
     acc = PoseAccuracy(strict=strict)
     records: list[dict[str, Any]] = []
-    cols: dict[str, list[Any]] = {k: [] for k in (
-        "frame_id", "category", "score", "R_pred", "t_pred", "size_pred", "R_gt", "t_gt",
-        "size_gt", "handle_visible")}
-    any_size_pred = False
-    all_size_pred = True
+    cols: dict[str, list[Any]] = {k: [] for k in _COLUMNS}
     with torch.no_grad():
         for b, batch in enumerate(batches):
             if max_batches is not None and b >= max_batches:
                 break
-            out = estimator.estimate(batch)
-            r_pred, t_pred = _cpu(out["R"]), _cpu(out["t"])
-            r_gt, t_gt = _cpu(batch["R"]), _cpu(batch["t"])
-            n = r_gt.shape[0]
-            cat = _cpu(batch["category"], torch.long).reshape(-1)
-            handle = (_cpu(batch["handle_visible"], torch.bool).reshape(-1)
-                      if "handle_visible" in batch else torch.ones(n, dtype=torch.bool))
-            score = (_cpu(batch["score"]).reshape(-1) if "score" in batch
-                     else torch.ones(n, dtype=torch.float64))
-            size_pred = _cpu(out["size"]) if out.get("size") is not None else None
-            size_gt = _cpu(batch["size"]) if batch.get("size") is not None else None
-            any_size_pred |= size_pred is not None
-            all_size_pred &= size_pred is not None
-            rot_err, trans_err = pose_errors(r_pred, t_pred, r_gt, t_gt, cat, handle)
-            acc.update({"rot_err": rot_err, "trans_err": trans_err}, {"category": cat})
-
-            frame_ids = [str(f) for f in _listify(batch.get("frame_id", ""), n)]
-            inst_ids = [int(i) for i in _listify(batch.get("instance_id", -1), n)]
-            for i in range(n):
-                rec: dict[str, Any] = {
-                    "frame_id": frame_ids[i],
-                    "instance_id": inst_ids[i],
-                    "category": CATEGORIES[int(cat[i])],
-                    "score": float(score[i]),
-                    "R_pred": r_pred[i].tolist(),
-                    "t_pred": t_pred[i].tolist(),
-                    "R_gt": r_gt[i].tolist(),
-                    "t_gt": t_gt[i].tolist(),
-                    "handle_visible": bool(handle[i]),
-                    "rot_err_deg": float(rot_err[i]),
-                    "trans_err_cm": float(trans_err[i]),
-                }
-                if size_pred is not None:
-                    rec["size_pred"] = size_pred[i].tolist()
-                if size_gt is not None:
-                    rec["size_gt"] = size_gt[i].tolist()
-                records.append(rec)
-            for key, val in (("frame_id", frame_ids), ("category", cat), ("score", score),
-                             ("R_pred", r_pred), ("t_pred", t_pred), ("size_pred", size_pred),
-                             ("R_gt", r_gt), ("t_gt", t_gt), ("size_gt", size_gt),
-                             ("handle_visible", handle)):
-                cols[key].append(val)
+            records.extend(_score_batch(estimator.estimate_samples(batch), batch, acc, cols))
     if not records:
         raise UserError("the evaluation split yielded no instances; check data= and eval.split")
 
@@ -159,38 +118,96 @@ def evaluate(
         "accuracy": {"thresholds": [list(t) for t in acc.thresholds], "strict": strict,
                      **acc.summary()},
     }
-    sized = any_size_pred and all_size_pred and all(v is not None for v in cols["size_gt"])
+    sized = (all(v is not None for v in cols["size_pred"])
+             and all(v is not None for v in cols["size_gt"]))
     if sized:
         metrics["size"] = size_errors(torch.cat(cols["size_pred"]), torch.cat(cols["size_gt"]),
                                       torch.cat(cols["category"]))
     if compute_map:
-        frames = [f for part in cols["frame_id"] for f in part]
-        cat_all = torch.cat(cols["category"])
-        preds = {"frame_id": frames, "category": cat_all, "score": torch.cat(cols["score"]),
-                 "R": torch.cat(cols["R_pred"]), "t": torch.cat(cols["t_pred"])}
-        target = {"frame_id": frames, "category": cat_all, "R": torch.cat(cols["R_gt"]),
-                  "t": torch.cat(cols["t_gt"]),
-                  "handle_visible": torch.cat(cols["handle_visible"])}
-        if sized:
-            preds["size"] = torch.cat(cols["size_pred"])
-            target["size"] = torch.cat(cols["size_gt"])
-        nocs = NocsMAP()
-        nocs.update(preds, target)
-        res = nocs.compute()
-        summary = nocs.summary(res)
-        metrics["map"] = {
-            **summary,
-            "num_gt": {name: int(res["num_gt"][c]) for c, name in enumerate(CATEGORIES)},
-            "iou_matching": sized,
-            "grid": {
-                "degrees": res["degrees"].tolist(),
-                "shifts_cm": res["shifts"].tolist(),
-                "mean_pose_ap": res["mean_pose_ap"].tolist(),
-                "pose_ap": {name: res["pose_ap"][c].tolist()
-                            for c, name in enumerate(CATEGORIES)},
-            },
-        }
+        metrics["map"] = _map_metrics(cols, sized)
     return EvalResult(metrics=metrics, records=records)
+
+
+def _score_batch(
+    out: Mapping[str, Any], batch: Mapping[str, Any], acc: PoseAccuracy,
+    cols: dict[str, list[Any]],
+) -> list[dict[str, Any]]:
+    """Score one batch's estimate ``out``: update ``acc``, append to ``cols``, return records."""
+    r_pred, t_pred = _cpu(out["R"]), _cpu(out["t"])
+    r_gt, t_gt = _cpu(batch["R"]), _cpu(batch["t"])
+    n = r_gt.shape[0]
+    cat = _cpu(batch["category"], torch.long).reshape(-1)
+    handle = (_cpu(batch["handle_visible"], torch.bool).reshape(-1)
+              if "handle_visible" in batch else torch.ones(n, dtype=torch.bool))
+    score = (_cpu(batch["score"]).reshape(-1) if "score" in batch
+             else torch.ones(n, dtype=torch.float64))
+    size_pred = _cpu(out["size"]) if out.get("size") is not None else None
+    size_gt = _cpu(batch["size"]) if batch.get("size") is not None else None
+    rot_err, trans_err = pose_errors(r_pred, t_pred, r_gt, t_gt, cat, handle)
+    acc.update({"rot_err": rot_err, "trans_err": trans_err}, {"category": cat})
+
+    frame_ids = [str(f) for f in _listify(batch.get("frame_id", ""), n)]
+    inst_ids = [int(i) for i in _listify(batch.get("instance_id", -1), n)]
+    col = {"frame_id": frame_ids, "category": cat, "score": score, "R_pred": r_pred,
+           "t_pred": t_pred, "size_pred": size_pred, "R_gt": r_gt, "t_gt": t_gt,
+           "size_gt": size_gt, "handle_visible": handle}
+    for key in _COLUMNS:
+        cols[key].append(col[key])
+    return [_record(col, i, inst_ids[i], float(rot_err[i]), float(trans_err[i]))
+            for i in range(n)]
+
+
+def _record(col: Mapping[str, Any], i: int, instance_id: int, rot_err: float,
+            trans_err: float) -> dict[str, Any]:
+    """The ``predictions.jsonl`` line of instance ``i`` of a batch's columns."""
+    rec: dict[str, Any] = {
+        "frame_id": col["frame_id"][i],
+        "instance_id": instance_id,
+        "category": CATEGORIES[int(col["category"][i])],
+        "score": float(col["score"][i]),
+        "R_pred": col["R_pred"][i].tolist(),
+        "t_pred": col["t_pred"][i].tolist(),
+        "R_gt": col["R_gt"][i].tolist(),
+        "t_gt": col["t_gt"][i].tolist(),
+        "handle_visible": bool(col["handle_visible"][i]),
+        "rot_err_deg": rot_err,
+        "trans_err_cm": trans_err,
+    }
+    if col["size_pred"] is not None:
+        rec["size_pred"] = col["size_pred"][i].tolist()
+    if col["size_gt"] is not None:
+        rec["size_gt"] = col["size_gt"][i].tolist()
+    return rec
+
+
+def _map_metrics(cols: Mapping[str, list[Any]], sized: bool) -> dict[str, Any]:
+    """The ``map`` section of ``metrics.json`` from all batches' columns."""
+    frames = [f for part in cols["frame_id"] for f in part]
+    cat_all = torch.cat(cols["category"])
+    preds = {"frame_id": frames, "category": cat_all, "score": torch.cat(cols["score"]),
+             "R": torch.cat(cols["R_pred"]), "t": torch.cat(cols["t_pred"])}
+    target = {"frame_id": frames, "category": cat_all, "R": torch.cat(cols["R_gt"]),
+              "t": torch.cat(cols["t_gt"]),
+              "handle_visible": torch.cat(cols["handle_visible"])}
+    if sized:
+        preds["size"] = torch.cat(cols["size_pred"])
+        target["size"] = torch.cat(cols["size_gt"])
+    nocs = NocsMAP()
+    nocs.update(preds, target)
+    res = nocs.compute()
+    summary = nocs.summary(res)
+    return {
+        **summary,
+        "num_gt": {name: int(res["num_gt"][c]) for c, name in enumerate(CATEGORIES)},
+        "iou_matching": sized,
+        "grid": {
+            "degrees": res["degrees"].tolist(),
+            "shifts_cm": res["shifts"].tolist(),
+            "mean_pose_ap": res["mean_pose_ap"].tolist(),
+            "pose_ap": {name: res["pose_ap"][c].tolist()
+                        for c, name in enumerate(CATEGORIES)},
+        },
+    }
 
 
 def size_errors(pred: torch.Tensor, gt: torch.Tensor, category: torch.Tensor) -> dict[str, Any]:
@@ -206,7 +223,7 @@ class TrainMeanSize:
     """Wraps an estimator: its poses, with each category's mean training size as the size.
 
     Args:
-        estimator: Any estimator (``estimate(batch) -> {"R", "t", ...}``).
+        estimator: Any estimator (``estimate_samples(batch) -> {"R", "t", ...}``).
         sizes: ``(num_categories, 3)`` metric sizes, NaN for categories without training data.
     """
 
@@ -214,9 +231,9 @@ class TrainMeanSize:
         self.estimator, self.sizes = estimator, sizes
         self.name = f"{getattr(estimator, 'name', None) or 'model'} + train-mean size"
 
-    def estimate(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+    def estimate_samples(self, batch: Mapping[str, Any]) -> dict[str, Any]:
         """The wrapped estimate with ``size`` replaced by the category means."""
-        out = dict(self.estimator.estimate(batch))
+        out = dict(self.estimator.estimate_samples(batch))
         cat = torch.as_tensor(batch["category"]).long().cpu()
         size = self.sizes[cat]
         if torch.isnan(size).any():

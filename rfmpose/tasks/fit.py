@@ -101,25 +101,69 @@ def format_table(metrics: dict[str, float]) -> str:
     return "\n".join(rows)
 
 
-def run(cfg: Any) -> int:
-    """Train the stage ``cfg.stage.name`` with the composed config; 0 on success."""
+def check(cfg: Any) -> str:
+    """The stage to train; a config that cannot train it is refused (the CLI calls this before
+    it writes anything of the run)."""
     stage = str(cfg.stage.name)
     if stage not in ("fm", "ppo"):
         raise UserError(f"unknown stage {stage!r}; expected stage=fm or stage=ppo")
-    if not cfg.get("run_dir"):
-        raise UserError("run_dir is not set (the CLI makes it; pass run_dir=DIR)")
+    preset = cfg.get("preset") or {}
+    if preset.get("stage") and preset.get("stage") != stage:
+        raise UserError(f"experiment={preset.get('name')} is a stage={preset.get('stage')} preset, this run is "
+                        f"stage={stage}; use the preset of stage {stage} (docs/training.md, presets)")
     resume = cfg.stage.get("resume")
     if resume:
         _check_resume(Path(str(resume)), stage)
+    return stage
 
+
+def _build(cfg: Any, stage: str) -> tuple[Any, Any]:
+    """The data module and the stage's LightningModule of a composed config."""
+    from rfmpose.registry import RegistryError, build
+    from rfmpose.training.fm import FlowMatchingModule
+    from rfmpose.training.ppo import PPOModule
+
+    try:
+        datamodule = build("datamodule", cfg.data)
+    except (RegistryError, TypeError) as exc:
+        raise UserError(f"data: {exc}") from None
+    module_class = FlowMatchingModule if stage == "fm" else PPOModule
+    try:
+        module = module_class.from_config(cfg)
+    except (RegistryError, ValueError, TypeError) as exc:
+        raise UserError(f"stage={stage}: {exc}") from None
+    return datamodule, module
+
+
+def _trainer(cfg: Any, run_dir: Path, resuming: bool) -> tuple[Any, Any]:
+    """The Lightning Trainer of the run and its best-checkpoint callback."""
     import lightning as L
     from lightning.pytorch.callbacks import LearningRateMonitor
     from lightning.pytorch.loggers import TensorBoardLogger
 
-    from rfmpose.registry import RegistryError, build
-    from rfmpose.training.fm import FlowMatchingModule
-    from rfmpose.training.ppo import PPOModule
     from rfmpose.training.resume import ResumableTraining
+
+    ckpt_dir = run_dir / "checkpoints"
+    checkpoint = _atomic_checkpoint_class()(
+        dirpath=str(ckpt_dir), filename="best-step{step}", monitor=MONITOR, mode="max",
+        save_top_k=1, save_last=False, auto_insert_metric_name=False,
+    )  # last.ckpt belongs to ResumableTraining
+    loggers = [_csv_logger(run_dir, resuming),
+               TensorBoardLogger(str(run_dir), name="tb", version="", default_hp_metric=False)]
+    kwargs = trainer_kwargs(cfg.get("trainer"))
+    kwargs.setdefault("default_root_dir", str(run_dir))
+    periodic = ResumableTraining(ckpt_dir, int(cfg.stage.get("save_every_n_batches") or 0))
+    trainer = L.Trainer(logger=loggers, callbacks=[checkpoint, periodic, LearningRateMonitor("step")], **kwargs)
+    return trainer, checkpoint
+
+
+def run(cfg: Any) -> int:
+    """Train the stage ``cfg.stage.name`` with the composed config; 0 on success."""
+    stage = check(cfg)
+    if not cfg.get("run_dir"):
+        raise UserError("run_dir is not set (the CLI makes it; pass run_dir=DIR)")
+    resume = cfg.stage.get("resume")
+    import lightning as L
 
     run_dir = Path(str(cfg.run_dir))
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -128,30 +172,8 @@ def run(cfg: Any) -> int:
         import torch
 
         torch.set_num_threads(int(cfg.torch_threads))
-    try:
-        datamodule = build("datamodule", cfg.data)
-    except (RegistryError, TypeError) as exc:
-        raise UserError(f"data: {exc}") from None
-    module_class = FlowMatchingModule if stage == "fm" else PPOModule
-    try:
-        module = module_class.from_config(cfg)
-    except (RegistryError, ValueError) as exc:
-        raise UserError(f"stage={stage}: {exc}") from None
-
-    ckpt_dir = run_dir / "checkpoints"
-    checkpoint = _atomic_checkpoint_class()(
-        dirpath=str(ckpt_dir), filename="best-step{step}", monitor=MONITOR, mode="max",
-        save_top_k=1, save_last=False, auto_insert_metric_name=False,
-    )  # last.ckpt belongs to ResumableTraining
-    loggers = [
-        _csv_logger(run_dir, bool(resume)),
-        TensorBoardLogger(str(run_dir), name="tb", version="", default_hp_metric=False),
-    ]
-    kwargs = trainer_kwargs(cfg.get("trainer"))
-    kwargs.setdefault("default_root_dir", str(run_dir))
-    periodic = ResumableTraining(ckpt_dir, int(cfg.stage.get("save_every_n_batches") or 0))
-    trainer = L.Trainer(logger=loggers,
-                        callbacks=[checkpoint, periodic, LearningRateMonitor("step")], **kwargs)
+    datamodule, module = _build(cfg, stage)
+    trainer, checkpoint = _trainer(cfg, run_dir, bool(resume))
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume) if resume else None)
     except FloatingPointError as exc:
@@ -160,9 +182,8 @@ def run(cfg: Any) -> int:
 
     if not trainer.is_global_zero:
         return 0
-    metrics = {k: float(v) for k, v in sorted(trainer.callback_metrics.items())
-               if k.startswith("val/")}
-    last = ckpt_dir / "last.ckpt"
+    metrics = {k: float(v) for k, v in sorted(trainer.callback_metrics.items()) if k.startswith("val/")}
+    last = run_dir / "checkpoints" / "last.ckpt"
     print(f"checkpoint: {last if last.exists() else '(none written)'}")
     if checkpoint.best_model_path:
         print(f"best ({MONITOR}): {checkpoint.best_model_path}")

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +48,7 @@ def parse_intrinsics(value: str) -> Any:
     Raises:
         UserError: Unreadable, or not four positive focal lengths / finite centres.
     """
-    from rfmpose.data.nocs import Intrinsics
+    from rfmpose.data.camera import Intrinsics
 
     text = str(value).strip()
     path = Path(text).expanduser()
@@ -148,77 +150,79 @@ def _load_npy(path: Path) -> list[np.ndarray]:
     return [arr]
 
 
-#: PLY scalar types → NumPy dtype codes.
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
-_PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
+def _read_ply_reporting(path: Path) -> tuple[Any, str]:
+    """Open3D's cloud of ``path`` and what its reader reported: Open3D warns on Python's stdout,
+    RPly on the C stderr, and a failed read still returns a cloud (of unreliable points)."""
+    import contextlib
+    import io
+    import tempfile
+
+    import open3d as o3d
+
+    log = io.StringIO()
+    with tempfile.TemporaryFile() as err:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(err.fileno(), 2)
+        try:
+            with contextlib.redirect_stdout(log), \
+                    o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Warning):
+                cloud = o3d.io.read_point_cloud(str(path), format="ply", remove_nan_points=False,
+                                                remove_infinite_points=False)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        err.seek(0)
+        rply = err.read().decode("utf-8", "replace")
+    return cloud, log.getvalue() + "\n" + rply
+
+
+def _ply_vertex_properties(path: Path) -> list[str]:
+    """Property names of the vertex element in the header of a .ply that Open3D has read."""
+    names: list[str] = []
+    in_vertex = False
+    with open(path, "rb") as f:
+        for raw in f:
+            parts = raw.decode("ascii", "replace").split()
+            if parts[:1] == ["end_header"]:
+                break
+            if parts[:1] == ["element"]:
+                in_vertex = parts[1:2] == ["vertex"]
+            elif parts[:1] == ["property"] and in_vertex:
+                names.append(parts[-1])
+    return names
 
 
 def _load_ply(path: Path) -> list[np.ndarray]:
-    """The ``x, y, z`` vertex properties of an ASCII or binary .ply, checked against the header's
-    vertex count (a truncated file is an error, not a cloud padded with zeros)."""
+    """The points of an ASCII or binary .ply read by Open3D, ``(N, 3)`` float64."""
     def fail(why: str) -> UserError:
         return UserError(f"--input {path}: {why}")
 
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise fail(f"cannot read the .ply ({exc.strerror or exc})") from None
-    end = data.find(b"end_header")
-    newline = data.find(b"\n", end)
-    if not data.startswith(b"ply") or end < 0 or newline < 0:
-        raise fail("not a .ply file (expected a 'ply' ... 'end_header' header)")
-    fmt, elements = None, []  # elements: [name, count, [(property, type or None for lists)]]
-    try:
-        for line in data[:end].decode("ascii").splitlines()[1:]:
-            parts = line.split()
-            if not parts or parts[0] in ("comment", "obj_info"):
-                continue
-            if parts[0] == "format":
-                fmt = parts[1]
-            elif parts[0] == "element":
-                elements.append([parts[1], int(parts[2]), []])
-            elif parts[0] == "property":
-                elements[-1][2].append((parts[-1], None if parts[1] == "list" else _PLY_TYPES[parts[1]]))
-    except (UnicodeDecodeError, ValueError, IndexError, KeyError) as exc:
-        raise fail(f"malformed .ply header ({type(exc).__name__}: {exc})") from None
-    if fmt not in _PLY_FORMATS:
-        raise fail(f"unsupported .ply format {fmt!r}; expected one of {', '.join(_PLY_FORMATS)}")
-    names = [e[0] for e in elements]
-    if "vertex" not in names:
-        raise fail("the .ply has no vertex element")
-    before = elements[: names.index("vertex")]
-    _, count, props = elements[names.index("vertex")]
-    if any(t is None for e in (*before, elements[names.index("vertex")]) for _, t in e[2]):
-        raise fail("unsupported .ply layout (list properties before or in the vertices); save the cloud as .npy")
-    if not {"x", "y", "z"} <= {n for n, _ in props}:
-        raise fail(f"the .ply vertices have properties {', '.join(n for n, _ in props) or 'none'}; expected x, y, z")
-    body = data[newline + 1:]
-    endian = _PLY_FORMATS[fmt]
-    if endian is None:
-        skip = sum(e[1] for e in before)
-        rows = [r.split()[: len(props)] for r in body.decode("ascii", "replace").splitlines()[skip: skip + count]]
-        complete = len(rows) - (1 if rows and len(rows[-1]) != len(props) else 0)
-        if complete != count:
-            raise fail(f"the .ply declares {count} vertices but holds {complete}; the file is truncated")
-        try:
-            table = np.array(rows, dtype=np.float64).reshape(count, len(props))
-        except ValueError:
-            raise fail(f"the .ply's vertex lines are not {len(props)} numbers each; the file is corrupt") from None
-        columns = {n: table[:, i] for i, (n, _) in enumerate(props)}
-    else:
-        dtype = np.dtype([(n, endian + t) for n, t in props])
-        offset = sum(e[1] * np.dtype([(n, endian + t) for n, t in e[2]]).itemsize for e in before)
-        have = max(0, (len(body) - offset) // dtype.itemsize) if dtype.itemsize else 0
-        if have < count:
-            raise fail(f"the .ply declares {count} vertices but holds {have}; the file is truncated")
-        columns = np.frombuffer(body, dtype, count, offset)
-    return [np.stack([np.asarray(columns[k], np.float64) for k in ("x", "y", "z")], axis=1)]
+    cloud, report = _read_ply_reporting(path)
+    report = re.sub(r"\x1b\[[0-9;]*m", "", report)
+    if "Read PLY failed" in report or "RPly:" in report:
+        lines = [ln.strip() for ln in report.splitlines() if ln.strip()]
+        detail = "; ".join(ln.replace("[Open3D WARNING] ", "") for ln in lines)
+        detail = "".join(c if c.isprintable() else "?" for c in detail)[:300]
+        if "unable to open file" in report:
+            raise fail(f"cannot open the .ply ({detail}); expected a readable file")
+        if "number of vertex <= 0" in report:
+            raise fail(f"the .ply holds no points ({detail}); expected vertices with x, y, z")
+        if "unable to parse header" in report:
+            raise fail(f"not a .ply file ({detail}); expected a 'ply' ... 'end_header' header")
+        raise fail(f"the .ply is truncated or corrupt ({detail}); expected every vertex its header declares")
+    props = _ply_vertex_properties(path)
+    if not {"x", "y", "z"} <= set(props):  # Open3D fills a missing coordinate with zeros
+        raise fail(f"the .ply vertices have properties {', '.join(props) or 'none'}; expected x, y, z")
+    points = np.array(cloud.points, dtype=np.float64)
+    if len(points) == 0:
+        raise fail("the .ply holds no points; expected vertices with x, y, z")
+    return [points]
 
 
 def _load_depth_mask(cfg: Any) -> np.ndarray:
-    from rfmpose.data.nocs import backproject, read_depth, read_mask
+    from rfmpose.data.camera import backproject
+    from rfmpose.data.readers import read_depth, read_mask
 
     depth_path, mask_path = _get(cfg, "depth"), _get(cfg, "mask")
     intr_text = _get(cfg, "intrinsics")

@@ -53,8 +53,8 @@ def run(cfg) -> int:
                          min_pixels=int(cfg.track.get("min_pixels", 50)),
                          min_points=int(cfg.track.min_points), seed=int(cfg.get("seed", 0)))
     estimator = load_estimator(cfg.get("ckpt"), device=device, cfg=cfg)
-    model = getattr(estimator, "module", None)
-    if model is None or not hasattr(model, "sample_candidates"):
+    model = getattr(estimator, "model", None)
+    if model is None or not hasattr(model, "sample"):
         raise UserError(f"ckpt={cfg.get('ckpt')}: tracking needs a trained stage=fm or stage=ppo "
                         "checkpoint (a model that samples from a given pose), not a baseline")
     run_dir = Path(str(cfg.run_dir))

@@ -123,9 +123,9 @@ def check_encoder(obj: Any) -> None:
 
 
 def check_estimator(obj: Any) -> None:
-    """``estimate(batch)`` gives rotations (B, 3, 3) and translations (B, 3)."""
+    """``estimate_samples(batch)`` gives rotations (B, 3, 3) and translations (B, 3)."""
     batch = fake_object_batch(3, 128)
-    out = obj.estimate(batch)
+    out = obj.estimate_samples(batch)
     assert out["R"].shape == (3, 3, 3) and out["t"].shape == (3, 3), "wrong estimate shapes"
     det = torch.linalg.det(out["R"].double())
     assert torch.allclose(det, torch.ones_like(det), atol=1e-4), "estimated R is not a rotation"
@@ -163,6 +163,63 @@ def check_size_head(obj: Any) -> None:
         assert final < float(loss.detach()), "the loss does not decrease when fitting 4 samples"
 
 
+def check_exploration(obj: Any) -> None:
+    """``rollout(model, batch, settings, generator)`` of a tiny model with a critic on a fake batch:
+    a :class:`~rfmpose.training.ppo.exploration.Rollout` whose actor transitions and critic states
+    have consistent shapes, are finite, drawn without gradients, and index the batch's objects;
+    the same generator seed gives the same rollout."""
+    from rfmpose.models.pose_model import PoseModel
+    from rfmpose.training.settings import PPOSettings
+
+    assert isinstance(getattr(obj, "advantages_read_critic", None), bool), \
+        "an exploration strategy needs a bool attribute advantages_read_critic"
+    torch.manual_seed(0)
+    model = PoseModel(encoder={"name": "pointnet"}, critic={"hidden_dim": 32, "num_points": 8})
+    settings = PPOSettings(rollout_steps=3, rollouts_per_object=2, groups_per_object=2)
+    b, d, f = 3, model.pose.dim, model.encoder.feature_dim
+    batch = fake_object_batch(b, 64)
+    out = obj.rollout(model, batch, settings, generator=torch.Generator().manual_seed(0))
+    for field in ("actor", "critic", "old_values", "feature", "stats"):
+        assert hasattr(out, field), f"the rollout has no {field!r} (expected a Rollout)"
+
+    def check_part(part: str, data: Any, shapes: dict[str, tuple[int, ...]]) -> int:
+        assert isinstance(data, dict), f"rollout.{part} must be a dict of tensors"
+        missing = sorted((set(shapes) | {"obj"}) - set(data))
+        assert not missing, f"rollout.{part} lacks {', '.join(missing)}"
+        obj_index = data["obj"]
+        assert isinstance(obj_index, torch.Tensor) and obj_index.dim() == 1 and len(obj_index) > 0, \
+            f"rollout.{part}['obj'] must be a non-empty (M,) tensor"
+        assert not obj_index.is_floating_point() and obj_index.dtype != torch.bool, \
+            f"rollout.{part}['obj'] must hold integer object indices, got {obj_index.dtype}"
+        assert int(obj_index.min()) >= 0 and int(obj_index.max()) < b, \
+            f"rollout.{part}['obj'] must index the batch's {b} objects, got values in " \
+            f"[{int(obj_index.min())}, {int(obj_index.max())}]"
+        m = len(obj_index)
+        for key, tail in shapes.items():
+            value = data[key]
+            assert isinstance(value, torch.Tensor), f"rollout.{part}[{key!r}] is not a tensor"
+            assert tuple(value.shape) == (m, *tail), \
+                f"rollout.{part}[{key!r}] has shape {tuple(value.shape)}, expected {(m, *tail)}"
+            assert torch.isfinite(value).all(), f"rollout.{part}[{key!r}] is not finite"
+            assert not value.requires_grad, f"rollout.{part}[{key!r}] carries gradients (draw rollouts under no_grad)"
+        return m
+
+    check_part("actor", out.actor, {"x": (d,), "t": (), "a": (d,), "logp": (), "adv": ()})
+    m = check_part("critic", out.critic, {"x": (d,), "t": (), "target": (2,)})
+    assert isinstance(out.old_values, torch.Tensor) and tuple(out.old_values.shape) == (m, 2), \
+        f"rollout.old_values must be ({m}, 2), one [V_rot, V_trans] per critic state"
+    assert torch.isfinite(out.old_values).all(), "rollout.old_values is not finite"
+    assert isinstance(out.feature, torch.Tensor) and tuple(out.feature.shape) == (b, f), \
+        f"rollout.feature has shape {tuple(getattr(out.feature, 'shape', ()))}, expected {(b, f)}"
+    assert torch.isfinite(out.feature).all(), "rollout.feature is not finite"
+    assert isinstance(out.stats, dict), "rollout.stats must be a dict of numbers"
+    for key, value in out.stats.items():
+        assert isinstance(value, (int, float)) and value == value, f"rollout.stats[{key!r}] is not a number"
+    again = obj.rollout(model, batch, settings, generator=torch.Generator().manual_seed(0))
+    for key, value in out.actor.items():
+        assert torch.equal(value, again.actor[key]), f"rollout.actor[{key!r}] differs with the same generator seed"
+
+
 CHECKS: dict[str, Callable[[Any], None]] = {
     "size_head": check_size_head,
     "pose": check_pose,
@@ -172,6 +229,7 @@ CHECKS: dict[str, Callable[[Any], None]] = {
     "encoder": check_encoder,
     "estimator": check_estimator,
     "datamodule": check_datamodule,
+    "exploration": check_exploration,
 }
 
 

@@ -14,7 +14,7 @@ def make_tiny_world(root: str | Path, seed: int = 0) -> Path:
     """Generate the tiny synthetic world at ``root`` (if it has no world.json yet); returns root.
 
     Splits: ``train`` (3 scenes × 2 frames), ``test`` (2 × 2), ``seq`` (1 sequence of 6 frames),
-    3–4 objects per scene, in the REAL275/SPD layout that ``rfmpose.data.nocs`` reads.
+    3–4 objects per scene, in the REAL275/SPD layout that ``rfmpose.data.crops`` reads.
     """
     from rfmpose.data.synth import generate_world
 

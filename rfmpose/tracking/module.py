@@ -1,23 +1,17 @@
-"""The network side of tracking: a frame dataset and a thin LightningModule around the estimator.
+"""The network side of tracking: a frame dataset and a thin LightningModule around the model.
 
-One code path: :class:`TrackingModule` wraps the *same* trained module that ``rfmpose eval``
-uses (a :class:`~rfmpose.training.fm.FlowMatchingModule` or a
-:class:`~rfmpose.training.ppo.PPOModule`, as loaded by
-:func:`rfmpose.inference.loading.load_estimator`) and calls only its public sampling API:
+One code path: :class:`TrackingModule` wraps the *same* :class:`~rfmpose.models.pose_model.PoseModel`
+that ``rfmpose eval`` uses and calls only :meth:`~rfmpose.models.pose_model.PoseModel.estimate`:
 
-- a tracked instance: ``sample_candidates(points, K, H', x_init=encode_pose(seed), t0=t0)``,
-  then :func:`rfmpose.inference.pipeline.rank_and_aggregate` with the configured ranker and
-  aggregator; a PPO module's critic scores the candidates at ``s_{H'−1}`` exactly as
-  ``PPOModule.sample_with_values`` does for single frames;
-- ``track.init=detect`` (first appearance / re-appearance): the module's own ``estimate``,
-  i.e. the full single-frame estimate;
+- a tracked instance: the flow warm-started from the previous pose, ``estimate(batch, K, H',
+  x_init=encode_pose(seed), t0=t0)``, ranked and aggregated as configured (a stage-2 model's
+  critic scores the candidates at ``s_{H'−1}``, as for single frames);
+- ``track.init=detect`` (first appearance / re-appearance): the full single-frame estimate;
 - ``track.init=gt_noise``: no network, the seed (perturbed ground truth) is the pose.
 
-The wrapper is needed because ``predict_step`` of the stage modules is owned elsewhere and a
-frame is not a plain batch of object samples: it carries, per instance, what to do and the seed.
 The per-instance state (previous pose, lost/seen) lives in
-:class:`rfmpose.tracking.callback.TrackingCallback`, which writes that plan into the batch in
-``on_predict_batch_start`` (key ``"track"``) and reads the poses back in
+:class:`rfmpose.tracking.callback.TrackingCallback`, which writes the frame's plan into the batch
+in ``on_predict_batch_start`` (key ``"track"``) and reads the poses back in
 ``on_predict_batch_end``; the wrapper itself is stateless apart from its random generator.
 """
 
@@ -33,9 +27,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from rfmpose.inference.pipeline import rank_and_aggregate
-from rfmpose.errors import UserError
-from rfmpose.registry import build
+from rfmpose.inference.pipeline import build_component, build_ranker
 
 #: Per-instance modes of a frame's plan.
 TRACK, GT_NOISE, DETECT = "track", "gt_noise", "detect"
@@ -130,37 +122,32 @@ def _sub(batch: Mapping[str, Any], idx: list[int], n: int) -> dict[str, Any]:
 
 
 class TrackingModule(L.LightningModule):
-    """``predict_step`` of one frame for a trained FM or PPO module (see the module docstring).
+    """``predict_step`` of one frame for a trained model (see the module docstring).
 
     Args:
-        model: The stage module (``sample_candidates``, ``encode_pose``, ``estimate``).
+        model: The :class:`~rfmpose.models.pose_model.PoseModel`.
         settings: :class:`TrackSettings`.
         ranker: Ranker spec or instance (default ``auto``: critic values if the model has a
             critic, keep all otherwise).
-        aggregator: Aggregator spec or instance (default: the model's).
+        aggregator: Aggregator spec or instance (default ``markley``).
     """
 
-    def __init__(self, model: Any, settings: TrackSettings, ranker: Any = "auto",
-                 aggregator: Any = None) -> None:
+    def __init__(self, model: Any, settings: TrackSettings, ranker: Any = "auto", aggregator: Any = None) -> None:
         super().__init__()
         self.model = model
         self.settings = settings
-        self.ranker = build("ranker", ranker) if isinstance(ranker, (str, Mapping)) or hasattr(ranker, "items") else ranker
-        if getattr(self.ranker, "needs_ground_truth", False):
-            raise UserError("the oracle ranker reads ground truth; tracking cannot use it (use ranker=auto)")
-        if aggregator is None:
-            aggregator = model.aggregator
-        self.aggregator = build("aggregator", aggregator) if isinstance(aggregator, (str, Mapping)) or hasattr(aggregator, "items") else aggregator
+        self.ranker = build_ranker(ranker, purpose="tracking")
+        self.aggregator = build_component("aggregator", "markley" if aggregator is None else aggregator)
         self.generator = torch.Generator().manual_seed(int(settings.seed) + 1)
-
-    @property
-    def has_critic(self) -> bool:
-        """Whether the wrapped module has a critic (stage ``ppo``)."""
-        return getattr(self.model, "critic", None) is not None
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
+
+    def _estimate(self, batch: Mapping[str, Any], num_candidates: int, steps: int, **start: Any) -> tuple:
+        out = self.model.estimate(batch, int(num_candidates), int(steps), ranker=self.ranker, aggregator=self.aggregator,
+                                  keep_ratio=float(self.settings.keep_ratio), generator=self.generator, **start)
+        return out["R"], out["t"], out.get("size")
 
     @torch.no_grad()
     def track(self, batch: Mapping[str, Any], seed_R: Tensor, seed_t: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -170,33 +157,14 @@ class TrackingModule(L.LightningModule):
         Returns:
             ``(R (B, 3, 3), t (B, 3), size (B, 3) or None without a size head)``.
         """
-        s, model = self.settings, self.model
-        points = batch["points"]
-        x_init = model.encode_pose(seed_R.to(points), seed_t.to(points), points)
-        out = model.sample_candidates(points, int(s.num_candidates), int(s.steps), x_init=x_init,
-                                      t0=float(s.start_time), generator=self.generator,
-                                      return_path=self.has_critic)
-        rot_scores = trans_scores = None
-        if self.has_critic:
-            # The critic at s_{H'−1}, as PPOModule.sample_with_values scores single frames.
-            feature = out["feature"]
-            t_last = 1.0 - (1.0 - float(s.start_time)) / int(s.steps)
-            values = model.critic_values(out["path"][-2], t_last, model.critic_context(feature, points))
-            rot_scores, trans_scores = values[..., 0], values[..., 1]
-        R, t = rank_and_aggregate(out["R"], out["t"], self.ranker, self.aggregator,
-                                  float(s.keep_ratio), rot_scores, trans_scores, batch=batch, size=out.get("size"))
-        return R, t, out.get("size")
+        s, points = self.settings, batch["points"]
+        x_init = self.model.encode_pose(seed_R.to(points), seed_t.to(points), points)
+        return self._estimate(batch, s.num_candidates, s.steps, x_init=x_init, t0=float(s.start_time))
 
     @torch.no_grad()
     def detect(self, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor | None]:
-        """Full single-frame estimates (the module's ``estimate``, as ``rfmpose eval`` runs it):
-        ``(R, t, size or None)``."""
-        s = self.settings
-        out = self.model.estimate(batch, num_candidates=int(s.detect_candidates),
-                                  steps=int(s.detect_steps), ranker=self.ranker,
-                                  aggregator=self.aggregator, keep_ratio=float(s.keep_ratio),
-                                  generator=self.generator)
-        return out["R"], out["t"], out.get("size")
+        """Full single-frame estimates, as ``rfmpose eval`` runs them: ``(R, t, size or None)``."""
+        return self._estimate(batch, self.settings.detect_candidates, self.settings.detect_steps)
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int = 0) -> dict[str, Any]:
         """Poses of a frame's instances following ``batch["track"]`` (the callback's plan:
@@ -212,7 +180,7 @@ class TrackingModule(L.LightningModule):
         t = plan["seed_t"].detach().to("cpu", torch.float32).clone()
         tracked = [i for i, m in enumerate(modes) if m == TRACK]
         detected = [i for i, m in enumerate(modes) if m == DETECT]
-        size = torch.full((n, 3), float("nan")) if getattr(self.model, "has_size_head", False) else None
+        size = torch.full((n, 3), float("nan")) if self.model.size is not None else None
         self._sync()
         start = time.perf_counter()
         results = []

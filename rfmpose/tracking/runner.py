@@ -40,15 +40,15 @@ def settings_from_config(cfg: Any) -> TrackSettings:
 def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, settings: TrackSettings,
                    ranker: Any = "auto", aggregator: Any = None, device: str = "cpu",
                    info: dict[str, Any] | None = None, callbacks: Sequence[L.Callback] = ()) -> TrackingCallback:
-    """Track every instance of ``frames`` with ``model`` (an FM or PPO module).
+    """Track every instance of ``frames`` with ``model`` (a :class:`~rfmpose.models.pose_model.PoseModel`).
 
     Args:
-        model: The stage module.
+        model: The model.
         frames: A :class:`~rfmpose.data.sequences.FrameSource` or a list of ``SequenceFrame``.
         run_dir: Where ``track.jsonl`` and ``summary.json`` go.
         settings: Sampling and initialisation settings.
         ranker: Ranker spec (default ``auto``).
-        aggregator: Aggregator spec (default: the model's).
+        aggregator: Aggregator spec (default: ``markley``).
         device: ``cpu`` or ``cuda``.
         info: Extra entries of ``summary.json``.
         callbacks: More Lightning callbacks (run after the tracking callback).

@@ -23,7 +23,8 @@ def tiny_fm():
     from rfmpose.training.fm import FlowMatchingModule
 
     torch.manual_seed(0)
-    fm = FlowMatchingModule(encoder=TINY_ENCODER, velocity=TINY_VELOCITY, repeats=2, ema_decay=0.9)
+    fm = FlowMatchingModule({"encoder": TINY_ENCODER, "velocity": TINY_VELOCITY}, loss={"repeats": 2},
+                            optim={"ema_decay": 0.9})
     # Non-zero last layers, so the velocity depends on the cloud and the pose (an untrained
     # network has zero-initialised heads and would return the prior draws unchanged).
     with torch.no_grad():

@@ -56,13 +56,13 @@ def test_clouds_are_resampled_to_the_models_point_count(tmp_path):
     est = PoseEstimator.from_checkpoint(path, **SMALL)
     assert est.num_points == 128
     seen = []
-    inner = est.module.estimate
+    inner = est.model.estimate
 
-    def spy(batch, **kw):
+    def spy(batch, *args, **kw):
         seen.append(tuple(batch["points"].shape))
-        return inner(batch, **kw)
+        return inner(batch, *args, **kw)
 
-    est.module.estimate = spy
+    est.model.estimate = spy
     est.estimate_batch([cloud(60), cloud(3000, seed=1)], ["mug", "mug"])
     assert seen == [(2, 128, 3)]
     assert PoseEstimator.from_checkpoint(path, num_points=64, **SMALL).num_points == 64
@@ -167,7 +167,7 @@ def test_bad_checkpoints(tmp_path):
     unknown_stage = tmp_path / "stage.ckpt"
     torch.save({"rfmpose": {"stage": "gan"}, "state_dict": {}}, unknown_stage)
     for path, msg in [(missing, "does not exist"), (corrupt, "cannot be read"),
-                      (foreign, "not an rfmpose checkpoint"), (unknown_stage, "unknown stage 'gan'")]:
+                      (foreign, "not an rfmpose checkpoint"), (unknown_stage, "expected a stage fm or ppo checkpoint, got stage 'gan'")]:
         with pytest.raises(UserError, match=msg):
             PoseEstimator.from_checkpoint(path)
 
@@ -188,8 +188,8 @@ def test_two_million_points_are_resampled_not_refused(fm_ckpt):
     """A huge cloud is subsampled to the model's point count (no copy of it goes to the model)."""
     est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
     seen = []
-    inner = est.module.estimate
-    est.module.estimate = lambda batch, **kw: seen.append(tuple(batch["points"].shape)) or inner(batch, **kw)
+    inner = est.model.estimate
+    est.model.estimate = lambda batch, *args, **kw: seen.append(tuple(batch["points"].shape)) or inner(batch, *args, **kw)
     pose = est.estimate(cloud(2_000_000, centre=(0.1, 0.0, 0.9)), "laptop")
     assert seen == [(1, est.num_points, 3)]
     assert_rotation(pose["R"])
@@ -199,13 +199,13 @@ def test_two_million_points_are_resampled_not_refused(fm_ckpt):
 def test_a_non_finite_pose_from_the_model_is_refused(fm_ckpt):
     """Never a NaN pose passed off as a result: the object is named instead."""
     est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
-    inner = est.module.estimate
+    inner = est.model.estimate
 
-    def poisoned(batch, **kw):
-        out = inner(batch, **kw)
+    def poisoned(batch, *args, **kw):
+        out = inner(batch, *args, **kw)
         out["t"][1, 2] = float("nan")
         return out
 
-    est.module.estimate = poisoned
+    est.model.estimate = poisoned
     with pytest.raises(UserError, match=r"object 1: the model returned a non-finite pose .*metres"):
         est.estimate_batch([cloud(100), cloud(100, seed=1)], "mug")

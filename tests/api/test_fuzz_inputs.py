@@ -33,6 +33,10 @@ def arrays(draw, max_dims=3):
     if values.size and draw(st.booleans()):
         values.reshape(-1)[rng.integers(values.size)] = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
     with np.errstate(all="ignore"):
+        if dtype.kind == "U" and values.size > 4096:
+            # float → str costs ~20 µs an element (5 min for a 64⁴ array): convert one block
+            # and tile it to the drawn shape.
+            return np.resize(values.reshape(-1)[:4096].astype(dtype), shape)
         return values.astype(dtype)
 
 

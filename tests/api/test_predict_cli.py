@@ -260,7 +260,7 @@ HOSTILE = {
     "unknown category (depth)": (_depth_case("depth.png", "mask.png", "--instance", "1", "--category", "plane"),
                                  "unknown category 'plane'"),
     "npz without clouds": (["--input", "none.npz"], "points has shape (0, 100, 3): no clouds"),
-    "truncated ply": (["--input", "cut.ply", "--category", "mug"], "declares 100 vertices but holds 50; the file is truncated"),
+    "truncated ply": (["--input", "cut.ply", "--category", "mug"], "cut.ply: the .ply is truncated or corrupt"),
     "ply without z": (["--input", "xy.ply", "--category", "mug"], "vertices have properties x, y; expected x, y, z"),
 }
 

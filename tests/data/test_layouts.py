@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rfmpose.data.nocs import (
-    CAMERA_INTRINSICS, REAL_INTRINSICS, ObjectDataset, build_cropset, crop_frame, read_depth,
-)
+from rfmpose.data.camera import CAMERA_INTRINSICS, REAL_INTRINSICS
+from rfmpose.data.crops import build_cropset, crop_frame
+from rfmpose.data.dataset import ObjectDataset
+from rfmpose.data.readers import read_depth
 from rfmpose.errors import UserError
 
 H, W = 48, 64
@@ -230,7 +231,7 @@ def test_detections_of_the_wrong_schema_name_the_file(tmp_path, change, message)
 
 
 def test_mug_meta_of_the_wrong_schema_names_the_file(tmp_path):
-    from rfmpose.data.nocs import load_mug_meta
+    from rfmpose.data.readers import load_mug_meta
 
     path = tmp_path / "mug_meta.pkl"
     for content, message in [(b"not a pickle", "cannot read mug meta file"),
@@ -246,7 +247,7 @@ def test_mug_meta_of_the_wrong_schema_names_the_file(tmp_path):
 
 
 def test_depth_and_mask_images_of_the_wrong_kind_name_the_file(tmp_path):
-    from rfmpose.data.nocs import read_mask
+    from rfmpose.data.readers import read_mask
 
     rng = np.random.default_rng(8)
     cases = {

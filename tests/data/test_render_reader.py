@@ -8,10 +8,11 @@ import pytest
 
 from rfmpose.data import synth
 from rfmpose.data.meshes import make_shape_set
-from rfmpose.data.nocs import (
-    REAL_INTRINSICS, ObjectDataset, backproject, build_cropset, crop_frame, list_frames,
-    read_depth, read_label, read_mask, read_meta,
-)
+from rfmpose.data.camera import REAL_INTRINSICS, backproject
+from rfmpose.data.crops import build_cropset, crop_frame
+from rfmpose.data.dataset import ObjectDataset
+from rfmpose.data.frames import list_frames
+from rfmpose.data.readers import read_depth, read_label, read_mask, read_meta
 from rfmpose.data.render import render, sample_camera
 from rfmpose.data.synth import build_scene, generate_world, load_model
 

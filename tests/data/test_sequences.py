@@ -1,7 +1,7 @@
 import numpy as np
 import torch
 
-from rfmpose.data.nocs import read_label
+from rfmpose.data.readers import read_label
 from rfmpose.data.sequences import FrameSource, list_sequences
 
 

@@ -61,16 +61,16 @@ def test_needs_a_size_and_the_points():
 
 
 def test_estimates_of_a_model_with_a_size_head():
+    from rfmpose.models.pose_model import PoseModel
     from rfmpose.testing.contracts import fake_object_batch
-    from rfmpose.training.fm import FlowMatchingModule
 
     tiny = dict(encoder={"name": "pointnet", "widths": [16, 32]},
-                velocity={"time_embed_dim": 16, "pose_embed_dim": 32, "hidden_dim": 32}, repeats=2)
+                velocity={"time_embed_dim": 16, "pose_embed_dim": 32, "hidden_dim": 32})
     batch = fake_object_batch(3, 64, seed=0)
-    with_size = FlowMatchingModule(**tiny, size_head={"name": "mlp", "hidden_dim": 16}).eval()
+    with_size = PoseModel(**tiny, size_head={"name": "mlp", "hidden_dim": 16}).eval()
     out = with_size.estimate(batch, num_candidates=6, steps=2, ranker="box_fit")
     assert out["R"].shape == (3, 3, 3)
     assert torch.allclose(torch.linalg.det(out["R"]), torch.ones(3), atol=1e-4)
-    without = FlowMatchingModule(**tiny, size_head=None).eval()
+    without = PoseModel(**tiny, size_head=None).eval()
     with pytest.raises(UserError, match="size head"):
         without.estimate(batch, num_candidates=6, steps=2, ranker="box_fit")

@@ -180,7 +180,7 @@ class GroundTruthPoseStretchedBox:
 
     name = "gt pose, stretched box"
 
-    def estimate(self, batch):
+    def estimate_samples(self, batch):
         return {"R": batch["R"], "t": batch["t"],
                 "size": batch["size"] * torch.tensor([1.0, 2.5, 1.0])}
 

@@ -1,21 +1,42 @@
-"""load_estimator: baselines, checkpoint dispatch by stage, and every bad file as a UserError."""
+"""load_estimator: baselines, checkpoints of either stage as PoseEstimators, and every bad file
+as a UserError."""
 
 import sys
-import types
 
+import lightning
 import pytest
 import torch
 
+from rfmpose import PoseEstimator
 from rfmpose.errors import UserError
 from rfmpose.inference.estimators import CentroidEstimator
-from rfmpose.inference.loading import ModuleEstimator, load_estimator
+from rfmpose.inference.loading import load_estimator
+
+TINY = {"encoder": {"name": "pointnet", "widths": [16, 32]},
+        "velocity": {"time_embed_dim": 16, "pose_embed_dim": 32, "hidden_dim": 32}}
+
+
+def _save(module, path):
+    """Save ``module`` as Lightning's trainer does (state, hyper-parameters, the rfmpose mark)."""
+    ckpt = {"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+            "pytorch-lightning_version": lightning.__version__}
+    module.on_save_checkpoint(ckpt)
+    torch.save(ckpt, path)
+    return path
+
+
+def _tiny_fm_checkpoint(path):
+    from rfmpose.training.fm import FlowMatchingModule
+
+    torch.manual_seed(0)
+    return _save(FlowMatchingModule(TINY, loss={"repeats": 2}, optim={"ema_decay": 0.9}), path)
 
 
 def test_centroid_baseline():
     est = load_estimator("baseline:centroid")
     assert isinstance(est, CentroidEstimator) and est.name == "baseline: centroid"
     pts = torch.tensor([[[0.0, 0, 1], [0.2, 0, 1], [0.1, 0.3, 1]]])
-    out = est.estimate({"points": pts})
+    out = est.estimate_samples({"points": pts})
     assert torch.allclose(out["t"], torch.tensor([[0.1, 0.1, 1.0]]))
     assert torch.equal(out["R"], torch.eye(3)[None])
 
@@ -49,53 +70,65 @@ def test_missing_directory_corrupt_and_foreign_files(tmp_path):
         load_estimator(str(foreign))
     odd = tmp_path / "odd.ckpt"
     torch.save({"rfmpose": {"stage": "gan"}}, odd)
-    with pytest.raises(UserError, match="unknown stage 'gan'"):
+    with pytest.raises(UserError, match=f"{odd}: expected a stage fm or ppo checkpoint, got stage 'gan'"):
         load_estimator(str(odd))
 
 
-def test_stage_dispatch_to_the_fm_module(tmp_path, monkeypatch):
-    calls = {}
+def test_fm_checkpoint_gives_a_pose_estimator_with_the_configs_settings(tmp_path, monkeypatch):
+    from rfmpose.inference import loading
+    from rfmpose.inference.aggregators import MeanAggregator
+    from rfmpose.inference.rankers import RandomRanker
 
-    class FakeFM:
-        @classmethod
-        def load_from_checkpoint(cls, path, map_location=None, weights_only=None):
-            calls["load"] = (path, map_location, weights_only)
-            return cls()
+    path = _tiny_fm_checkpoint(tmp_path / "fm.ckpt")
+    loads = []
+    real_load = torch.load
 
-        def eval(self):
-            calls["eval"] = True
-            return self
+    def spy_load(f, *args, **kwargs):
+        loads.append((str(f), kwargs.get("map_location"), kwargs.get("weights_only")))
+        return real_load(f, *args, **kwargs)
 
-        def to(self, device):
-            return self
-
-        def estimate(self, batch, num_candidates, steps):
-            calls["estimate"] = (num_candidates, steps)
-            b = batch["points"].shape[0]
-            return {"R": torch.eye(3).expand(b, 3, 3), "t": torch.zeros(b, 3)}
-
-    fake = types.ModuleType("rfmpose.training.fm")
-    fake.FlowMatchingModule = FakeFM
-    monkeypatch.setitem(sys.modules, "rfmpose.training.fm", fake)
-    path = tmp_path / "fm.ckpt"
-    torch.save({"rfmpose": {"stage": "fm", "version": "0.1.0"}, "state_dict": {}}, path)
+    monkeypatch.setattr(loading.torch, "load", spy_load)
     cfg = {"sampling": {"num_candidates": 7, "steps": 3, "keep_ratio": 0.5},
            "ranker": {"name": "random"}, "aggregator": {"name": "mean"}}
     est = load_estimator(str(path), device="cpu", cfg=cfg)
-    assert isinstance(est, ModuleEstimator) and est.name == "fm: fm"
-    assert calls["load"] == (str(path), "cpu", True) and calls["eval"]
-    out = est.estimate({"points": torch.zeros(2, 5, 3), "frame_id": ["a", "b"]})
-    assert out["R"].shape == (2, 3, 3) and calls["estimate"] == (7, 3)
-    # FakeFM.estimate takes no ranker/aggregator/keep_ratio: none is passed.
-    assert est.options == {}
+    assert isinstance(est, PoseEstimator) and est.name == "fm: fm" and est.stage == "fm"
+    assert loads == [(str(path), "cpu", True)]  # one read, weights only
+    assert not est.model.training  # eval mode
+    assert (est.num_candidates, est.steps, est.keep_ratio) == (7, 3, 0.5)
+    assert isinstance(est.ranker, RandomRanker) and isinstance(est.aggregator, MeanAggregator)
+    calls = []
+    inner = est.model.sample
+
+    def spy_sample(points, num_candidates=50, steps=20, **kw):
+        calls.append((num_candidates, steps))
+        return inner(points, num_candidates, steps, **kw)
+
+    est.model.sample = spy_sample
+    out = est.estimate_samples({"points": torch.randn(2, 64, 3), "frame_id": ["a", "b"]},
+                               return_candidates=True)
+    assert out["R"].shape == (2, 3, 3) and out["t"].shape == (2, 3) and calls == [(7, 3)]
+    assert out["candidates_R"].shape == (2, 7, 3, 3)
 
 
-def test_stage_whose_module_is_missing(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "rfmpose.training.ppo", None)  # import → ImportError
-    path = tmp_path / "ppo.ckpt"
-    torch.save({"rfmpose": {"stage": "ppo"}}, path)
-    with pytest.raises(UserError, match="stage-ppo.*PPOModule"):
-        load_estimator(str(path))
+def test_a_ppo_checkpoint_loads_without_the_training_recipes(tmp_path, monkeypatch):
+    """Inference builds the PoseModel a checkpoint describes; it needs neither training module."""
+    from rfmpose.training.ppo import PPOModule
+
+    fm_path = _tiny_fm_checkpoint(tmp_path / "fm.ckpt")
+    path = _save(PPOModule.from_fm_checkpoint(str(fm_path), critic_hidden_dim=32, critic_points=8),
+                 tmp_path / "ppo.ckpt")
+    for name in ("rfmpose.training.ppo", "rfmpose.training.ppo.module", "rfmpose.training.fm"):
+        monkeypatch.setitem(sys.modules, name, None)  # import → ImportError
+    est = load_estimator(str(path), cfg={"sampling": {"num_candidates": 4, "steps": 2}})
+    assert isinstance(est, PoseEstimator) and est.name == "ppo: ppo" and est.stage == "ppo"
+    assert est.model.critic is not None
+    out = est.estimate_samples({"points": torch.randn(2, 64, 3)}, return_candidates=True)
+    assert out["R"].shape == (2, 3, 3) and out["candidates_v_rot"].shape == (2, 4)
+    bare = tmp_path / "bare.ckpt"
+    torch.save({"rfmpose": {"stage": "ppo"}}, bare)
+    with pytest.raises(UserError, match=f"checkpoint {bare}: its model cannot be built") as info:
+        load_estimator(str(bare))
+    assert "\n" not in str(info.value)
 
 
 class Opaque:
@@ -121,41 +154,66 @@ def test_checkpoint_needing_full_unpickling_falls_back(tmp_path, monkeypatch):
 
 def test_real_flow_matching_checkpoint(tmp_path):
     fm = pytest.importorskip("rfmpose.training.fm")
-    import lightning
 
-    module = fm.FlowMatchingModule()
-    ckpt = {"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
-            "pytorch-lightning_version": lightning.__version__}
-    module.on_save_checkpoint(ckpt)
-    path = tmp_path / "fm.ckpt"
-    torch.save(ckpt, path)
+    path = _save(fm.FlowMatchingModule(), tmp_path / "fm.ckpt")
     cfg = {"sampling": {"num_candidates": 3, "steps": 2, "keep_ratio": 0.5},
            "ranker": {"name": "random"}, "aggregator": {"name": "mean"}}
     est = load_estimator(str(path), cfg=cfg)
     from rfmpose.inference.aggregators import MeanAggregator
     from rfmpose.inference.rankers import RandomRanker
 
-    assert est.options["keep_ratio"] == 0.5
-    assert isinstance(est.options["ranker"], RandomRanker)
-    assert isinstance(est.options["aggregator"], MeanAggregator)
-    out = est.estimate({"points": torch.randn(2, 64, 3)})
+    assert est.keep_ratio == 0.5
+    assert isinstance(est.ranker, RandomRanker)
+    assert isinstance(est.aggregator, MeanAggregator)
+    out = est.estimate_samples({"points": torch.randn(2, 64, 3)})
     assert out["R"].shape == (2, 3, 3) and out["t"].shape == (2, 3)
     eye = torch.eye(3).expand(2, 3, 3)
     assert torch.allclose(out["R"] @ out["R"].transpose(1, 2), eye, atol=1e-4)
 
 
-def test_bad_inference_settings_are_one_line_errors_before_any_work(tmp_path):
-    from rfmpose.errors import UserError
-    from rfmpose.inference.loading import ModuleEstimator
+class _MustNotRun(torch.nn.Module):
+    """A model whose estimates fail the test: settings must be refused before any work."""
 
-    class Module:
-        def estimate(self, batch, num_candidates, steps, ranker=None, aggregator=None, keep_ratio=None):
-            raise AssertionError("must not run")
+    def estimate(self, *args, **kwargs):
+        raise AssertionError("must not run")
 
-    with pytest.raises(UserError, match="keep_ratio"):
-        ModuleEstimator(Module(), 5, 2, options={"keep_ratio": 0.0})
-    with pytest.raises(UserError, match="aggregator.*unknown option"):
-        ModuleEstimator(Module(), 5, 2, options={"aggregator": {"name": "mean", "foo": 1}})
+    sample = estimate
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"keep_ratio": 0.0}, r"keep_ratio=0\.0; expected a fraction in \(0, 1\]"),
+    ({"num_candidates": 0}, r"num_candidates=0; expected an integer >= 1"),
+    ({"aggregator": {"name": "mean", "foo": 1}}, r"aggregator.*unknown option"),
+    ({"aggregator": "nope"}, r"aggregator.*nope"),
+    ({"ranker": {"name": "nope"}}, r"ranker.*nope"),
+    ({"ranker": "oracle"}, r"reads ground truth.*rfmpose eval"),
+])
+def test_bad_inference_settings_are_one_line_errors_before_any_work(kwargs, message):
+    with pytest.raises(UserError, match=message) as info:
+        PoseEstimator(_MustNotRun(), num_candidates=kwargs.pop("num_candidates", 5), steps=2, **kwargs)
+    assert "\n" not in str(info.value)
+
+
+def test_the_oracle_ranker_is_for_evaluation_only(tmp_path):
+    from rfmpose.inference.rankers import OracleRanker
+
+    assert isinstance(PoseEstimator(_MustNotRun(), ranker="oracle", evaluation=True).ranker, OracleRanker)
+    path = _tiny_fm_checkpoint(tmp_path / "fm.ckpt")
+    with pytest.raises(UserError, match="reads ground truth"):
+        PoseEstimator.from_checkpoint(path, ranker="oracle")
+    est = load_estimator(str(path), cfg={"sampling": {"num_candidates": 4, "steps": 2}, "ranker": "oracle"})
+    assert isinstance(est.ranker, OracleRanker)  # `rfmpose eval` ablations may rank by ground truth
+
+
+@pytest.mark.parametrize("cfg, message", [
+    ({"aggregator": {"name": "mean", "foo": 1}}, r"aggregator.*unknown option"),
+    ({"ranker": {"name": "nope"}}, r"ranker.*nope"),
+])
+def test_bad_inference_settings_of_the_config_are_one_line_errors(tmp_path, cfg, message):
+    path = _tiny_fm_checkpoint(tmp_path / "fm.ckpt")
+    with pytest.raises(UserError, match=message) as info:
+        load_estimator(str(path), cfg=cfg)
+    assert "\n" not in str(info.value)
 
 
 @pytest.mark.parametrize("content, message", [
@@ -221,5 +279,27 @@ def test_bad_sampling_settings_are_refused_for_baselines_and_checkpoints(tmp_pat
 def test_checkpoint_that_does_not_fit_its_stage_module(tmp_path):
     path = tmp_path / "fm.ckpt"
     torch.save({"rfmpose": {"stage": "fm"}, "state_dict": {"net.w": torch.ones(2)}, "hyper_parameters": {}}, path)
-    with pytest.raises(UserError, match=f"checkpoint {path} does not fit FlowMatchingModule"):
+    with pytest.raises(UserError, match=f"checkpoint {path}: its weights do not fit its own model") as info:
         load_estimator(str(path))
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("ckpt, expected", [
+    ({"rfmpose": {"stage": "fm", "num_points": 256}}, 256),
+    ({"rfmpose": {"stage": "fm", "num_points": None}, "hyper_parameters": {"num_points": 128}}, 128),
+    ({"rfmpose": {"stage": "fm"}, "hyper_parameters": {"data": {"num_points": 64}}}, 64),
+    ({"rfmpose": {"stage": "fm"}, "datamodule_hyper_parameters": {"num_points": 32}}, 32),
+    ({"rfmpose": {"stage": "fm", "num_points": "many"}, "hyper_parameters": {"num_points": 0}}, None),
+    ({"rfmpose": {"stage": "fm"}}, None),
+], ids=["rfmpose", "hparams", "hparams-data", "datamodule", "invalid", "absent"])
+def test_checkpoint_num_points(ckpt, expected):
+    from rfmpose.inference.loading import checkpoint_num_points
+
+    assert checkpoint_num_points(ckpt) == expected
+
+
+def test_the_training_point_count_reaches_the_estimator(tmp_path):
+    from rfmpose.training.fm import FlowMatchingModule
+
+    path = _save(FlowMatchingModule(TINY, num_points=96), tmp_path / "fm.ckpt")
+    assert load_estimator(str(path)).num_points == 96

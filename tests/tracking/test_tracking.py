@@ -1,4 +1,4 @@
-"""Tracking over the same modules: state carry-over, re-initialisation after a gap, the
+"""Tracking over the same model (PoseModel.estimate): state carry-over, re-initialisation after a gap, the
 streamed output surviving an interrupt, and the summary metrics."""
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def _by(lines, frame, key):
 
 
 class _Spy:
-    """Wraps a module method and records its calls (keyword arguments and the points)."""
+    """Wraps a model method and records its calls (positional and keyword arguments)."""
 
     def __init__(self, monkeypatch, obj, name):
         self.calls = []
@@ -47,7 +47,7 @@ class _Spy:
 
 
 def test_each_frame_starts_from_the_previous_estimate(fm, frames, tmp_path, monkeypatch):
-    spy = _Spy(monkeypatch, fm, "sample_candidates")
+    spy = _Spy(monkeypatch, fm, "sample")
     settings = TrackSettings(start_time=0.7, **FAST)
     cb = track_sequence(fm, frames, tmp_path, settings)
     lines = _lines(tmp_path)
@@ -97,6 +97,11 @@ def test_an_instance_back_after_a_gap_is_reinitialised(fm, frames, tmp_path, mon
     seq = _with_gap(frames, key, gap={2, 3})
     est = _Spy(monkeypatch, fm, "estimate")
     track_sequence(fm, seq, tmp_path, TrackSettings(init=init, **FAST))
+    # Tracked instances warm-start estimate from their seeds; full single-frame estimates do not.
+    tracked = [(args, kwargs) for args, kwargs in est.calls if "x_init" in kwargs]
+    detected = [(args, kwargs) for args, kwargs in est.calls if "x_init" not in kwargs]
+    assert len(tracked) == len(frames) - 1  # frames 1..5, one batched call each
+    assert all(kwargs["t0"] == 0.7 and args[1:3] == (3, 2) for args, kwargs in tracked)
     lines = _lines(tmp_path)
     last = _by(lines, 1, key)
     for k in (2, 3):  # absent: keeps its last pose, not scored
@@ -111,12 +116,13 @@ def test_an_instance_back_after_a_gap_is_reinitialised(fm, frames, tmp_path, mon
     assert all(_by(lines, 4, k)["status"] == "track" for k in others)
     if init == "detect":
         # A full single-frame estimate for every instance at frame 0, for the returning one at 4.
-        sizes = [args[0]["points"].shape[0] for args, _ in est.calls]
+        sizes = [args[0]["points"].shape[0] for args, _ in detected]
         assert sizes == [len(frames[0].samples), 1]
-        torch.testing.assert_close(est.calls[1][0][0]["points"][0], frames[4].samples[key]["points"])
-        assert est.calls[1][1]["num_candidates"] == 3 and est.calls[1][1]["steps"] == 3
+        torch.testing.assert_close(detected[1][0][0]["points"][0], frames[4].samples[key]["points"])
+        assert detected[1][0][1] == 3 and detected[1][0][2] == 3  # detect K, H
+        assert "t0" not in detected[1][1]
     else:
-        assert est.calls == []
+        assert detected == []
         # The re-initialisation is the frame-4 ground truth perturbed, not the old pose.
         gt = frames[4].samples[key]
         angle = math.degrees(float(geodesic_angle(torch.tensor(back["R"]), gt["R"])))
@@ -228,7 +234,7 @@ def test_run_errors_and_summary_match_the_stream(fm, frames, tmp_path):
 
 
 def test_ppo_ranks_tracked_candidates_by_its_critic(fm_ckpt, frames, tmp_path, monkeypatch):
-    ppo = PPOModule.from_fm_checkpoint(str(fm_ckpt)).eval()
+    ppo = PPOModule.from_fm_checkpoint(str(fm_ckpt)).net.eval()
     seen = []
     original = ppo.critic.forward
 
@@ -240,12 +246,15 @@ def test_ppo_ranks_tracked_candidates_by_its_critic(fm_ckpt, frames, tmp_path, m
     ranked = []
     auto = build("ranker", "auto")
 
-    def ranker(rot, trans, rho, num_candidates=None, batch_size=None):
-        ranked.append(rot is not None and trans is not None)
-        return auto(rot, trans, rho, num_candidates, batch_size)
+    class Ranker:
+        uses_scores = True  # the model computes the critic's values for rankers that read them
+
+        def __call__(self, rot, trans, rho, num_candidates=None, batch_size=None):
+            ranked.append(rot is not None and trans is not None)
+            return auto(rot, trans, rho, num_candidates, batch_size)
 
     track_sequence(ppo, frames[:3], tmp_path, TrackSettings(start_time=0.5, num_candidates=4, steps=2),
-                   ranker=ranker)
+                   ranker=Ranker())
     b = len(frames[0].samples)
     # Two tracked frames, each: critic at s_{H'-1} on the B·K states, t = 1 - (1 - t0)/H', with
     # each state's view of its object's points.
@@ -253,6 +262,12 @@ def test_ppo_ranks_tracked_candidates_by_its_critic(fm_ckpt, frames, tmp_path, m
     assert seen == [((b * 4, ppo.pose.dim), 0.75, (b * 4, p, 3) if p else None)] * 2
     assert ranked == [True, True]
     assert all(r["status"] == "track" for r in _lines(tmp_path) if r["frame"] > 0)
+    # A ranker that reads no scores: the critic is not run at all.
+    seen.clear()
+    track_sequence(ppo, frames[:3], tmp_path / "none", TrackSettings(start_time=0.5, num_candidates=4, steps=2),
+                   ranker="none")
+    assert seen == []
+    assert all(r["status"] == "track" for r in _lines(tmp_path / "none") if r["frame"] > 0)
 
 
 def test_without_ground_truth(fm, frames, tmp_path):
@@ -272,10 +287,10 @@ def test_without_ground_truth(fm, frames, tmp_path):
 
 def test_lines_carry_the_size_of_a_model_with_a_size_head(frames, tmp_path):
     torch.manual_seed(0)
-    from rfmpose.training.fm import FlowMatchingModule
+    from rfmpose.models.pose_model import PoseModel
 
-    sized = FlowMatchingModule(encoder={"name": "pointnet", "widths": [16, 32]}, repeats=2,
-                               size_head={"name": "mlp", "hidden_dim": 16}).eval()
+    sized = PoseModel(encoder={"name": "pointnet", "widths": [16, 32]},
+                      size_head={"name": "mlp", "hidden_dim": 16}).eval()
     for init in ("detect", "gt_noise"):  # detect: estimate every frame; gt_noise: track
         run = tmp_path / init
         track_sequence(sized, frames, run, TrackSettings(init=init, **FAST))

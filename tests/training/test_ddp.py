@@ -55,6 +55,7 @@ def _fit(tmp_path, name, args):
     return run / "checkpoints" / "last.ckpt", ranks[0]
 
 
+@pytest.mark.e2e
 @pytest.mark.skipif(not torch.distributed.is_available(), reason="no torch.distributed")
 def test_ddp_sim_runs_both_stages_with_ranks_in_sync(tiny_world, tmp_path):
     fm_ckpt, fm_weights = _fit(tmp_path, "fm", ["stage=fm", *COMMON])

@@ -19,11 +19,11 @@ TINY_ENCODER = {"name": "pointnet", "widths": [16, 32]}
 TINY_VELOCITY = {"time_embed_dim": 16, "pose_embed_dim": 32, "hidden_dim": 32}
 
 
-def tiny_module(**kw):
-    args = dict(encoder=TINY_ENCODER, velocity=TINY_VELOCITY, repeats=3, warmup_steps=2,
-                val_num_candidates=4, val_steps=3)
-    args.update(kw)
-    return FlowMatchingModule(**args)
+def tiny_module(model=None, loss=None, optim=None, validation=None):
+    """A tiny stage-1 module; each section's entries update the tiny defaults."""
+    return FlowMatchingModule({"encoder": TINY_ENCODER, "velocity": TINY_VELOCITY, **(model or {})},
+                              loss={"repeats": 3, **(loss or {})}, optim={"warmup_steps": 2, **(optim or {})},
+                              validation={"num_candidates": 4, "steps": 3, **(validation or {})})
 
 
 def test_loss_is_zero_for_the_exact_velocity():
@@ -60,7 +60,7 @@ def test_lr_schedule():
 
 
 def test_ema_tracks_weights_with_warmup():
-    m = tiny_module(ema_decay=0.9)
+    m = tiny_module(optim={"ema_decay": 0.9})
     p, e = next(m.net.parameters()), next(m.ema_net.parameters())
     assert torch.equal(p, e)
     with torch.no_grad():
@@ -75,7 +75,7 @@ def test_sample_candidates_shapes_and_start_pose():
     torch.manual_seed(0)
     m = tiny_module().eval()
     pts = torch.randn(2, 32, 3) * 0.05 + 0.5
-    out = m.sample_candidates(pts, num_candidates=5, steps=3, return_path=True)
+    out = m.inference_net.sample(pts, num_candidates=5, steps=3, return_path=True)
     assert out["R"].shape == (2, 5, 3, 3) and out["t"].shape == (2, 5, 3)
     assert out["x"].shape == (2, 5, 9) and out["path"].shape == (4, 2, 5, 9)
     eye = torch.eye(3).expand(2, 5, 3, 3)
@@ -83,33 +83,33 @@ def test_sample_candidates_shapes_and_start_pose():
     # The untrained net has zero velocity, so integrating from t0 keeps x_t0 exactly:
     # x_t0 = t0 * x_init + (1 - t0) * eps; with t0 close to 1 the start pose dominates.
     rot, trans = random_rotation(2), pts.mean(1) + 0.01
-    x_init = m.encode_pose(rot, trans, pts)
+    x_init = m.net.encode_pose(rot, trans, pts)
     g = torch.Generator().manual_seed(1)
-    near = m.sample_candidates(pts, 4, 2, x_init=x_init, t0=0.999, generator=g)
+    near = m.inference_net.sample(pts, 4, 2, x_init=x_init, t0=0.999, generator=g)
     assert torch.allclose(near["R"], rot[:, None].expand(2, 4, 3, 3), atol=1e-2)
     assert torch.allclose(near["t"], trans[:, None].expand(2, 4, 3), atol=1e-3)
     g = torch.Generator().manual_seed(1)
     eps = torch.randn(2, 4, 9, generator=g)
-    mid = m.sample_candidates(pts, 4, 2, x_init=x_init, t0=0.7, generator=torch.Generator().manual_seed(1))
+    mid = m.inference_net.sample(pts, 4, 2, x_init=x_init, t0=0.7, generator=torch.Generator().manual_seed(1))
     assert torch.allclose(mid["x"], 0.7 * x_init[:, None] + 0.3 * eps, atol=1e-6)
     with pytest.raises(ValueError):
-        m.sample_candidates(pts, 2, 2, t0=0.5)
+        m.inference_net.sample(pts, 2, 2, t0=0.5)
 
 
 def test_training_lowers_the_loss(fake_dm):
     # A few dozen steps on one fixed batch: the loss must drop well below its start.
     torch.manual_seed(0)
-    m = tiny_module(repeats=8, warmup_steps=1, lr=3e-3, ema_decay=0.0)
+    m = tiny_module(loss={"repeats": 8}, optim={"warmup_steps": 1, "lr": 3e-3, "ema_decay": 0.0})
     batch = next(iter(fake_dm.train_dataloader()))
     opt = m.configure_optimizers()["optimizer"]
     torch.manual_seed(1)
-    start = sum(m.loss(batch).item() for _ in range(5)) / 5
+    start = sum(m.losses(batch)["total"].item() for _ in range(5)) / 5
     for _ in range(60):
         opt.zero_grad()
-        m.loss(batch).backward()
+        m.losses(batch)["total"].backward()
         opt.step()
     torch.manual_seed(1)
-    end = sum(m.loss(batch).item() for _ in range(5)) / 5
+    end = sum(m.losses(batch)["total"].item() for _ in range(5)) / 5
     assert end < 0.75 * start
 
 
@@ -131,25 +131,38 @@ def test_fit_checkpoint_load_estimate(tmp_path, fake_dm):
     path = tmp_path / "last.ckpt"
     assert path.exists() and not list(tmp_path.glob("*.tmp"))
     raw = torch.load(path, map_location="cpu", weights_only=True)
-    assert raw["rfmpose"] == {"stage": "fm", "version": rfmpose.__version__}
+    assert raw["rfmpose"] == {"stage": "fm", "version": rfmpose.__version__, "format": 2,
+                              "model": m.net.spec, "num_points": None}
+    assert set(raw["hyper_parameters"]) == {"model", "loss", "optim", "validation", "num_points"}
+    assert raw["hyper_parameters"]["loss"]["repeats"] == 3 and raw["hyper_parameters"]["optim"]["warmup_steps"] == 2
     assert any(k.startswith("ema_net.") for k in raw["state_dict"])
 
     loaded = FlowMatchingModule.load_from_checkpoint(str(path), map_location="cpu").eval()
+    assert loaded.loss_settings == m.loss_settings and loaded.optim_settings == m.optim_settings
+    assert loaded.validation == m.validation
     for a, b in zip(m.ema_net.parameters(), loaded.ema_net.parameters()):
         assert torch.equal(a, b)
+    assert loaded.inference_net is loaded.ema_net
     batch = next(iter(fake_dm.val_dataloader()))
-    out = loaded.estimate(batch, num_candidates=6, steps=2, return_candidates=True)
+    out = loaded.inference_net.estimate(batch, num_candidates=6, steps=2, return_candidates=True)
     assert out["R"].shape == (4, 3, 3) and out["t"].shape == (4, 3)
     assert out["candidates_R"].shape == (4, 6, 3, 3)
     # The estimate is the aggregate of the candidates (markley of K = 1 is the candidate).
-    one = loaded.estimate(batch, num_candidates=1, steps=2, return_candidates=True,
-                          aggregator="mean", ranker="random")
+    one = loaded.inference_net.estimate(batch, num_candidates=1, steps=2, return_candidates=True,
+                                        aggregator="mean", ranker="random")
     assert torch.allclose(one["R"], one["candidates_R"][:, 0], atol=1e-5)
     assert torch.allclose(one["t"], one["candidates_t"][:, 0], atol=1e-6)
-    oracle = loaded.estimate(batch, num_candidates=6, steps=2, ranker="oracle", keep_ratio=0.5)
+    oracle = loaded.inference_net.estimate(batch, num_candidates=6, steps=2, ranker="oracle", keep_ratio=0.5)
     assert oracle["R"].shape == (4, 3, 3)
     with pytest.raises(UserError, match="critic"):
-        loaded.estimate(batch, num_candidates=2, steps=1, ranker="value")
+        loaded.inference_net.estimate(batch, num_candidates=2, steps=1, ranker="value")
+    # inference loads the same EMA weights without Lightning
+    from rfmpose.inference.loading import load_pose_model
+
+    model, info = load_pose_model(path)
+    assert info["stage"] == "fm" and model.spec == m.net.spec
+    for key, value in m.ema_net.state_dict().items():
+        assert torch.equal(model.state_dict()[key], value), key
 
 
 def _compose(tmp_path, *overrides):
@@ -176,9 +189,11 @@ def test_fit_task_writes_loadable_checkpoint(tmp_path, capsys):
     assert (tmp_path / "run" / "csv" / "metrics.csv").exists()
     assert list((tmp_path / "run" / "tb").glob("events.*"))
     est = load_estimator(str(last), cfg=cfg)
+    assert isinstance(est, rfmpose.PoseEstimator) and est.stage == "fm"
+    assert (est.num_candidates, est.steps) == (3, 2)
     batch = next(iter(__import__("rfmpose_tests_training_fakes").FakeDataModule(
         num_points=64, batch_size=2).val_dataloader()))
-    res = est.estimate(batch)
+    res = est.estimate_samples(batch)
     assert res["R"].shape == (2, 3, 3) and torch.isfinite(res["t"]).all()
 
 
@@ -212,15 +227,33 @@ def test_bad_settings_are_user_errors(tmp_path):
     from rfmpose.tasks import fit
 
     cfg = _compose(tmp_path, "+optim.no_such_option=1")
-    with pytest.raises(UserError, match="no_such_option"):
+    with pytest.raises(UserError, match=r"stage=fm: unknown setting optim\.no_such_option"):
         fit.run(cfg)
+    cfg = _compose(tmp_path, "loss.time_sampling=beta")
+    with pytest.raises(UserError, match=r"loss\.time_sampling must be one of uniform, logit_normal, got 'beta'"):
+        fit.run(cfg)
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_settings_are_checked_per_section():
+    with pytest.raises(ValueError, match=r"loss\.repeats must be >= 1, got 0"):
+        tiny_module(loss={"repeats": 0})
+    with pytest.raises(ValueError, match=r"optim\.ema_decay must be in \[0, 1\), got 1.0"):
+        tiny_module(optim={"ema_decay": 1.0})
+    with pytest.raises(ValueError, match=r"optim\.schedule must be one of"):
+        tiny_module(optim={"schedule": "linear"})
+    # a key of another section is unknown in this one
+    with pytest.raises(ValueError, match=r"unknown setting loss\.ema_decay"):
+        tiny_module(loss={"ema_decay": 0.9})
+    m = tiny_module(loss={"size_weight": 0.25}, optim={"lr": 2e-3})
+    assert (m.loss_settings.size_weight, m.optim_settings.lr, m.loss_settings.repeats) == (0.25, 2e-3, 3)
 
 
 def test_sampling_encodes_each_object_once():
     m = tiny_module().eval()
     calls = []
-    m.ema_net["encoder"].register_forward_hook(lambda mod, inp, out: calls.append(inp[0].shape[0]))
-    m.sample_candidates(torch.randn(3, 32, 3), num_candidates=7, steps=4)
+    m.ema_net.encoder.register_forward_hook(lambda mod, inp, out: calls.append(inp[0].shape[0]))
+    m.inference_net.sample(torch.randn(3, 32, 3), num_candidates=7, steps=4)
     assert calls == [3]  # one encoder pass over the 3 objects, not 3 x 7 x 4
 
 
@@ -236,7 +269,7 @@ def test_cli_fit_debug_fast_on_the_tiny_synthetic_world(tmp_path):
     assert code == 0
     last = run_dir / "checkpoints" / "last.ckpt"
     assert last.exists()
-    assert load_estimator(str(last)).module.hparams.encoder["name"] == "pointnet"
+    assert load_estimator(str(last)).model.spec["encoder"]["name"] == "pointnet"
 
 
 def test_gradients_are_clipped_in_the_module(fake_dm):
@@ -250,7 +283,7 @@ def test_gradients_are_clipped_in_the_module(fake_dm):
 
             trainer.optimizers[0].register_step_post_hook(post)
 
-    m = tiny_module(clip_grad_norm=1e-3)
+    m = tiny_module(optim={"clip_grad_norm": 1e-3})
     trainer = L.Trainer(max_steps=2, limit_val_batches=0, logger=False, callbacks=[Record()],
                         enable_progress_bar=False, enable_model_summary=False,
                         enable_checkpointing=False, accelerator="cpu", devices=1)

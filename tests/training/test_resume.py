@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
 import torch
 
 from rfmpose.cli import main
@@ -79,6 +80,7 @@ def _kill_then_resume(tmp_path, name, args, kill_batch=2, saved_epoch=1):
     return last
 
 
+@pytest.mark.e2e
 def test_killed_fm_and_ppo_fits_resume_to_the_uninterrupted_result(tiny_world, tmp_path):
     fm_args = ["stage=fm", *COMMON]
     assert main(["fit", *fm_args, f"run_dir={tmp_path / 'fm_ref'}"]) == 0

@@ -1,12 +1,15 @@
 """Does a PPO gradient from some objects improve the policy on others? A transfer diagnosis.
 
-    python tools/gradient_transfer.py --fm FM.ckpt [--sizes 64 256 1024] [--held-out 128]
+    python experiments/probes/gradient_transfer.py --fm FM.ckpt [--sizes 64 256 1024] [--held-out 128]
         [--steps 0.03 0.1 0.3 1] [--set tau_rot_deg=30 ...] [--out transfer.json]
 
-From the stage-1 policy, estimates three descent directions on training objects of the
-synthetic world (``--root``): the PPO policy gradient (one-step exploration, group advantages,
-the surrogate at ratio 1, as the first minibatch of an update sees it) from ``--sizes``
-objects each, the flow-matching loss gradient from the largest size, and a random direction.
+What it measures: whether the policy-gradient signal of stage 2 is a correction shared across
+objects or a fit of the objects it came from. From the stage-1 policy, it estimates three
+descent directions on training objects of the synthetic world (``--root``): the PPO policy
+gradient (the configured exploration's rollouts and advantages, one-step by default; the
+surrogate at ratio 1, as the first minibatch of an update sees it, with the advantages
+normalised over all objects) from ``--sizes`` objects each, the stage-1 flow-matching loss
+gradient from the largest size (with the checkpoint's loss settings), and a random direction.
 For each unit direction and step length it moves the velocity network's weights, then scores
 the deterministic policy mean (K = 30, H = 20, the same prior draws every time) on
 ``--held-out`` test objects and on the first 64 objects the gradients came from: the mean final
@@ -15,25 +18,40 @@ accuracy of the candidates' chordal mean (what ``ranker=none aggregator=mean`` r
 
 A direction that only raises the in-sample score has fitted those objects; one that raises the
 held-out score carries what RL fine-tuning needs, a correction shared across objects.
+``experiments/findings/ppo.md`` (points 7 and 8) reports what it found.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
 
+def _value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
+    from pathlib import Path
+
     import torch
 
-    import rfmpose.training.ppo as ppo_mod
     from rfmpose.data.datamodules import SynthDataModule
+    from rfmpose.inference.loading import read_checkpoint
     from rfmpose.inference.pipeline import rank_and_aggregate
     from rfmpose.machine import describe
     from rfmpose.metrics.pose_accuracy import PoseAccuracy
     from rfmpose.registry import build
+    from rfmpose.training.fm import cfm_loss, sample_times
+    from rfmpose.training.ppo.module import PPOModule
+    from rfmpose.training.ppo.objectives import gaussian_log_prob, pose_errors, step_rewards, symmetric_for
+    from rfmpose.training.settings import LossSettings, settings
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fm", required=True, help="stage=fm checkpoint")
@@ -43,18 +61,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=32, help="objects per rollout batch")
     ap.add_argument("--steps", type=float, nargs="+", default=[0.03, 0.1, 0.3, 1.0], help="step lengths (weight-space norm)")
     ap.add_argument("--out", default=None, help="also write the results as JSON here")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a PPOModule setting (JSON value)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a stage-2 setting (JSON value, else a string)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
 
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
-    settings = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.set)}
-    if settings.get("exploration", "one_step") != "one_step" or settings.get("policy_ema_decay", 0):
-        ap.error("the directions are one-step policy gradients scored on the policy itself: "
-                 "exploration=every_step and policy_ema_decay are not supported")
-    module = ppo_mod.PPOModule.from_fm_checkpoint(args.fm, **{"anchor_coef": 0.0, **settings})
-    params = list(module.net["velocity"].parameters())
+    ppo_settings = {k: _value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    module = PPOModule.from_fm_checkpoint(args.fm, **ppo_settings)
+    if module.exploration.advantages_read_critic:
+        ap.error(f"exploration={module.settings.exploration}: its advantages read the critic, which is untrained "
+                 "here; the directions need advantages without one (one_step, one_step_aggregate)")
+    net, s = module.net, module.settings
+    hp = read_checkpoint(Path(args.fm))[0].get("hyper_parameters") or {}
+    # the stage-1 loss settings (checkpoints written before the settings split keep them flat)
+    flat_loss = {f.name: hp[f.name] for f in dataclasses.fields(LossSettings) if f.name in hp}
+    loss = settings(LossSettings, hp["loss"] if isinstance(hp.get("loss"), dict) else flat_loss, "loss")
+    params = list(net.velocity.parameters())
     dm = SynthDataModule(root=args.root, batch_size=args.batch, augment=dict(enabled=False))
     dm.setup("fit")
     train_batches = [b for _, b in zip(range(max(args.sizes) // args.batch), dm.train_dataloader())]
@@ -66,34 +89,32 @@ def main(argv: list[str] | None = None) -> int:
 
     def pg_gradient(batches):
         """Gradient of the PPO surrogate at ratio 1, advantages normalised over all batches."""
-        xs, ts, acts, feats, advs = [], [], [], [], []
-        for b in batches:
-            roll = module.rollout(b)
-            data = module.one_step_actor_set(roll)
-            xs.append(data["x"])
-            ts.append(data["t"])
-            acts.append(data["a"])
-            feats.append(roll["feature"][data["obj"]])
-            advs.append(module.joint_advantage(data))
-        adv = torch.cat(advs)
+        rollouts = [module.exploration.rollout(net, b, s) for b in batches]
+        adv = torch.cat([r.actor["adv"] for r in rollouts])
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         module.zero_grad(set_to_none=True)
         start = 0
-        for x, t, a, f in zip(xs, ts, acts, feats):
-            n = x.shape[0]
-            mu = module.net["velocity"].velocity(x, t, module.net["velocity"].condition(f))
-            logp = module._joint(module._log_probs(a, mu))
+        for r in rollouts:
+            data = r.actor
+            n = data["x"].shape[0]
+            mu = net.velocity.velocity(data["x"], data["t"], net.velocity.condition(r.feature[data["obj"]]))
+            logp = gaussian_log_prob(data["a"], mu, s.sigma)
             (-(adv[start : start + n] * logp).sum() / adv.numel()).backward()
             start += n
         return [p.grad.detach().clone() for p in params]
 
     def fm_gradient(batches):
+        """Gradient of the stage-1 loss on ``repeats`` fresh (t, x0) draws per object."""
         module.zero_grad(set_to_none=True)
         for b in batches:
-            x1 = module.encode_pose(b["R"], b["t"], b["points"])
+            x1 = net.encode_pose(b["R"], b["t"], b["points"])
             with torch.no_grad():
-                feature = module.net["encoder"](b["points"])
-            (module._fm_loss(x1, module.net["velocity"].condition(feature)) / len(batches)).backward()
+                feature = net.encoder(b["points"])
+            cond = net.velocity.condition(feature)
+            n, r = x1.shape[0], int(loss.repeats)
+            t = sample_times((n, r), loss.time_sampling, loss.logit_normal_mean, loss.logit_normal_std, device=x1.device)
+            x0 = torch.randn(n, r, x1.shape[-1], device=x1.device, dtype=x1.dtype)
+            (cfm_loss(lambda x, tt: net.velocity.velocity(x, tt, cond), x1, x0, t) / len(batches)).backward()
         return [p.grad.detach().clone() for p in params]
 
     @torch.no_grad()
@@ -101,10 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         """(mean final reward, % candidates within 5°2cm, % objects whose chordal mean is)."""
         reward, hits, n, acc = 0.0, 0.0, 0, PoseAccuracy()
         for i, b in enumerate(batches):
-            cands = module.sample_with_values(b["points"], 30, 20, generator=torch.Generator().manual_seed(100 + i))
-            e_rot, e_trans = module._errors(cands["x"], b["points"].mean(1), b["R"], b["t"], module._symmetric_for(b))
-            r1, r2 = ppo_mod.step_rewards(e_rot, e_trans, module.hparams.tau_rot_deg, module.hparams.tau_trans_cm,
-                                          module.hparams.reward_bonus)
+            cands = net.sample(b["points"], 30, 20, generator=torch.Generator().manual_seed(100 + i))
+            e_rot, e_trans = pose_errors(net.pose, cands["x"], b["points"].mean(1), b["R"], b["t"], symmetric_for(b))
+            r1, r2 = step_rewards(e_rot, e_trans, s.tau_rot_deg, s.tau_trans_cm, s.reward_bonus)
             reward += float((r1 + r2).sum())
             hits += float(((e_rot < 5) & (e_trans < 2)).float().sum())
             n += e_rot.numel()
@@ -119,8 +139,8 @@ def main(argv: list[str] | None = None) -> int:
         for p, d in zip(params, direction):
             p -= step * d / norm
         out = {"held_out": score(held_out), "in_sample": score(in_sample)}
-        for p, s in zip(params, saved):
-            p.copy_(s)
+        for p, saved_p in zip(params, saved):
+            p.copy_(saved_p)
         return out
 
     directions = {f"ppo_{n}": pg_gradient(train_batches[: n // args.batch]) for n in args.sizes}

@@ -1,0 +1,50 @@
+"""The probes of ``experiments/probes`` on the tiny world: they run on today's API and their
+outputs have the shape the findings read."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+
+def test_gradient_transfer_moves_along_each_direction(tmp_path, tiny_world, tiny_fm, probe, capsys):
+    """Every direction is scored, a step along the PPO gradient changes the held-out score, a
+    random one (spread over every weight) does not measurably, and too few objects is a
+    one-line error."""
+    tool = probe("gradient_transfer")
+    out = tmp_path / "transfer.json"
+    assert tool.main(["--fm", str(tiny_fm), "--root", str(tiny_world), "--sizes", "4", "8", "--held-out", "8",
+                      "--batch", "4", "--steps", "0.5", "--out", str(out),
+                      "--set", "rollout_steps=5", "--set", "critic_points=8", "--set", "critic_hidden_dim=16"]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["gradient_norms"]) == {"ppo_4", "ppo_8", "fm_8", "random"}
+    assert all(v > 0 for v in res["gradient_norms"].values())
+    base = res["base"]["held_out"]
+    assert res["moves"]["ppo_8@0.5"]["held_out"][0] != base[0]
+    assert res["moves"]["random@0.5"]["held_out"][0] == pytest.approx(base[0], abs=2e-3)
+    with pytest.raises(SystemExit):
+        tool.main(["--fm", str(tiny_fm), "--root", str(tiny_world), "--sizes", "4000", "--held-out", "8", "--batch", "4"])
+    assert "fewer training or test objects" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        tool.main(["--fm", str(tiny_fm), "--root", str(tiny_world), "--set", "exploration=every_step"])
+    assert "read the critic" in capsys.readouterr().err
+
+
+def test_ppo_probe_smoke(tmp_path, tiny_world, tiny_fm, probe):
+    """Two updates of the shuffled-advantage control on fixed training objects, after the
+    start's evaluation (its stochastic-rollout errors included)."""
+    tool = probe("ppo_probe")
+    out = tmp_path / "probe.jsonl"
+    assert tool.main(["--fm", str(tiny_fm), "--root", str(tiny_world), "--out", str(out), "--updates", "2",
+                      "--every", "3", "--val", "32", "--fixed-train", "32", "--shuffle-advantages",
+                      "--set", "rollout_steps=3", "--set", "rollouts_per_object=2", "--set", "groups_per_object=2",
+                      "--set", "critic_points=8", "--set", "critic_hidden_dim=16", "--set", "critic_epochs=1"]) == 0
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    evals = [rec for rec in lines if "update" in rec]
+    updates = [rec for rec in lines if "u" in rec]
+    assert [rec["update"] for rec in evals] == [0] and [rec["u"] for rec in updates] == [1, 2]
+    for rec in evals:
+        assert set(rec["mean"]) == set(rec["value"]) == set(rec["train_mean"]) and "5deg2cm" in rec["mean"]
+        assert rec["stochastic_median_rot_deg"] >= 0 and rec["stochastic_median_trans_cm"] >= 0
+    assert all("reward_rot" in rec and "approx_kl" in rec for rec in updates)

@@ -1,0 +1,319 @@
+"""Object crops of SPD-layout frames, and crop sets: every crop of a split, cached on disk.
+
+For each frame and each labelled instance the object cloud is the back-projection of the mask ∧
+depth > 0 pixels; instances with fewer than ``min_points`` points are skipped and counted in a
+summary line. Cropped clouds are cached per split in one ``.npz`` keyed by a hash of the reader
+settings, so training never re-reads images.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, NamedTuple
+
+import numpy as np
+
+from rfmpose.categories import CATEGORIES
+from rfmpose.data.camera import Intrinsics, backproject
+from rfmpose.data.detections import find_detection, match_instance, read_detections
+from rfmpose.data.frames import KINDS, detect_kind, frame_id, list_frames
+from rfmpose.data.readers import load_mug_meta, read_depth, read_label, read_mask
+from rfmpose.errors import UserError
+
+#: Bump when the cache layout or crop semantics change.
+CACHE_VERSION = 1
+MIN_POINTS = 50
+MUG_CLASS_ID = CATEGORIES.index("mug") + 1
+
+#: Per-crop fields of a :class:`CropSet` besides ``frame_id`` and ``model``.
+FIELD_KEYS = ("R", "t", "size", "scale", "category", "handle_visible", "instance_id", "score")
+
+
+# -- crops of one frame ------------------------------------------------------------------------
+class _Frame(NamedTuple):
+    """What the crops of one frame are made from."""
+
+    depth: np.ndarray
+    mask: np.ndarray
+    label: dict[str, Any]
+    intr: Intrinsics
+    fid: str
+    mug_meta: dict | None
+
+
+def _read_frame(prefix: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    depth = read_depth(f"{prefix}_depth.png")
+    mask = read_mask(f"{prefix}_mask.png")
+    if depth.shape != mask.shape:
+        raise UserError(f"{prefix}_depth.png is {depth.shape} but {prefix}_mask.png is {mask.shape}")
+    return depth, mask, read_label(f"{prefix}_label.pkl")
+
+
+def _instance_pose(label: dict, j: int, mug_meta: dict | None) -> tuple[np.ndarray, ...]:
+    R = np.asarray(label["rotations"][j], np.float64)
+    t = np.asarray(label["translations"][j], np.float64)
+    s = float(label["scales"][j])
+    nocs = np.asarray(label["size"][j], np.float64)
+    if mug_meta is not None and int(label["class_ids"][j]) == MUG_CLASS_ID:
+        model = label["model_list"][j]
+        if model in mug_meta:
+            # SPD moved mug origins onto the symmetry axis: T ← T − s R T0, s ← s / s0. Undo it,
+            # so that the origin is the bounding-box centre as for every other category.
+            T0, s0 = np.asarray(mug_meta[model][0], np.float64), float(mug_meta[model][1])
+            s = s * s0
+            t = t + s * R @ T0
+    return R, t, s, nocs
+
+
+def _crop(frame: _Frame, points: np.ndarray, j: int | None, class_id: int, score: float,
+          inst_id: int) -> dict[str, Any]:
+    """The crop of labelled instance ``j``, or (``j`` None) an unmatched detection of ``class_id``."""
+    if j is None:
+        R, t, s, nocs = np.eye(3), np.zeros(3), 0.0, np.zeros(3)
+        cls, handle, model = class_id, True, ""
+    else:
+        label = frame.label
+        R, t, s, nocs = _instance_pose(label, j, frame.mug_meta)
+        cls = int(label["class_ids"][j])
+        handle = bool(label["handle_visibility"][j]) if cls == MUG_CLASS_ID else True
+        model = str(label["model_list"][j])
+    return {
+        "points": points, "R": R.astype(np.float32), "t": t.astype(np.float32),
+        "size": (nocs * s).astype(np.float32), "scale": np.float32(s),
+        "category": np.int64(cls - 1), "handle_visible": bool(handle), "frame_id": frame.fid,
+        "instance_id": np.int64(inst_id), "score": np.float32(score), "model": model,
+    }
+
+
+def _label_crops(frame: _Frame, min_points: int, min_pixels: int) -> tuple[list[dict[str, Any]], int]:
+    """Crops of the labelled instances' masks."""
+    crops, skipped = [], 0
+    for j, inst in enumerate(frame.label["instance_ids"]):
+        sel = frame.mask == int(inst)
+        if min_pixels and sel.sum() < min_pixels:
+            continue
+        pts = backproject(frame.depth, sel, frame.intr)
+        if len(pts) < min_points:
+            skipped += 1
+            continue
+        crops.append(_crop(frame, pts, j, 0, 1.0, int(inst)))
+    return crops, skipped
+
+
+def _detection_crops(frame: _Frame, prefix: Path, detections: Path,
+                     min_points: int) -> tuple[list[dict[str, Any]], int]:
+    """Crops of the predicted masks in the frame's file of ``detections``."""
+    det_path = find_detection(Path(detections), prefix)
+    if det_path is None:
+        raise UserError(f"no detection file results_*{prefix.parent.name}_{prefix.name}.pkl "
+                        f"in {detections} for frame {prefix}")
+    masks, det_classes, scores = read_detections(det_path, frame.depth.shape)
+    crops, skipped = [], 0
+    for d in range(masks.shape[-1]):
+        det_cls = int(det_classes[d])
+        m = masks[..., d]
+        pts = backproject(frame.depth, m, frame.intr)
+        if len(pts) < min_points:
+            skipped += 1
+            continue
+        best = match_instance(frame.label, frame.mask, m, det_cls)
+        inst_id = int(frame.label["instance_ids"][best]) if best is not None else -1
+        crops.append(_crop(frame, pts, best, det_cls, float(scores[d]), inst_id))
+    return crops, skipped
+
+
+def crop_frame(
+    prefix: Path,
+    kind: str,
+    min_points: int = MIN_POINTS,
+    detections: Path | None = None,
+    mug_meta: dict | None = None,
+    min_pixels: int = 0,
+) -> tuple[list[dict[str, Any]], int]:
+    """Object crops of one frame and the number of instances skipped for too few points.
+
+    Each crop holds the full cloud ``points (M, 3)`` plus the sample fields of the contract
+    (``R``, ``t``, ``size``, ``scale``, ``category``, ``handle_visible``, ``frame_id``,
+    ``instance_id``, ``score``) and ``model``. With ``detections`` (a folder of Mask R-CNN
+    ``results_*.pkl``), crops come from the predicted masks; each takes the pose of the
+    same-class ground-truth instance its mask overlaps most (IoU > 0.1), else ``instance_id``
+    −1 with an identity pose and zero size.
+    """
+    intr = KINDS[kind][1]
+    depth, mask, label = _read_frame(prefix)
+    frame = _Frame(depth, mask, label, intr, frame_id(prefix, kind), mug_meta)
+    if detections is None:
+        return _label_crops(frame, min_points, min_pixels)
+    return _detection_crops(frame, prefix, detections, min_points)
+
+
+# -- crop sets and their cache --------------------------------------------------------------
+@dataclass
+class CropSet:
+    """Cropped object clouds of one split, concatenated.
+
+    Attributes:
+        points: ``(P, 3)`` float32, every crop's (sub-sampled) cloud one after the other.
+        offsets: ``(n + 1,)`` int64, crop ``i`` is ``points[offsets[i]:offsets[i+1]]``.
+        fields: per-crop arrays ``R (n,3,3)``, ``t``, ``size``, ``scale``, ``category``,
+            ``handle_visible``, ``instance_id``, ``score``, ``frame_id`` (str), ``model`` (str).
+        skipped: Instances dropped for fewer than ``min_points`` points.
+        frames: Frames read.
+    """
+
+    points: np.ndarray
+    offsets: np.ndarray
+    fields: dict[str, np.ndarray]
+    skipped: int
+    frames: int
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def cloud(self, i: int) -> np.ndarray:
+        """The stored ``(n_i, 3)`` cloud of crop ``i``."""
+        return self.points[self.offsets[i]: self.offsets[i + 1]]
+
+    def summary(self, name: str) -> str:
+        """One line: objects, frames read and instances skipped, prefixed by ``name``."""
+        return (f"{name}: {len(self)} objects from {self.frames} frames; skipped {self.skipped} "
+                f"instances with fewer than the minimum number of points")
+
+
+def settings_hash(split_dir: Path, frames: list[Path], settings: dict) -> str:
+    """The cache key of a split's crops: its folder, frame count and bytes, and ``settings``."""
+    stat = 0
+    for p in frames:
+        try:
+            stat += os.stat(f"{p}_label.pkl").st_size + os.stat(f"{p}_depth.png").st_size
+        except OSError:
+            pass
+    key = json.dumps({"dir": str(split_dir.resolve()), "frames": len(frames), "bytes": stat,
+                      "version": CACHE_VERSION, **settings}, sort_keys=True, default=str)
+    return hashlib.sha1(key.encode()).hexdigest()[:16]
+
+
+def _cached_cropset(cache_file: Path, split_dir: Path, verbose: bool) -> CropSet | None:
+    """The crop set in ``cache_file``, or None when there is none or it is corrupt."""
+    if not cache_file.exists():
+        return None
+    try:
+        cs = load_cropset(cache_file)
+    except Exception:
+        return None  # a corrupt cache is rebuilt
+    if verbose or cs.skipped:
+        print(f"[rfmpose.data] {cs.summary(str(split_dir))} (cache {cache_file.name})", file=sys.stderr)
+    return cs
+
+
+def _crop_frames(frames: list[Path], name: str, kind: str, min_points: int, cache_points: int,
+                 detections: str | Path | None, mug_meta: dict | None, rng: np.random.Generator,
+                 progress: bool) -> tuple[list[np.ndarray], dict[str, list], int]:
+    """Every frame's crops: clouds sub-sampled to ``cache_points``, per-field lists, skipped count."""
+    clouds, fields, skipped = [], {k: [] for k in (*FIELD_KEYS, "frame_id", "model")}, 0
+    it: Iterable[Path] = frames
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(frames, desc=f"cropping {name}", unit="frame", leave=False, disable=None)
+    for prefix in it:
+        crops, sk = crop_frame(prefix, kind, min_points, Path(detections) if detections else None, mug_meta)
+        skipped += sk
+        for c in crops:
+            pts = c["points"]
+            if len(pts) > cache_points:
+                pts = pts[np.sort(rng.choice(len(pts), cache_points, replace=False))]
+            clouds.append(pts)
+            for k in fields:
+                fields[k].append(c[k])
+    return clouds, fields, skipped
+
+
+def _stack_crops(clouds: list[np.ndarray], fields: dict[str, list], skipped: int, frames: int) -> CropSet:
+    offsets = np.zeros(len(clouds) + 1, np.int64)
+    offsets[1:] = np.cumsum([len(c) for c in clouds])
+    cs = CropSet(
+        np.concatenate(clouds) if clouds else np.zeros((0, 3), np.float32), offsets,
+        {k: np.asarray(v) for k, v in fields.items()}, skipped, frames,
+    )
+    if not clouds:
+        for k, shape in (("R", (0, 3, 3)), ("t", (0, 3)), ("size", (0, 3))):
+            cs.fields[k] = np.zeros(shape, np.float32)
+    return cs
+
+
+def build_cropset(
+    split_dir: str | Path,
+    kind: str | None = None,
+    min_points: int = MIN_POINTS,
+    cache_points: int = 2048,
+    detections: str | Path | None = None,
+    mug_meta: str | Path | None = None,
+    cache_dir: str | Path | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    verbose: bool = True,
+) -> CropSet:
+    """Crop every instance of a split folder, from the cache when the settings match.
+
+    Clouds are stored sub-sampled to at most ``cache_points`` points (a uniform random subset,
+    so sampling ``num_points ≤ cache_points`` from it is still a uniform sample of the crop).
+
+    Args:
+        split_dir: The split folder (``<root>/Real/test``, a synthetic world's ``train``, ...).
+        kind: ``real``, ``camera`` or ``synth``; detected from the path when None.
+        min_points: Instances with fewer points are skipped (and counted).
+        cache_points: Points kept per crop in the cache.
+        detections: Folder of Mask R-CNN ``results_*.pkl`` to crop with instead of GT masks.
+        mug_meta: SPD's ``mug_meta.pkl``, to move mug origins back to the bbox centre.
+        cache_dir: Where the ``.npz`` goes; None = no cache.
+        seed: Seed of the cache sub-sampling.
+        progress: Show a tqdm bar while cropping.
+        verbose: Print the summary line (always done when instances were skipped).
+    """
+    split_dir = Path(split_dir)
+    kind = kind or detect_kind(split_dir)
+    if kind not in KINDS:
+        raise UserError(f"unknown data kind {kind!r}; expected one of {', '.join(KINDS)}")
+    frames = list_frames(split_dir)
+    if not frames:
+        raise UserError(f"no frames (*/NNNN_meta.txt) found in {split_dir}")
+    settings = {"kind": kind, "min_points": min_points, "cache_points": cache_points,
+                "detections": str(detections) if detections else None,
+                "mug_meta": str(mug_meta) if mug_meta else None, "seed": seed}
+    cache_file = None
+    if cache_dir is not None:
+        tag = f"{split_dir.parent.name}_{split_dir.name}"
+        cache_file = Path(cache_dir) / f"crops_{tag}_{settings_hash(split_dir, frames, settings)}.npz"
+        cs = _cached_cropset(cache_file, split_dir, verbose)
+        if cs is not None:
+            return cs
+    rng = np.random.default_rng(seed)
+    parts = _crop_frames(frames, split_dir.name, kind, min_points, cache_points, detections,
+                         load_mug_meta(mug_meta), rng, progress)
+    cs = _stack_crops(*parts, len(frames))
+    print(f"[rfmpose.data] {cs.summary(str(split_dir))}", file=sys.stderr)
+    if cache_file is not None:
+        save_cropset(cs, cache_file)
+    return cs
+
+
+def save_cropset(cs: CropSet, path: Path) -> None:
+    """Write a crop set to ``path`` atomically."""
+    from rfmpose.fileio import atomic_write
+
+    with atomic_write(path, "wb") as fh:
+        np.savez(fh, points=cs.points, offsets=cs.offsets, skipped=cs.skipped, frames=cs.frames,
+                 **{f"f_{k}": v for k, v in cs.fields.items()})
+
+
+def load_cropset(path: str | Path) -> CropSet:
+    """Read a crop set written by :func:`save_cropset`."""
+    with np.load(path, allow_pickle=False) as z:
+        fields = {k[2:]: z[k] for k in z.files if k.startswith("f_")}
+        return CropSet(z["points"], z["offsets"], fields, int(z["skipped"]), int(z["frames"]))

@@ -1,0 +1,70 @@
+"""Object samples (``docs/developer/contracts.md``) and the torch dataset of them over a crop set."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from rfmpose.data.crops import FIELD_KEYS, CropSet
+
+
+def sample_points(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` rows of ``points``: without replacement when there are enough, with otherwise."""
+    idx = rng.choice(len(points), n, replace=len(points) < n)
+    return points[idx]
+
+
+def to_sample(crop: dict[str, Any], points: np.ndarray) -> dict[str, Any]:
+    """The contract's object-sample dict (torch tensors) from crop fields and sampled points."""
+    import torch
+
+    return {
+        "points": torch.as_tensor(np.ascontiguousarray(points, np.float32)),
+        "R": torch.as_tensor(np.asarray(crop["R"], np.float32)),
+        "t": torch.as_tensor(np.asarray(crop["t"], np.float32)),
+        "size": torch.as_tensor(np.asarray(crop["size"], np.float32)),
+        "scale": torch.tensor(float(crop["scale"]), dtype=torch.float32),
+        "category": torch.tensor(int(crop["category"]), dtype=torch.int64),
+        "handle_visible": torch.tensor(bool(crop["handle_visible"])),
+        "frame_id": str(crop["frame_id"]),
+        "instance_id": torch.tensor(int(crop["instance_id"]), dtype=torch.int64),
+        "score": torch.tensor(float(crop["score"]), dtype=torch.float32),
+    }
+
+
+class ObjectDataset:
+    """A torch ``Dataset`` of object samples over a :class:`CropSet`.
+
+    Args:
+        crops: The crop set.
+        num_points: Points per sample.
+        augment (Callable | None): A callable on sample dicts (training only), or None.
+        train: Random point sampling each access when True; a fixed sample per index otherwise.
+        seed: Seed of the evaluation sampling.
+    """
+
+    def __init__(self, crops: CropSet, num_points: int = 1024, augment=None, train: bool = False,
+                 seed: int = 0) -> None:
+        self.crops, self.num_points, self.augment = crops, int(num_points), augment
+        self.train, self.seed = train, seed
+
+    def __len__(self) -> int:
+        return len(self.crops)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        import torch
+
+        if self.train:
+            rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
+        else:
+            rng = np.random.default_rng([self.seed, i])
+        f = self.crops.fields
+        crop = {k: f[k][i] for k in (*FIELD_KEYS, "frame_id")}
+        sample = to_sample(crop, sample_points(self.crops.cloud(i), self.num_points, rng))
+        for k in f:  # reader-specific extras (e.g. Omni6DPose symmetry labels) pass through
+            if k not in FIELD_KEYS and k not in ("frame_id", "model"):
+                sample[k] = str(f[k][i])
+        if self.augment is not None and self.train:
+            sample = self.augment(sample)
+        return sample

@@ -1,0 +1,229 @@
+"""Readers of the SPD layout's files: depth and mask images, ``_meta.txt``, ``_label.pkl`` and
+``mug_meta.pkl``.
+
+Every reader checks what it reads and raises a one-line :class:`rfmpose.errors.UserError`
+naming the file and what was expected.
+"""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rfmpose.categories import CATEGORIES
+from rfmpose.errors import UserError
+
+
+def _open_image(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    if not path.exists():
+        raise UserError(f"missing file {path}")
+    try:
+        with Image.open(path) as img:
+            return np.array(img)
+    except Exception as exc:  # PIL raises several types for truncated or non-image files
+        raise UserError(f"cannot read image {path}: {type(exc).__name__}: {exc}") from None
+
+
+def read_depth(path: str | Path, strict: bool = False) -> np.ndarray:
+    """Depth in millimetres, ``(H, W)`` uint16.
+
+    A 3-channel CAMERA25 depth PNG encodes ``ch1·256 + ch2`` in OpenCV's BGR order (green·256 +
+    red in RGB), with 32001 meaning no measurement (→ 0).
+
+    Args:
+        path: The image.
+        strict: Also refuse what is almost surely not a depth map although it decodes as one:
+            an 8-bit image (at most 255 mm) and a 3-channel image whose blue channel, unused by
+            the CAMERA25 encoding, is not empty (a colour photo). ``rfmpose predict`` reads the
+            user's ``--depth`` so.
+
+    Raises:
+        UserError: Missing or unreadable, a channel count other than 1 or 3, a non-integer
+            dtype, values outside 0..65535, or (strict) an 8-bit or colour image.
+    """
+    arr = _open_image(Path(path))
+    expected = "expected a single-channel 16-bit PNG in millimetres (or CAMERA25's 3-channel encoding)"
+    if arr.ndim == 3:
+        if arr.shape[2] != 3:
+            raise UserError(f"depth image {path} has {arr.shape[2]} channels; {expected}")
+        if strict and arr[..., 2].any():
+            raise UserError(f"depth image {path} is a colour image (its blue channel, unused by depth "
+                            f"encodings, is not empty); {expected}")
+        depth = arr[..., 1].astype(np.uint32) * 256 + arr[..., 0].astype(np.uint32)
+        depth[depth == 32001] = 0
+        return depth.astype(np.uint16)
+    if arr.ndim != 2 or arr.dtype not in (np.uint16, np.int32, np.uint8, np.int16):
+        raise UserError(f"depth image {path} has dtype {arr.dtype} and shape {arr.shape}; {expected}")
+    if strict and arr.dtype == np.uint8:
+        raise UserError(f"depth image {path} is 8-bit (at most 255 mm), likely a visualisation; {expected}")
+    if arr.size and arr.dtype in (np.int32, np.int16) and (arr.min() < 0 or arr.max() > 65535):
+        raise UserError(f"depth image {path} holds values from {arr.min()} to {arr.max()}; "
+                        f"expected millimetres in 0..65535")
+    return arr.astype(np.uint16)
+
+
+def read_mask(path: str | Path) -> np.ndarray:
+    """Instance mask ``(H, W)`` uint8 (255 = background); the third channel (BGR) of a
+    3-channel mask, as the SPD code reads it.
+
+    Raises:
+        UserError: Missing or unreadable, not one, three or four channels, or values that are
+            not 8-bit instance ids.
+    """
+    arr = _open_image(Path(path))
+    if arr.ndim == 3:
+        if arr.shape[2] not in (3, 4):
+            raise UserError(f"mask image {path} has {arr.shape[2]} channels; expected a single-channel "
+                            f"8-bit instance mask (255 = background)")
+        arr = arr[..., 0]  # BGR channel 2 is the red channel
+    if arr.ndim != 2 or arr.dtype.kind not in "biu":
+        raise UserError(f"mask image {path} has dtype {arr.dtype} and shape {arr.shape}; expected a "
+                        f"single-channel 8-bit instance mask (255 = background)")
+    if arr.size and arr.dtype.kind != "b" and (arr.min() < 0 or arr.max() > 255):
+        raise UserError(f"mask image {path} holds values up to {arr.max()}; expected 8-bit instance ids "
+                        f"(255 = background)")
+    return arr.astype(np.uint8)
+
+
+def read_meta(path: str | Path) -> list[tuple[int, int, str]]:
+    """``(inst_id, class_id, model_name)`` per line; CAMERA's ``synset model_id`` columns are
+    joined as ``synset_model_id``."""
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"missing file {path}")
+    out = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) not in (3, 4):
+            raise UserError(f"{path}:{n}: expected 'inst_id class_id model_name', got {line!r}")
+        try:
+            out.append((int(parts[0]), int(parts[1]), "_".join(parts[2:])))
+        except ValueError:
+            raise UserError(f"{path}:{n}: inst_id and class_id must be integers, got {line!r}") from None
+    return out
+
+
+LABEL_KEYS = ("class_ids", "instance_ids", "model_list", "size", "scales", "rotations", "translations")
+
+#: Per-instance shape of each numeric label entry.
+_LABEL_SHAPES = {"size": (3,), "scales": (), "rotations": (3, 3), "translations": (3,)}
+
+
+def _label_numbers(path: Path, label: dict, key: str, n: int) -> np.ndarray:
+    shape = (n, *_LABEL_SHAPES[key])
+    try:
+        arr = np.asarray(label[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UserError(f"label file {path}: {key} is not numeric; expected an array of shape {shape}") from None
+    if n == 0 and arr.size == 0:
+        arr = arr.reshape(shape)
+    if arr.shape != shape:
+        raise UserError(f"label file {path}: {key} has shape {arr.shape}; expected {shape} "
+                        f"({n} instances)")
+    bad = ~np.isfinite(arr.reshape(n, -1)).all(axis=1)
+    if bad.any():
+        raise UserError(f"label file {path}: {key} of instance {int(np.argmax(bad))} is NaN or Inf")
+    return arr
+
+
+def _label_ints(path: Path, label: dict, key: str) -> np.ndarray:
+    try:
+        arr = np.asarray(label[key])
+        ok = arr.ndim == 1 and (arr.dtype.kind in "iu" or (arr.dtype.kind == "f" and bool(np.all(arr == np.round(arr)))))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise UserError(f"label file {path}: {key} is {label[key]!r:.80}; expected a list of integers")
+    return arr.astype(np.int64)
+
+
+def read_label(path: str | Path) -> dict[str, Any]:
+    """An SPD ``_label.pkl``: a dict with one entry per instance in every key of
+    :data:`LABEL_KEYS` (and ``handle_visibility``, default all visible).
+
+    The pickle is only read from a file the user pointed the reader at (a split folder of
+    ``data.root``). The numeric entries come back as arrays: ``instance_ids`` and ``class_ids``
+    ``(n,)`` int64, ``size`` ``(n, 3)``, ``scales`` ``(n,)``, ``rotations`` ``(n, 3, 3)``,
+    ``translations`` ``(n, 3)`` float64.
+
+    Raises:
+        UserError: Missing, unreadable, not a dict, a missing key, entries of different
+            lengths, wrong shapes or types, NaN/Inf, a non-positive scale, or a class id
+            outside the NOCS classes 1..6.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"missing file {path}")
+    try:
+        with open(path, "rb") as f:
+            label = pickle.load(f)
+    except Exception as exc:
+        raise UserError(f"cannot read label file {path}: {type(exc).__name__}: {exc}") from None
+    if not isinstance(label, dict) or any(k not in label for k in LABEL_KEYS):
+        missing = [k for k in LABEL_KEYS if not isinstance(label, dict) or k not in label]
+        raise UserError(f"label file {path} lacks keys {', '.join(missing)}")
+    label = dict(label)
+    instance_ids = _label_ints(path, label, "instance_ids")
+    n = len(instance_ids)
+    label.setdefault("handle_visibility", [1] * n)
+    for key in (*LABEL_KEYS, "handle_visibility"):
+        try:
+            count = len(label[key])
+        except TypeError:
+            count = None
+        if count != n:
+            raise UserError(f"label file {path}: {key} has {'no length' if count is None else f'{count} entries'} "
+                            f"but instance_ids has {n}")
+    label["instance_ids"] = instance_ids
+    classes = _label_ints(path, label, "class_ids")
+    wrong = (classes < 1) | (classes > len(CATEGORIES))
+    if wrong.any():
+        j = int(np.argmax(wrong))
+        names = ", ".join(f"{i + 1}={c}" for i, c in enumerate(CATEGORIES))
+        raise UserError(f"label file {path}: class_ids[{j}]={classes[j]} is not a NOCS class; expected {names}")
+    label["class_ids"] = classes
+    for key in _LABEL_SHAPES:
+        label[key] = _label_numbers(path, label, key, n)
+    if (label["scales"] <= 0).any():
+        j = int(np.argmax(label["scales"] <= 0))
+        raise UserError(f"label file {path}: scales[{j}]={label['scales'][j]}; expected a positive scale")
+    return label
+
+
+def load_mug_meta(path: str | Path | None) -> dict | None:
+    """SPD's ``mug_meta.pkl`` (model name → (T0 (3,), s0)), or None.
+
+    Raises:
+        UserError: Missing, unreadable, or not a dict of ``(T0, s0)`` pairs.
+    """
+    if path is None:
+        return None
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"missing file {path} (SPD's obj_models/mug_meta.pkl)")
+    try:
+        with open(path, "rb") as f:
+            meta = pickle.load(f)
+    except Exception as exc:
+        raise UserError(f"cannot read mug meta file {path}: {type(exc).__name__}: {exc}") from None
+    if not isinstance(meta, dict):
+        raise UserError(f"mug meta file {path} holds a {type(meta).__name__}; expected a dict of "
+                        f"model name -> (T0, s0)")
+    out = {}
+    for model, value in meta.items():
+        try:
+            T0, s0 = np.asarray(value[0], np.float64).reshape(3), float(value[1])
+            ok = bool(np.isfinite(T0).all()) and np.isfinite(s0) and s0 > 0
+        except (TypeError, ValueError, IndexError, KeyError):
+            ok = False
+        if not ok:
+            raise UserError(f"mug meta file {path}: entry {model!r} is {value!r:.80}; expected (T0 (3,), s0 > 0)")
+        out[model] = (T0, s0)
+    return out

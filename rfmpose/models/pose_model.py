@@ -1,0 +1,213 @@
+"""The RFM-Pose model: its networks and how they turn a point cloud into poses.
+
+:class:`PoseModel` is the one ``nn.Module`` behind every use of a trained model: the stage-1
+recipe (:mod:`rfmpose.training.fm`) trains its encoder, velocity field and size head, the
+stage-2 recipe (:mod:`rfmpose.training.ppo`) refines its velocity field and trains its critic,
+and inference (:class:`rfmpose.PoseEstimator`, ``rfmpose eval``/``predict``/``track``) calls
+:meth:`PoseModel.sample` and :meth:`PoseModel.estimate`. It is built from a plain ``spec``
+(component names and sizes), which checkpoints store, so loading needs no Hydra
+(:func:`rfmpose.inference.loading.load_pose_model`).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from rfmpose.config import to_plain
+from rfmpose.inference.pipeline import build_component, build_ranker, rank_and_aggregate
+from rfmpose.models import encoders as _encoders  # noqa: F401  (registers the encoders)
+from rfmpose.models.critic import Critic
+from rfmpose.models.velocity import VelocityNet
+from rfmpose.registry import build
+
+Spec = str | Mapping[str, Any]
+
+
+class PoseModel(nn.Module):
+    """Encoder, velocity field Γθ, optional size head and optional critic, with sampling.
+
+    Args:
+        encoder: Encoder spec (registry kind ``encoder``).
+        pose: Pose parameterisation spec (kind ``pose``).
+        velocity: Keyword arguments of :class:`~rfmpose.models.velocity.VelocityNet` (its
+            sizes follow from the encoder and the parameterisation).
+        size_head: Size-head spec (kind ``size_head``), or None for no size prediction.
+        integrator: Integrator spec (kind ``integrator``) of :meth:`sample`. Stage 2 sets
+            ``euler``: its MDP's transitions are Euler steps.
+        critic: Keyword arguments of :class:`~rfmpose.models.critic.Critic` (``hidden_dim``,
+            ``num_points``), or None for a model without one (stage 1).
+        size_encoder: Give the size head a frozen copy of the encoder, so that fine-tuning the
+            encoder (stage 2 with ``ppo.train_encoder``) leaves the sizes unchanged.
+    """
+
+    def __init__(self, encoder: Spec = "pointnet", pose: Spec = "rot6d", velocity: Mapping[str, Any] | None = None,
+                 size_head: Spec | None = None, integrator: Spec = "euler", critic: Mapping[str, Any] | None = None,
+                 size_encoder: bool = False) -> None:
+        super().__init__()
+        self.spec: dict[str, Any] = to_plain(dict(
+            encoder=encoder, pose=pose, velocity=dict(velocity or {}), size_head=size_head,
+            integrator=integrator, critic=None if critic is None else dict(critic), size_encoder=bool(size_encoder)))
+        self.pose = build("pose", self.spec["pose"])
+        self.encoder = build("encoder", self.spec["encoder"])
+        feature_dim = self.encoder.feature_dim
+        self.velocity = VelocityNet(feature_dim=feature_dim, pose_dim=self.pose.dim, rot_dim=self.pose.rot_dim,
+                                    **self.spec["velocity"])
+        self.size = None if size_head is None else build("size_head", self.spec["size_head"], feature_dim=feature_dim)
+        self.size_encoder = copy.deepcopy(self.encoder).requires_grad_(False) if size_encoder else None
+        self.critic = None if critic is None else Critic(feature_dim, self.pose.dim, **self.spec["critic"])
+        self.integrator = build("integrator", self.spec["integrator"])
+
+    def copy_networks(self, other: "PoseModel") -> None:
+        """Load ``other``'s encoder, velocity field and size head (and, where this model has a
+        frozen size encoder, ``other``'s encoder into it); the critic keeps its weights."""
+        self.encoder.load_state_dict(other.encoder.state_dict())
+        self.velocity.load_state_dict(other.velocity.state_dict())
+        if self.size is not None:
+            self.size.load_state_dict(other.size.state_dict())
+        if self.size_encoder is not None:
+            source = other.size_encoder if other.size_encoder is not None else other.encoder
+            self.size_encoder.load_state_dict(source.state_dict())
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the weights."""
+        return next(self.parameters()).device
+
+    # -- the networks ---------------------------------------------------------------------------
+    def encode_pose(self, rotation: Tensor, translation: Tensor, points: Tensor) -> Tensor:
+        """Pose vectors ``(B, [K,] D)`` of poses relative to the clouds' ``(B, N, 3)`` centroids."""
+        centroid = points.mean(1)
+        if rotation.dim() == 4:
+            centroid = centroid[:, None]
+        return self.pose.encode(rotation, translation, centroid)
+
+    def predict_size(self, points: Tensor, feature: Tensor) -> Tensor | None:
+        """Metric box sides ``(B, 3)`` of clouds with encoder features ``feature``, or None."""
+        if self.size is None:
+            return None
+        return self.size(self.size_encoder(points) if self.size_encoder is not None else feature)
+
+    def critic_context(self, feature: Tensor, points: Tensor) -> dict[str, Tensor]:
+        """What the critic needs of a batch of objects: its condition ``cond`` and, when it reads
+        points, the selected ``points``, the clouds' ``centroid`` and mean radius ``scale``."""
+        ctx = {"cond": self.critic.condition(feature)}
+        if self.critic.num_points:
+            centroid = points.mean(1)
+            ctx["points"] = self.critic.select_points(points)
+            ctx["centroid"] = centroid
+            ctx["scale"] = (points - centroid[:, None]).norm(dim=-1).mean(1).clamp_min(1e-6)
+        return ctx
+
+    def critic_values(self, x: Tensor, t: Tensor | float, ctx: Mapping[str, Tensor], obj: Tensor | None = None) -> Tensor:
+        """Values ``(..., 2)`` = ``[V_rot, V_trans]`` of states ``x`` at times ``t``: ``(B, K, D)``
+        of the ``B`` objects of ``ctx`` (:meth:`critic_context`), or ``(M, D)`` with ``obj (M,)``
+        their object indices."""
+        if obj is None:
+            if x.dim() != 3:
+                raise ValueError(f"critic_values: states of shape {tuple(x.shape)} need obj, their object indices")
+            b, k = x.shape[:2]
+            obj = torch.arange(b, device=x.device).repeat_interleave(k)
+        flat = x.reshape(-1, x.shape[-1])
+        t = torch.as_tensor(t, dtype=x.dtype, device=x.device).expand(x.shape[:-1]).reshape(-1)
+        local = None
+        if self.critic.num_points:
+            # the cloud in the frame of each state's pose, the view a box-fit check takes
+            R, trans = self.pose.decode(flat, ctx["centroid"][obj])
+            local = torch.einsum("mji,mnj->mni", R, ctx["points"][obj] - trans[:, None]) / ctx["scale"][obj, None, None]
+        return self.critic(flat, t, ctx["cond"][obj], local).view(*x.shape[:-1], 2)
+
+    # -- sampling and estimation ----------------------------------------------------------------
+    @torch.no_grad()
+    def sample(self, points: Tensor, num_candidates: int = 50, steps: int = 20, x_init: Tensor | None = None,
+               t0: float = 0.0, generator: torch.Generator | None = None, return_path: bool = False,
+               score: bool = False) -> dict[str, Tensor]:
+        """K pose candidates per object, integrated from the prior (or from a given pose).
+
+        Args:
+            points: Clouds ``(B, N, 3)``.
+            num_candidates: K.
+            steps: Integration steps from ``t0`` to 1.
+            x_init: Pose vectors ``(B, D)`` or ``(B, K, D)`` (see :meth:`encode_pose`) the flow
+                starts from at ``t0``: ``x_t0 = t0·x_init + (1 − t0)·ε`` (tracking).
+            t0: Start time (0 without ``x_init``).
+            generator: Torch generator of the prior draws.
+            return_path: Also return the states at every grid time, ``"path" (steps + 1, B, K, D)``.
+            score: Also return the critic's values ``"v_rot"``, ``"v_trans"`` ``(B, K)`` at the
+                state of the last step's start, ``s_{H−1}`` (needs a critic).
+
+        Returns:
+            ``{"R": (B, K, 3, 3), "t": (B, K, 3), "x": (B, K, D), "feature": (B, F)}``, + ``"size"
+            (B, 3)`` with a size head, + ``"path"``, + values.
+        """
+        if x_init is None and t0 != 0.0:
+            raise ValueError("t0 > 0 needs x_init, the pose the flow starts from")
+        if not 0.0 <= t0 < 1.0:
+            raise ValueError(f"t0 must be in [0, 1), got {t0}")
+        if score and self.critic is None:
+            raise ValueError("score=True needs a model with a critic (a stage=ppo checkpoint)")
+        feature = self.encoder(points)
+        cond = self.velocity.condition(feature)
+        b, k, d, steps = points.shape[0], int(num_candidates), self.pose.dim, int(steps)
+        eps = torch.randn(b, k, d, generator=generator, dtype=points.dtype,
+                          device=points.device if generator is None else generator.device).to(points.device)
+        if x_init is not None:
+            x_init = x_init.to(points)
+            eps = t0 * (x_init[:, None, :] if x_init.dim() == 2 else x_init) + (1.0 - t0) * eps
+        path = self.integrator(lambda x, t: self.velocity.velocity(x, t, cond), eps, t0=t0, t1=1.0, steps=steps,
+                               return_path=return_path or score)
+        x = path[-1] if return_path or score else path
+        rotation, translation = self.pose.decode(x, points.mean(1)[:, None, :])
+        out = {"R": rotation, "t": translation, "x": x, "feature": feature}
+        size = self.predict_size(points, feature)
+        if size is not None:
+            out["size"] = size
+        if return_path:
+            out["path"] = path
+        if score:
+            t_last = t0 + (steps - 1) * ((1.0 - t0) / steps)
+            values = self.critic_values(path[-2], t_last, self.critic_context(feature, points))
+            out["v_rot"], out["v_trans"] = values[..., 0], values[..., 1]
+        return out
+
+    @torch.no_grad()
+    def estimate(self, batch: Mapping[str, Any], num_candidates: int = 50, steps: int = 20, ranker: Any = "auto",
+                 aggregator: Any = "markley", keep_ratio: float = 0.6, x_init: Tensor | None = None, t0: float = 0.0,
+                 generator: torch.Generator | None = None, return_candidates: bool = False) -> dict[str, Tensor]:
+        """Poses of a batch of object samples: K candidates, ranked, aggregated.
+
+        Args:
+            batch: Object samples; ``points (B, N, 3)`` is needed (the ``oracle`` ranker also
+                reads ``R``, ``t``, ``category``, ``handle_visible``).
+            num_candidates: K.
+            steps: H (from ``t0``).
+            ranker: Ranker spec or instance (``auto``: by the critic when the model has one).
+            aggregator: Aggregator spec or instance.
+            keep_ratio: ρ of the ranker.
+            x_init: Start poses of a warm-started flow (see :meth:`sample`).
+            t0: Start time of a warm-started flow.
+            generator: Torch generator of the prior draws.
+            return_candidates: Also return ``candidates_R (B, K, 3, 3)``, ``candidates_t (B, K, 3)``
+                and, with a critic, ``candidates_v_rot``, ``candidates_v_trans (B, K)``.
+
+        Returns:
+            ``{"R": (B, 3, 3), "t": (B, 3)}`` (+ ``"size" (B, 3)`` with a size head, + candidates).
+        """
+        points = torch.as_tensor(batch["points"]).to(self.device)
+        rank, agg = build_ranker(ranker), build_component("aggregator", aggregator)
+        wants = getattr(rank, "uses_scores", False) or (getattr(rank, "needs_scores", False)
+                                                         and not getattr(rank, "needs_ground_truth", False))
+        score = self.critic is not None and (wants or return_candidates)
+        c = self.sample(points, num_candidates, steps, x_init=x_init, t0=t0, generator=generator, score=score)
+        rotation, translation = rank_and_aggregate(c["R"], c["t"], rank, agg, float(keep_ratio), c.get("v_rot"),
+                                                   c.get("v_trans"), batch, size=c.get("size"))
+        out = {"R": rotation, "t": translation}
+        if "size" in c:
+            out["size"] = c["size"]
+        if return_candidates:
+            out.update({f"candidates_{key}": c[key] for key in ("R", "t", "v_rot", "v_trans") if key in c})
+        return out

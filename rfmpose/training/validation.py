@@ -1,0 +1,33 @@
+"""Validation logging shared by both recipes: the NOCS accuracies and the size error."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor
+
+
+def log_size_error(module: Any, out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> None:
+    """Log ``val/size_rel_err``, the mean relative error of predicted box sides over instances
+    (``rfmpose eval`` also reports the per-category average)."""
+    if "size" in out and batch.get("size") is not None:
+        from rfmpose.metrics.errors import relative_size_error
+
+        rel = relative_size_error(out["size"], batch["size"]).mean()
+        module.log("val/size_rel_err", rel, batch_size=batch["points"].shape[0], sync_dist=True)
+
+
+def log_accuracy(module: Any, accuracy: Any) -> None:
+    """Log ``val/5deg2cm`` ... (category-averaged) and the mean errors of a
+    :class:`~rfmpose.metrics.pose_accuracy.PoseAccuracy`, then reset it."""
+    if int(accuracy.count.sum()) == 0 and not torch.distributed.is_initialized():
+        accuracy.reset()
+        return
+    res = accuracy.compute()
+    for i, key in enumerate(accuracy.threshold_keys):
+        module.log(f"val/{key}", res["mean_acc"][i].float(), prog_bar=key == "5deg2cm")
+    module.log("val/rot_err_deg", res["mean_rot_err"].float())
+    module.log("val/trans_err_cm", res["mean_trans_err"].float())
+    accuracy.reset()
