@@ -6,8 +6,9 @@
 :class:`PoseEstimator` wraps a trained flow-matching (``stage=fm``) or PPO (``stage=ppo``)
 checkpoint. Clouds are metres in the camera frame, any number N ≥ 50 of finite points; each is
 resampled to the model's number of points (without replacement when there are more, with
-replacement when fewer, as the evaluation protocol's crops do) by a seeded sampler, so the same
-call on the same input gives the same poses.
+replacement when fewer, as the evaluation protocol's crops do). Each object's resampling and prior
+draws are seeded from the run seed and the cloud itself (:func:`object_seed`), so a cloud gets
+the same pose alone, in any batch, in any order.
 """
 
 from __future__ import annotations
@@ -31,6 +32,14 @@ MIN_POINTS = 50
 #: Points per object when the checkpoint does not say how many the model was trained with.
 DEFAULT_NUM_POINTS = 512
 
+#: Farthest an object may be from the camera, in metres (depth sensors reach a few metres).
+MAX_DISTANCE_M = 10.0
+
+#: Largest extent of an object's cloud, in metres (anything on a table is smaller), measured
+#: between the 5th and 95th percentiles so that a few stray points (a mask that bleeds onto the
+#: wall behind) do not count.
+MAX_EXTENT_M = 3.0
+
 
 class InputError(UserError, ValueError):
     """A bad point cloud or category; the message names the object index and the problem."""
@@ -48,8 +57,9 @@ def validate_points(points: Any, index: int | None = None) -> np.ndarray:
         index: Object index, named in the error message.
 
     Raises:
-        InputError: Not array-like, not real numbers, not ``(N, 3)``, NaN/Inf, coordinates
-            beyond float32's range, or N < 50.
+        InputError: Not array-like, not float numbers (integers are refused: metres are not
+            integers), not ``(N, 3)``, NaN/Inf, coordinates beyond float32's range, N < 50, or a
+            cloud no object on a table could give (:func:`check_plausible`).
     """
     who = _object(index)
     if hasattr(points, "detach") and hasattr(points, "cpu"):  # a torch tensor
@@ -58,7 +68,10 @@ def validate_points(points: Any, index: int | None = None) -> np.ndarray:
         arr = np.asarray(points)
     except Exception as exc:  # ragged nested lists and other non-arrays
         raise InputError(f"{who}: cannot be read as an array ({type(exc).__name__}: {exc})") from None
-    if arr.dtype.kind not in "fiu":
+    if arr.dtype.kind in "iu":
+        raise InputError(f"{who}: integer coordinates ({arr.dtype}); expected float (N, 3) points in metres "
+                         "(integer depth is usually millimetres: divide by 1000)")
+    if arr.dtype.kind != "f":
         raise InputError(f"{who}: dtype {arr.dtype} is not a real number type; expected float (N, 3) "
                          f"points in metres")
     if arr.ndim != 2 or arr.shape[1] != 3:
@@ -74,7 +87,33 @@ def validate_points(points: Any, index: int | None = None) -> np.ndarray:
     if out is not arr and not np.isfinite(out).all():
         raise InputError(f"{who}: coordinates up to {float(np.abs(arr).max()):.3g} do not fit in float32; "
                          f"expected points in metres")
+    check_plausible(out, who)
     return out
+
+
+def check_plausible(points: np.ndarray, who: str = "points") -> None:
+    """Refuse a finite ``(N, 3)`` cloud that no object on a table gives: its median farther than
+    :data:`MAX_DISTANCE_M`, its bulk wider than :data:`MAX_EXTENT_M` (millimetres, or the whole
+    scene), or degenerate (all points equal, or on one line).
+
+    Raises:
+        InputError: Naming ``who`` and what is wrong.
+    """
+    pts = points.astype(np.float64)
+    centre = pts.mean(0)
+    low, median, high = np.percentile(pts, [5, 50, 95], axis=0)
+    distance, extent = float(np.linalg.norm(median)), float((high - low).max())
+    if distance > MAX_DISTANCE_M:
+        raise InputError(f"{who}: the cloud is {distance:.3g} m from the camera; expected an object within "
+                         f"{MAX_DISTANCE_M:g} m: are the points metres (not millimetres)?")
+    if extent > MAX_EXTENT_M:
+        raise InputError(f"{who}: the cloud spans {extent:.3g} m (5th to 95th percentile); an object on a table spans less than "
+                         f"{MAX_EXTENT_M:g} m: are the points metres, and the object's only?")
+    spread = np.linalg.eigvalsh(np.cov((pts - centre).T))[::-1]  # variances along the principal axes
+    if spread[0] <= 1e-14:
+        raise InputError(f"{who}: all {len(pts)} points are the same point; expected the object's surface")
+    if spread[1] <= 1e-10 * spread[0]:
+        raise InputError(f"{who}: the points lie on one line; expected the object's surface")
 
 
 def validate_category(category: Any, index: int | None = None) -> int:
@@ -121,6 +160,17 @@ def validate_inputs(points_list: Sequence[Any], categories: Sequence[Any] | str)
     clouds = [validate_points(p, i) for i, p in enumerate(points_list)]
     names = [CATEGORIES[validate_category(c, i)] for i, c in enumerate(categories)]
     return clouds, names
+
+
+def object_seed(seed: int, cloud: np.ndarray) -> int:
+    """The seed of one object's random streams (resampling and prior draws): a hash of the run
+    seed and the cloud's points, so that an object's pose does not depend on what else is in
+    the batch or where."""
+    import hashlib
+
+    digest = hashlib.blake2b(np.ascontiguousarray(cloud, dtype=np.float32).tobytes(), digest_size=8,
+                             key=int(seed).to_bytes(8, "little", signed=True)).digest()
+    return int.from_bytes(digest, "little") & (2**63 - 1)
 
 
 def _device(device: Any) -> Any:
@@ -266,16 +316,16 @@ class PoseEstimator:
         from rfmpose.data.dataset import sample_points
 
         clouds, names = validate_inputs(points_list, categories)
-        rng = np.random.default_rng(self.seed)
-        gen = torch.Generator().manual_seed(self.seed)
-        sampled = np.stack([sample_points(c, self.num_points, rng) for c in clouds])
+        seeds = [object_seed(self.seed, c) for c in clouds]
+        sampled = np.stack([sample_points(c, self.num_points, np.random.default_rng(s)) for c, s in zip(clouds, seeds)])
+        generators = [torch.Generator().manual_seed(s) for s in seeds]
         cats = np.array([category_index(c) for c in names], dtype=np.int64)
         results: list[dict[str, Any]] = []
         for start in range(0, len(clouds), self.max_batch):
             chunk = slice(start, start + self.max_batch)
             batch = {"points": torch.from_numpy(sampled[chunk]).to(self.device),
                      "category": torch.from_numpy(cats[chunk]).to(self.device)}
-            out = self._forward(batch, return_candidates, gen)
+            out = self._forward(batch, return_candidates, generators[chunk])
             arrays = {k: v.detach().float().cpu().numpy() for k, v in out.items() if isinstance(v, torch.Tensor)}
             self._check_finite(arrays, start, clouds)
             for j in range(batch["points"].shape[0]):

@@ -401,6 +401,10 @@ def _run(name: str, opts: argparse.Namespace) -> int:
 
         print(OmegaConf.to_yaml(cfg))
         return 0
+    if cfg.get("torch_threads") is not None:
+        from rfmpose.config import int_setting
+
+        cfg.torch_threads = int_setting("torch_threads", cfg.torch_threads)
     if hasattr(module, "check"):
         module.check(cfg)  # refusals before the run folder gets anything
     if name in ("fit", "eval", "track"):

@@ -1,7 +1,12 @@
-"""Atomic file output: write to a temporary file beside the target, then rename over it.
+"""Atomic file output: a new file gets the target's name only once it is complete.
 
-An interrupt (Ctrl-C, SIGKILL, a full disk) can therefore never leave a truncated file where a
-good one was: readers see the old file or the complete new one.
+On Linux the bytes go to an anonymous file (``O_TMPFILE``) in the target's folder, which the
+kernel deletes if the process dies, even by SIGKILL; once complete and fsynced it is linked to
+a hidden name beside the target and renamed over it. Where ``O_TMPFILE`` is unsupported (other
+systems, some file systems) a hidden ``.NAME.*.tmp`` beside the target is used instead and
+removed on any exception (a SIGKILL can leave that one). Readers see the old file or the
+complete new one. A replaced file keeps its permission bits; a new one gets the usual
+``0o666 & ~umask``. A read-only target (or folder) is refused before anything is written.
 """
 
 from __future__ import annotations
@@ -10,35 +15,126 @@ import contextlib
 import json
 import math
 import os
-import tempfile
+import secrets
 from collections.abc import Iterator, Mapping
 from typing import IO, Any
+
+from rfmpose.errors import UserError
+
+_PROC_FD = "/proc/self/fd"
+# O_BINARY: no newline translation on Windows (text or binary is decided by os.fdopen).
+_NAMED_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+
+
+def _writable(path: str) -> bool:
+    """Writable by this process and not marked read-only (root ignores the mode bits)."""
+    return os.access(path, os.W_OK) and bool(os.stat(path).st_mode & 0o222)
+
+
+def check_writable(path: str | os.PathLike) -> None:
+    """Refuse ``path`` if it exists read-only or lies in a read-only folder.
+
+    Raises:
+        UserError: Naming the read-only file or folder.
+    """
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    if os.path.exists(path) and not _writable(path):
+        raise UserError(f"{path} is read-only; not replacing it (make it writable or write elsewhere)")
+    if os.path.isdir(directory) and not _writable(directory):
+        raise UserError(f"{path}: its folder {directory} is read-only; cannot write there")
+
+
+def _hidden_name(directory: str, base: str) -> str:
+    return os.path.join(directory, f".{base}.{secrets.token_hex(4)}.tmp")
+
+
+def _open_anonymous(directory: str) -> int | None:
+    """An unnamed file in ``directory`` (``O_TMPFILE``), or None where that is unsupported."""
+    flag = getattr(os, "O_TMPFILE", None)
+    if flag is None or not os.path.isdir(_PROC_FD):
+        return None
+    try:  # mode 0o666: the kernel applies the umask (and a default ACL) as for any new file
+        return os.open(directory, flag | os.O_WRONLY, 0o666)
+    except OSError:  # EOPNOTSUPP, EISDIR (kernels without O_TMPFILE), ...
+        return None
+
+
+def _open_named(directory: str, base: str) -> tuple[int, str]:
+    """A new hidden file beside the target, and its name."""
+    while True:
+        name = _hidden_name(directory, base)
+        with contextlib.suppress(FileExistsError):
+            return os.open(name, _NAMED_FLAGS, 0o666), name
+
+
+def _link_anonymous(fd: int, directory: str, base: str) -> str:
+    """Give the anonymous file ``fd`` a hidden name beside the target; that name."""
+    proc = os.open(_PROC_FD, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        while True:
+            name = _hidden_name(directory, base)
+            with contextlib.suppress(FileExistsError):
+                # A dir fd makes os.link use linkat(AT_SYMLINK_FOLLOW): plain link() would link
+                # /proc's symlink itself (EXDEV) instead of the file it points to.
+                os.link(str(fd), name, src_dir_fd=proc, follow_symlinks=True)
+                return name
+    finally:
+        os.close(proc)
+
+
+def _keep_mode(fd: int, name: str | None, path: str) -> None:
+    """Give the new file the permission bits of an existing ``path``."""
+    try:
+        bits = os.stat(path).st_mode & 0o777
+    except FileNotFoundError:
+        return
+    if name is None:
+        os.fchmod(fd, bits)
+    else:
+        os.chmod(name, bits)
 
 
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs: Any) -> Iterator[IO]:
-    """Open a temporary file for writing; on success it replaces ``path`` atomically.
+    """Open a new file for writing; on success it replaces ``path`` atomically.
 
     Args:
         path: The final file.
         mode: ``"w"`` (text) or ``"wb"`` (binary).
         **kwargs: Passed to ``open`` (e.g. ``encoding``).
 
-    On an exception the temporary file is removed and ``path`` is left untouched.
+    On an exception (or a kill, on Linux) nothing is left behind and ``path`` is untouched.
+
+    Raises:
+        UserError: ``path`` or its folder is read-only (nothing is written).
     """
     path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
+    directory, base = os.path.split(os.path.abspath(path))
+    check_writable(path)
     os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=directory)
+    fd = _open_anonymous(directory)
+    name = None
+    if fd is None:
+        fd, name = _open_named(directory, base)
     try:
-        with os.fdopen(fd, mode, **kwargs) as fh:
+        try:
+            _keep_mode(fd, name, path)
+            fh = os.fdopen(fd, mode, **kwargs)
+        except BaseException:
+            os.close(fd)
+            raise
+        with fh:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+            if name is None:
+                name = _link_anonymous(fh.fileno(), directory, base)
+        os.replace(name, path)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        if name is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(name)
         raise
 
 

@@ -1,10 +1,29 @@
-"""Atomic writes leave the old file intact on failure and no temporary files behind."""
+"""Atomic writes leave the old file intact on failure or SIGKILL and no temporary files behind;
+a new file gets the umask's mode, a replaced one keeps its mode, a read-only one is refused."""
 
 import os
+import stat
 
 import pytest
+import stalled_writes
 
-from rfmpose.fileio import atomic_write, torch_save, write_json
+from rfmpose.errors import UserError
+from rfmpose.fileio import atomic_write, torch_save, write_json, write_text
+
+
+@pytest.fixture(params=["anonymous", "named"])
+def temp_kind(request, monkeypatch):
+    """Run a test with O_TMPFILE files and with the named temporary file used without it."""
+    if request.param == "named":
+        monkeypatch.delattr(os, "O_TMPFILE", raising=False)
+    return request.param
+
+
+def _require_anonymous_files(folder):
+    try:
+        os.close(os.open(folder, os.O_TMPFILE | os.O_WRONLY, 0o600))
+    except (AttributeError, OSError):
+        pytest.skip("no O_TMPFILE here: a SIGKILL can leave the hidden temporary file")
 
 
 def test_replaces_on_success(tmp_path):
@@ -15,7 +34,7 @@ def test_replaces_on_success(tmp_path):
     assert os.listdir(tmp_path) == ["out.json"]
 
 
-def test_failure_keeps_the_previous_file(tmp_path):
+def test_failure_keeps_the_previous_file(tmp_path, temp_kind):
     target = tmp_path / "metrics.json"
     target.write_text("good")
     with pytest.raises(RuntimeError):
@@ -44,3 +63,62 @@ def test_json_is_strict_and_converts_arrays(tmp_path):
                                      "a": np.float32(2.0), "tuple": (1, 2)})
     assert json.loads((tmp_path / "m.json").read_text()) == {"nan": None, "inf": [1.0, None], "t": [0.5],
                                                             "a": 2.0, "tuple": [1, 2]}
+
+
+KILLED_WRITES = {
+    "write_json": "from rfmpose.fileio import write_json\nwrite_json(TARGET, {'rows': ['x' * 100] * 50_000})",
+    "torch_save": "import torch\nfrom rfmpose.fileio import torch_save\ntorch_save({'w': torch.ones(1_000_000)}, TARGET)",
+}
+
+
+@pytest.mark.parametrize("writer", sorted(KILLED_WRITES))
+def test_a_write_killed_half_way_leaves_only_the_previous_file(tmp_path, writer):
+    # The child's write stalls after 1 MB has reached the disk; SIGKILL runs no cleanup code.
+    _require_anonymous_files(tmp_path)
+    target = tmp_path / "out" / "result"
+    target.parent.mkdir()
+    target.write_text("previous\n")
+    stalled_writes.kill_when_stalled(f"TARGET = {str(target)!r}\n"
+                                     f"stalled_writes.install({str(target.parent)!r})\n{KILLED_WRITES[writer]}")
+    assert os.listdir(target.parent) == ["result"]
+    assert target.read_text() == "previous\n"
+
+
+def _mode(path):
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_new_files_get_the_umask_mode_and_replaced_files_keep_theirs(tmp_path, temp_kind):
+    umask = os.umask(0o027)
+    try:
+        write_json(tmp_path / "new.json", {"a": 1})
+        torch_save({"a": 1}, tmp_path / "new.pt")
+    finally:
+        os.umask(umask)
+    assert _mode(tmp_path / "new.json") == _mode(tmp_path / "new.pt") == 0o666 & ~0o027
+    kept = tmp_path / "kept.txt"
+    kept.write_text("old")
+    os.chmod(kept, 0o604)
+    write_text(kept, "new")
+    assert kept.read_text() == "new" and _mode(kept) == 0o604
+
+
+def test_a_read_only_target_or_folder_is_refused_and_left_unchanged(tmp_path):
+    target = tmp_path / "out.json"
+    target.write_text("keep\n")
+    os.chmod(target, 0o444)
+    with pytest.raises(UserError, match="out.json is read-only") as exc:
+        write_json(target, {"a": 1})
+    assert "\n" not in str(exc.value)
+    assert target.read_text() == "keep\n" and _mode(target) == 0o444 and os.listdir(tmp_path) == ["out.json"]
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    (folder / "m.json").write_text("keep\n")
+    os.chmod(folder, 0o555)
+    try:
+        for name in ("m.json", "new.json"):
+            with pytest.raises(UserError, match=f"{name}: its folder .*ro is read-only"):
+                write_json(folder / name, {"a": 1})
+    finally:
+        os.chmod(folder, 0o755)
+    assert os.listdir(folder) == ["m.json"] and (folder / "m.json").read_text() == "keep\n"

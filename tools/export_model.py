@@ -25,7 +25,7 @@ def export(src: str, dst: str, extra: dict | None = None) -> int:
     from rfmpose.fileio import torch_save
     from rfmpose.inference.loading import read_checkpoint
 
-    ckpt, _ = read_checkpoint(Path(src))
+    ckpt = read_checkpoint(Path(src))
     out = {k: ckpt[k] for k in KEEP if k in ckpt}
     if extra:
         out["rfmpose"] = {**out["rfmpose"], **extra}

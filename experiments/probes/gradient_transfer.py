@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"exploration={module.settings.exploration}: its advantages read the critic, which is untrained "
                  "here; the directions need advantages without one (one_step, one_step_aggregate)")
     net, s = module.net, module.settings
-    hp = read_checkpoint(Path(args.fm))[0].get("hyper_parameters") or {}
+    hp = read_checkpoint(Path(args.fm)).get("hyper_parameters") or {}
     # the stage-1 loss settings (checkpoints written before the settings split keep them flat)
     flat_loss = {f.name: hp[f.name] for f in dataclasses.fields(LossSettings) if f.name in hp}
     loss = settings(LossSettings, hp["loss"] if isinstance(hp.get("loss"), dict) else flat_loss, "loss")

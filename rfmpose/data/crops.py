@@ -3,7 +3,8 @@
 For each frame and each labelled instance the object cloud is the back-projection of the mask ∧
 depth > 0 pixels; instances with fewer than ``min_points`` points are skipped and counted in a
 summary line. Cropped clouds are cached per split in one ``.npz`` keyed by a hash of the reader
-settings, so training never re-reads images.
+settings and of the files read (modification time and size of every file, the bytes of the
+small ones), so training never re-reads images and an edited frame is never served stale.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from rfmpose.data.readers import load_mug_meta, read_depth, read_label, read_mas
 from rfmpose.errors import UserError
 
 #: Bump when the cache layout or crop semantics change.
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 MIN_POINTS = 50
 MUG_CLASS_ID = CATEGORIES.index("mug") + 1
 
@@ -185,20 +186,75 @@ class CropSet:
                 f"instances with fewer than the minimum number of points")
 
 
-def settings_hash(split_dir: Path, frames: list[Path], settings: dict) -> str:
-    """The cache key of a split's crops: its folder, frame count and bytes, and ``settings``."""
-    stat = 0
-    for p in frames:
-        try:
-            stat += os.stat(f"{p}_label.pkl").st_size + os.stat(f"{p}_depth.png").st_size
-        except OSError:
-            pass
-    key = json.dumps({"dir": str(split_dir.resolve()), "frames": len(frames), "bytes": stat,
+#: Frame files whose bytes go into the cache key (small: a few kB each).
+HASHED_SUFFIXES = ("_label.pkl", "_meta.txt")
+#: Frame files that enter the cache key by modification time and size only (images).
+STAT_SUFFIXES = ("_depth.png", "_mask.png")
+
+
+def _read_small(path: str) -> tuple[os.stat_result, bytes]:
+    """``stat`` and bytes of a small file (``os.open`` costs far less than ``open`` per file)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        st, chunks = os.fstat(fd), []
+        while chunk := os.read(fd, max(st.st_size, 1 << 16)):
+            chunks.append(chunk)
+        return st, b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+def _add_file(h: Any, path: str, content: bool, name: str) -> None:
+    try:
+        st, data = _read_small(path) if content else (os.stat(path), b"")
+    except OSError:
+        h.update(f"{name}\0missing\n".encode())
+        return
+    h.update(f"{name}\0{st.st_mtime_ns}\0{st.st_size}\n".encode())
+    h.update(data)
+
+
+def files_fingerprint(hashed: Iterable[str | Path], stat_only: Iterable[str | Path] = (),
+                      base: str | Path | None = None) -> str:
+    """A digest of files: name, ``st_mtime_ns`` and ``st_size`` of each, plus the bytes of
+    ``hashed`` (so that a same-size edit whose mtime was restored still changes it).
+
+    Names are taken relative to ``base`` (a string prefix) when given, so that the digest
+    does not depend on how the folder was named (relative or absolute).
+    """
+    h = hashlib.blake2b(digest_size=16)
+    prefix = str(base) if base is not None else None
+    for group, content in ((hashed, True), (stat_only, False)):
+        h.update(b"\0group\0")
+        for p in map(str, group):
+            _add_file(h, p, content, p[len(prefix):] if prefix and p.startswith(prefix) else p)
+    return h.hexdigest()
+
+
+def settings_hash(split_dir: Path, frames: list[Path], settings: dict,
+                  hashed: tuple[str, ...] = HASHED_SUFFIXES,
+                  stat_only: tuple[str, ...] = STAT_SUFFIXES) -> str:
+    """The cache key of a split's crops: its folder, ``settings`` and the fingerprint
+    (:func:`files_fingerprint`) of every frame's files, ``prefix + suffix``."""
+    files = files_fingerprint([f"{p}{s}" for p in frames for s in hashed],
+                              [f"{p}{s}" for p in frames for s in stat_only], base=split_dir)
+    key = json.dumps({"dir": str(split_dir.resolve()), "frames": len(frames), "files": files,
                       "version": CACHE_VERSION, **settings}, sort_keys=True, default=str)
     return hashlib.sha1(key.encode()).hexdigest()[:16]
 
 
-def _cached_cropset(cache_file: Path, split_dir: Path, verbose: bool) -> CropSet | None:
+def _cache_file(split_dir: Path, frames: list[Path], settings: dict, cache_dir: str | Path) -> Path:
+    """The cache file of a split's crops; the key covers the mug meta and detection files too."""
+    extra = {"mug_meta_files": files_fingerprint([settings["mug_meta"]] if settings["mug_meta"] else [])}
+    if settings["detections"]:
+        # stat only: a results_*.pkl holds the full-frame masks (MBs per frame)
+        extra["detection_files"] = files_fingerprint(
+            [], sorted(Path(settings["detections"]).glob("results_*.pkl")))
+    tag = f"{split_dir.parent.name}_{split_dir.name}"
+    return Path(cache_dir) / f"crops_{tag}_{settings_hash(split_dir, frames, {**settings, **extra})}.npz"
+
+
+def cached_cropset(cache_file: Path, split_dir: Path, verbose: bool) -> CropSet | None:
     """The crop set in ``cache_file``, or None when there is none or it is corrupt."""
     if not cache_file.exists():
         return None
@@ -288,9 +344,8 @@ def build_cropset(
                 "mug_meta": str(mug_meta) if mug_meta else None, "seed": seed}
     cache_file = None
     if cache_dir is not None:
-        tag = f"{split_dir.parent.name}_{split_dir.name}"
-        cache_file = Path(cache_dir) / f"crops_{tag}_{settings_hash(split_dir, frames, settings)}.npz"
-        cs = _cached_cropset(cache_file, split_dir, verbose)
+        cache_file = _cache_file(split_dir, frames, settings, cache_dir)
+        cs = cached_cropset(cache_file, split_dir, verbose)
         if cs is not None:
             return cs
     rng = np.random.default_rng(seed)

@@ -6,6 +6,7 @@ Every loader yields batches of the object samples of ``docs/developer/contracts.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +77,7 @@ class _ObjectDataModule(L.LightningDataModule):
 
 @register("datamodule", "synth")
 class SynthDataModule(_ObjectDataModule):
-    """The synthetic world (the default): ``prepare_data`` generates it under ``root`` if missing.
+    """The synthetic world (the default), read from ``root``; generated there only if asked.
 
     Args:
         root: World folder (holds ``world.json``).
@@ -91,23 +92,32 @@ class SynthDataModule(_ObjectDataModule):
         cache_points: Points kept per crop in the crop cache.
         min_points: Instances with fewer points are skipped (and counted).
         seed: Seed of evaluation point sampling.
+        generate: ``prepare_data`` generates the world under a ``root`` without ``world.json``
+            (``rfmpose fit`` sets it); otherwise such a ``root`` is a one-line ``UserError``.
     """
 
     def __init__(self, root: str = "data_cache/synth/default", num_points: int = 512,
                  batch_size: int = 32, num_workers: int = 0, augment: dict | None = None,
                  world: dict | None = None, val_split: str = "test", cache_points: int = 2048,
-                 min_points: int = 50, seed: int = 0, test_split: str = "test") -> None:
+                 min_points: int = 50, seed: int = 0, test_split: str = "test",
+                 generate: bool = False) -> None:
         super().__init__(num_points, batch_size, num_workers, augment, seed)
         self.root = Path(str(root))
         self.world = dict(_plain(world) or {})
         self.val_split, self.cache_points, self.min_points = val_split, int(cache_points), int(min_points)
-        self.test_split = test_split
+        self.test_split, self.generate = test_split, bool(generate)
 
     def prepare_data(self) -> None:
-        if (self.root / "world.json").exists():
-            return
-        from rfmpose.data.synth import generate_world
+        """Generate a missing world if ``generate``; else refuse it (and an unknown version)."""
+        from rfmpose.data.synth import generate_world, load_world_info, missing_world
 
+        if (self.root / "world.json").exists():
+            load_world_info(self.root)
+            return
+        if not self.generate:
+            raise missing_world(self.root)
+        print(f"[rfmpose.data] no synthetic world at {self.root}: generating it there (first use; "
+              f"`rfmpose data synth` builds one explicitly)", file=sys.stderr)
         generate_world(self.root, **self.world)
 
     def _split(self, split: str, train: bool) -> ObjectDataset:
@@ -117,13 +127,15 @@ class SynthDataModule(_ObjectDataModule):
         return ObjectDataset(cs, self.num_points, self.augment if train else None, train, self.seed)
 
     def setup(self, stage: str | None = None) -> None:
+        from rfmpose.data.synth import load_world_info, missing_world
+
         if not (self.root / "world.json").exists():
             import torch.distributed as dist
 
-            if dist.is_available() and dist.is_initialized():  # never generate on every rank
-                raise UserError(f"no synthetic world at {self.root}; run `rfmpose data synth "
-                                f"data.root={self.root}` first")
+            if not self.generate or (dist.is_available() and dist.is_initialized()):
+                raise missing_world(self.root)  # never generate on every rank
             self.prepare_data()
+        load_world_info(self.root)  # refuses a world of another version
         if stage in (None, "fit") and self.train_set is None:
             self.train_set = self._split("train", True)
         if stage in (None, "fit", "validate") and self.val_set is None:

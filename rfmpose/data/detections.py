@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from rfmpose.categories import CATEGORIES
+from rfmpose.data.readers import one_line
 from rfmpose.errors import UserError
 
 #: A detection takes the pose of a same-class labelled instance only above this mask IoU.
@@ -32,7 +33,7 @@ def read_detections(path: Path, image_shape: tuple[int, int]) -> tuple[np.ndarra
         masks = np.asarray(det["pred_masks"])
         classes, scores = np.asarray(det["pred_class_ids"]), np.asarray(det["pred_scores"])
     except Exception as exc:
-        raise UserError(f"cannot read detection file {path} ({expected}): {type(exc).__name__}: {exc}") from None
+        raise UserError(f"cannot read detection file {path} ({expected}): {one_line(exc)}") from None
     if masks.ndim == 2:
         masks = masks[..., None]
     if masks.ndim != 3 or masks.shape[:2] != tuple(image_shape):

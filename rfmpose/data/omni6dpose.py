@@ -26,11 +26,13 @@ import numpy as np
 from rfmpose.categories import CATEGORIES
 from rfmpose.data.camera import Intrinsics
 from rfmpose.data.crops import (
-    FIELD_KEYS, MIN_POINTS, CropSet, load_cropset, save_cropset, settings_hash,
+    FIELD_KEYS, MIN_POINTS, CropSet, cached_cropset, files_fingerprint, save_cropset, settings_hash,
 )
 from rfmpose.errors import UserError
 
 EXR_PACKAGE = "OpenEXR"
+#: Frame files of the crop cache key: content-hashed, and by modification time and size only.
+OMNI_HASHED, OMNI_STAT = ("_meta.json",), ("_depth.exr", "_mask.exr")
 
 
 def read_exr(path: str | Path) -> np.ndarray:
@@ -73,10 +75,10 @@ def read_meta_json(path: str | Path) -> dict[str, Any]:
     if not path.exists():
         raise UserError(f"missing file {path}")
     try:
-        meta = json.loads(path.read_text())
+        meta = json.loads(path.read_bytes())  # bytes: a file that is not UTF-8 is a ValueError
         meta["camera"]["intrinsics"]
         meta["objects"]
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError) as exc:
         raise UserError(f"corrupt Omni6DPose meta file {path}: expected JSON with "
                         f"camera.intrinsics and objects ({type(exc).__name__}: {exc})") from None
     return meta
@@ -94,9 +96,9 @@ def load_obj_meta(paths: str | Path | list | tuple | None) -> dict[str, Any]:
         if not Path(path).exists():
             continue
         try:
-            out.update(json.loads(Path(path).read_text()).get("instance_dict", {}))
-        except json.JSONDecodeError as exc:
-            raise UserError(f"corrupt object meta file {path}: {exc}") from None
+            out.update(json.loads(Path(path).read_bytes()).get("instance_dict", {}))
+        except (OSError, ValueError, AttributeError) as exc:
+            raise UserError(f"corrupt object meta file {path}: {type(exc).__name__}: {exc}") from None
     return out
 
 
@@ -177,16 +179,16 @@ def build_omni_cropset(split_dir: str | Path, obj_meta: str | Path | list | None
     frames = [Path(m[: -len("_meta.json")]) for m in sorted(glob.glob(str(split_dir / "*" / "*_meta.json")))]
     if not frames:
         raise UserError(f"no frames (*/FRAME_meta.json) found in {split_dir}")
+    metas = list(obj_meta) if isinstance(obj_meta, (list, tuple)) else [obj_meta]
     settings = {"reader": "omni6dpose", "min_points": min_points, "cache_points": cache_points,
-                "obj_meta": [str(p) for p in (obj_meta if isinstance(obj_meta, (list, tuple)) else [obj_meta])],
-                "seed": seed}
+                "obj_meta": [str(p) for p in metas], "seed": seed,
+                "obj_meta_files": files_fingerprint([p for p in metas if p is not None])}
     cache_file = None
     if cache_dir is not None:
-        h = settings_hash(split_dir, [], {**settings, "n": len(frames)})
+        h = settings_hash(split_dir, frames, settings, OMNI_HASHED, OMNI_STAT)
         cache_file = Path(cache_dir) / f"omni_{split_dir.name}_{h}.npz"
-        if cache_file.exists():
-            cs = load_cropset(cache_file)
-            print(f"[rfmpose.data] {cs.summary(str(split_dir))} (cache)", file=sys.stderr)
+        cs = cached_cropset(cache_file, split_dir, True)
+        if cs is not None:
             return cs
     om = load_obj_meta(obj_meta)
     rng = np.random.default_rng(seed)

@@ -17,6 +17,11 @@ from rfmpose.categories import CATEGORIES
 from rfmpose.errors import UserError
 
 
+def one_line(exc: BaseException) -> str:
+    """``Type: message`` of an exception on one line."""
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+
+
 def _open_image(path: Path) -> np.ndarray:
     from PIL import Image
 
@@ -26,7 +31,7 @@ def _open_image(path: Path) -> np.ndarray:
         with Image.open(path) as img:
             return np.array(img)
     except Exception as exc:  # PIL raises several types for truncated or non-image files
-        raise UserError(f"cannot read image {path}: {type(exc).__name__}: {exc}") from None
+        raise UserError(f"cannot read image {path}: {one_line(exc)}") from None
 
 
 def read_depth(path: str | Path, strict: bool = False) -> np.ndarray:
@@ -90,14 +95,35 @@ def read_mask(path: str | Path) -> np.ndarray:
     return arr.astype(np.uint8)
 
 
-def read_meta(path: str | Path) -> list[tuple[int, int, str]]:
-    """``(inst_id, class_id, model_name)`` per line; CAMERA's ``synset model_id`` columns are
-    joined as ``synset_model_id``."""
-    path = Path(path)
+def read_text_file(path: Path, what: str, expected: str) -> str:
+    """The UTF-8 text of ``path`` (a leading BOM dropped).
+
+    Raises:
+        UserError: Missing, unreadable, or not UTF-8, naming ``what`` file and ``expected``.
+    """
     if not path.exists():
         raise UserError(f"missing file {path}")
+    try:
+        return path.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{what} file {path} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at "
+                        f"offset {exc.start}); expected {expected}") from None
+    except OSError as exc:
+        raise UserError(f"cannot read {what} file {path}: {one_line(exc)}") from None
+
+
+def read_meta(path: str | Path) -> list[tuple[int, int, str]]:
+    """``(inst_id, class_id, model_name)`` per line; CAMERA's ``synset model_id`` columns are
+    joined as ``synset_model_id``.
+
+    Raises:
+        UserError: Missing, unreadable or not UTF-8, or a line that is not
+            ``inst_id class_id model_name``.
+    """
+    path = Path(path)
+    text = read_text_file(path, "meta", "lines of 'inst_id class_id model_name'")
     out = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(text.splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
@@ -164,8 +190,8 @@ def read_label(path: str | Path) -> dict[str, Any]:
     try:
         with open(path, "rb") as f:
             label = pickle.load(f)
-    except Exception as exc:
-        raise UserError(f"cannot read label file {path}: {type(exc).__name__}: {exc}") from None
+    except Exception as exc:  # UnpicklingError, UnicodeDecodeError, EOFError, ...
+        raise UserError(f"cannot read label file {path}: {one_line(exc)}") from None
     if not isinstance(label, dict) or any(k not in label for k in LABEL_KEYS):
         missing = [k for k in LABEL_KEYS if not isinstance(label, dict) or k not in label]
         raise UserError(f"label file {path} lacks keys {', '.join(missing)}")
@@ -212,7 +238,7 @@ def load_mug_meta(path: str | Path | None) -> dict | None:
         with open(path, "rb") as f:
             meta = pickle.load(f)
     except Exception as exc:
-        raise UserError(f"cannot read mug meta file {path}: {type(exc).__name__}: {exc}") from None
+        raise UserError(f"cannot read mug meta file {path}: {one_line(exc)}") from None
     if not isinstance(meta, dict):
         raise UserError(f"mug meta file {path} holds a {type(meta).__name__}; expected a dict of "
                         f"model name -> (T0, s0)")

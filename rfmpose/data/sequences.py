@@ -36,6 +36,17 @@ class SequenceFrame:
     samples: dict[str, dict[str, Any]]
 
 
+def _check_world(scene_dir: Path) -> None:
+    """Refuse a synthetic sequence whose world (``world.json`` above it) has another version."""
+    from rfmpose.data.synth import load_world_info
+
+    scene_dir = scene_dir.resolve()
+    for root in (scene_dir.parent.parent, scene_dir.parent.parent.parent):
+        if (root / "world.json").exists():
+            load_world_info(root)
+            return
+
+
 class FrameSource:
     """Iterate a scene folder frame by frame, in frame-number order.
 
@@ -59,6 +70,8 @@ class FrameSource:
         if not self.prefixes:
             raise UserError(f"no frames (NNNN_meta.txt) in sequence folder {self.scene_dir}")
         self.kind = kind or detect_kind(self.scene_dir.parent)
+        if self.kind == "synth":
+            _check_world(self.scene_dir)
         self.num_points, self.min_pixels, self.min_points = num_points, min_pixels, min_points
         self.seed = seed
         self.skipped = 0

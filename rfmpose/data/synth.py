@@ -354,16 +354,33 @@ def generate_world(
     return root
 
 
+def missing_world(root: str | Path) -> UserError:
+    """The one-line error of a synthetic ``data.root`` without ``world.json``."""
+    return UserError(f"no synthetic world at {root} ({Path(root) / 'world.json'} not found); build one "
+                     f"with `rfmpose data synth data.root={root}` or point data.root at an existing world")
+
+
 def load_world_info(root: str | Path) -> dict[str, Any]:
-    """``world.json`` of a generated world."""
+    """``world.json`` of a generated world, of the version this code reads.
+
+    Raises:
+        UserError: No ``world.json`` (:func:`missing_world`), one that is not JSON or not UTF-8,
+            or whose ``version`` is missing, not an integer or not :data:`WORLD_VERSION`.
+    """
     path = Path(root) / "world.json"
     if not path.exists():
-        raise UserError(f"{path} not found: {root} is not a generated world "
-                        "(run `rfmpose data synth data.root=...`)")
+        raise missing_world(root)
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise UserError(f"corrupt {path}: {exc}") from None
+        info = json.loads(path.read_bytes())
+    except (OSError, ValueError) as exc:  # ValueError: bad JSON or not UTF-8
+        raise UserError(f"corrupt {path}: {type(exc).__name__}: {' '.join(str(exc).split())}") from None
+    version = info.get("version") if isinstance(info, dict) else None
+    if type(version) is not int or version != WORLD_VERSION:
+        got = f"version {version!r}" if isinstance(info, dict) and "version" in info else "no version"
+        raise UserError(f"{path} has {got}; expected version {WORLD_VERSION}, the synthetic world "
+                        f"version this rfmpose reads (regenerate the world: `rfmpose data synth "
+                        f"data.root={root} data.world.overwrite=true`)")
+    return info
 
 
 def load_model(root: str | Path, name: str) -> Mesh:

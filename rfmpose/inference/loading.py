@@ -11,6 +11,7 @@ are read through :func:`model_spec` and :func:`inference_state`.
 from __future__ import annotations
 
 import pickle
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -61,42 +62,48 @@ def _build_baseline(name: str) -> Any:
     return est
 
 
-def read_checkpoint(path: Path) -> tuple[dict[str, Any], bool]:
-    """The checkpoint dict and whether ``weights_only`` loading sufficed.
+def _refusal(path: Path, exc: Exception) -> UserError:
+    """The one-line error of a file that ``torch.load(weights_only=True)`` will not read."""
+    text = str(exc)
+    found = re.search(r"GLOBAL ([\w.]+)", text) if isinstance(exc, pickle.UnpicklingError) else None
+    if found:  # a readable pickle that names a Python object: refused, never unpickled
+        return UserError(
+            f"checkpoint {path} holds Python objects that are not plain data (it refers to {found.group(1)}); "
+            "rfmpose reads checkpoints as data only, so that no file can run code. A checkpoint of your own from "
+            "another tool can be converted once with `python tools/convert_checkpoint.py --i-trust-this-file "
+            "OLD NEW` (docs/reliability.md, security)")
+    unpickler = re.search(r"WeightsUnpickler error:\s*(\S[^\n]*)", text)  # the reason inside torch's long text
+    reason = unpickler.group(1) if unpickler else (text.strip().splitlines() or [type(exc).__name__])[0]
+    return UserError(f"checkpoint {path} cannot be read ({type(exc).__name__}: {reason[:200]}); expected {_EXPECTED}")
 
-    ``weights_only=True`` is tried first; a checkpoint holding other Python objects (Lightning
-    hyper-parameters, OmegaConf configs) is read again without it, since the user named it.
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """The checkpoint dict, read as data only.
+
+    ``torch.load(weights_only=True)`` with torch's allowlist (tensors, containers, numbers,
+    strings) and nothing added: everything rfmpose writes is plain data, so a file holding any
+    other Python object (a pickle payload that would run code) is refused, never unpickled.
 
     Raises:
-        UserError: Missing, not a file, unreadable, corrupt, or not an rfmpose checkpoint.
+        UserError: Missing, not a file, unreadable, corrupt, holding objects other than plain
+            data, or not an rfmpose checkpoint.
     """
     if not path.exists():
         raise UserError(f"checkpoint {path} does not exist; expected {_EXPECTED}")
     if not path.is_file():
         raise UserError(f"checkpoint {path} is not a file; expected {_EXPECTED}")
-    weights_only = True
     try:
-        try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as exc:
-            if "weights only" not in str(exc).lower() and "weights_only" not in str(exc):
-                raise
-            weights_only = False
-            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except PermissionError:
         raise UserError(f"checkpoint {path} is not readable (permission denied)") from None
     except Exception as exc:  # torch raises RuntimeError, UnpicklingError, EOFError, ...
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(
-            f"checkpoint {path} cannot be read ({type(exc).__name__}: {reason[:200]}); "
-            f"expected {_EXPECTED}"
-        ) from None
+        raise _refusal(path, exc) from None
     if not isinstance(ckpt, Mapping) or not isinstance(ckpt.get("rfmpose"), Mapping):
         raise UserError(
             f"checkpoint {path} is not an rfmpose checkpoint (no 'rfmpose' entry with the "
             f"stage); expected {_EXPECTED}"
         )
-    return dict(ckpt), weights_only
+    return dict(ckpt)
 
 
 def checkpoint_num_points(ckpt: Mapping[str, Any]) -> int | None:
@@ -207,7 +214,7 @@ def load_pose_model(path: str | Path, device: Any = "cpu", expect_stage: str | N
     from rfmpose.registry import RegistryError
 
     path = Path(str(path)).expanduser()
-    ckpt, _ = read_checkpoint(path)
+    ckpt = read_checkpoint(path)
     stage = ckpt["rfmpose"].get("stage")
     who = f"checkpoint {path}" if option == "checkpoint" else f"{option}={path}"
     if stage not in STAGES or (expect_stage and stage != expect_stage):
@@ -218,7 +225,9 @@ def load_pose_model(path: str | Path, device: Any = "cpu", expect_stage: str | N
         with torch.random.fork_rng(devices=[]):  # loading leaves the caller's random stream alone
             model = PoseModel(**spec)
         state = inference_state(ckpt, spec)
-    except (KeyError, TypeError, ValueError, AttributeError, RegistryError) as exc:
+    except KeyError as exc:
+        raise UserError(f"{who}: holds no {exc.args[0]!r}; expected {_EXPECTED}") from None
+    except (TypeError, ValueError, AttributeError, RegistryError) as exc:
         raise UserError(f"{who}: its model cannot be built ({type(exc).__name__}: {exc}); "
                         f"expected {_EXPECTED}") from None
     try:

@@ -122,6 +122,18 @@ class PoseModel(nn.Module):
         return self.critic(flat, t, ctx["cond"][obj], local).view(*x.shape[:-1], 2)
 
     # -- sampling and estimation ----------------------------------------------------------------
+    def prior(self, points: Tensor, num_candidates: int, generator: Any = None) -> Tensor:
+        """Prior draws ``ε ~ N(0, I)`` ``(B, K, D)``, from one torch generator for the batch or
+        one per object (then each object's draws depend on its own generator alone)."""
+        b, k, d = points.shape[0], int(num_candidates), self.pose.dim
+        if isinstance(generator, (list, tuple)):
+            if len(generator) != b:
+                raise ValueError(f"{len(generator)} generators for {b} objects; give one per object")
+            draws = [torch.randn(k, d, generator=g, dtype=points.dtype, device=g.device) for g in generator]
+            return torch.stack(draws).to(points.device)
+        device = points.device if generator is None else generator.device
+        return torch.randn(b, k, d, generator=generator, dtype=points.dtype, device=device).to(points.device)
+
     @torch.no_grad()
     def sample(self, points: Tensor, num_candidates: int = 50, steps: int = 20, x_init: Tensor | None = None,
                t0: float = 0.0, generator: torch.Generator | None = None, return_path: bool = False,
@@ -135,7 +147,8 @@ class PoseModel(nn.Module):
             x_init: Pose vectors ``(B, D)`` or ``(B, K, D)`` (see :meth:`encode_pose`) the flow
                 starts from at ``t0``: ``x_t0 = t0·x_init + (1 − t0)·ε`` (tracking).
             t0: Start time (0 without ``x_init``).
-            generator: Torch generator of the prior draws.
+            generator: Torch generator of the prior draws, or a list of one per object
+                (:meth:`prior`).
             return_path: Also return the states at every grid time, ``"path" (steps + 1, B, K, D)``.
             score: Also return the critic's values ``"v_rot"``, ``"v_trans"`` ``(B, K)`` at the
                 state of the last step's start, ``s_{H−1}`` (needs a critic).
@@ -152,9 +165,8 @@ class PoseModel(nn.Module):
             raise ValueError("score=True needs a model with a critic (a stage=ppo checkpoint)")
         feature = self.encoder(points)
         cond = self.velocity.condition(feature)
-        b, k, d, steps = points.shape[0], int(num_candidates), self.pose.dim, int(steps)
-        eps = torch.randn(b, k, d, generator=generator, dtype=points.dtype,
-                          device=points.device if generator is None else generator.device).to(points.device)
+        steps = int(steps)
+        eps = self.prior(points, num_candidates, generator)
         if x_init is not None:
             x_init = x_init.to(points)
             eps = t0 * (x_init[:, None, :] if x_init.dim() == 2 else x_init) + (1.0 - t0) * eps
@@ -190,7 +202,7 @@ class PoseModel(nn.Module):
             keep_ratio: ρ of the ranker.
             x_init: Start poses of a warm-started flow (see :meth:`sample`).
             t0: Start time of a warm-started flow.
-            generator: Torch generator of the prior draws.
+            generator: Torch generator of the prior draws, or one per object.
             return_candidates: Also return ``candidates_R (B, K, 3, 3)``, ``candidates_t (B, K, 3)``
                 and, with a critic, ``candidates_v_rot``, ``candidates_v_trans (B, K)``.
 

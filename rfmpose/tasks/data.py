@@ -7,7 +7,6 @@ prints frames and labelled instances per split and category (from the label file
 
 from __future__ import annotations
 
-import json
 import time
 from collections import Counter
 from pathlib import Path
@@ -59,26 +58,34 @@ def count_split(split: Path) -> tuple[int, Counter]:
             for c in ids:
                 counts[CATEGORIES[c - 1] if 1 <= c <= len(CATEGORIES) else "other"] += 1
         return len(labels), counts
+    from rfmpose.data.omni6dpose import read_meta_json
+
     metas = sorted(split.glob("*/*_meta.json"))
     for p in metas:
-        for obj in json.loads(p.read_text()).get("objects", {}).values():
+        for obj in read_meta_json(p)["objects"].values():
             name = obj.get("meta", {}).get("class_name", "other")
             counts[name if name in CATEGORIES else "other"] += 1
     return len(metas), counts
 
 
-def info(root: Path) -> str:
-    """The ``data info`` table of a data root."""
+def info(root: Path, synth: bool = False) -> str:
+    """The ``data info`` table of a data root; ``synth``: a root without splits or
+    ``world.json`` is refused with how to build a world."""
+    from rfmpose.data.synth import load_world_info, missing_world
+
     splits = split_dirs(root)
+    if not splits and synth and not (root / "world.json").exists():
+        raise missing_world(root)
     if not splits:
         raise UserError(f"no data splits under {root}; expected train/test/seq (synthetic world), "
                         "CAMERA/ and Real/ (NOCS) or SOPE/ROPE (Omni6DPose)")
     cols = list(CATEGORIES)
     lines = [f"data root: {root}"]
     if (root / "world.json").exists():
-        w = json.loads((root / "world.json").read_text())
-        lines.append(f"synthetic world v{w.get('version')} seed {w['params']['seed']}: "
-                     + ", ".join(f"{k}={v}" for k, v in w["params"].items() if k != "seed"))
+        w = load_world_info(root)
+        params = dict(w.get("params") or {})
+        lines.append(f"synthetic world v{w['version']} seed {params.get('seed')}: "
+                     + ", ".join(f"{k}={v}" for k, v in params.items() if k != "seed"))
     lines.append(f"{'split':<14}{'frames':>8}" + "".join(f"{c:>8}" for c in cols)
                  + f"{'other':>8}{'total':>8}")
     for split in splits:
@@ -97,7 +104,7 @@ def run(cfg) -> int:
     data = cfg.data
     root = Path(str(data.root))
     if action == "info":
-        print(info(root))
+        print(info(root, synth=data.get("name") == "synth"))
         return 0
     if data.get("name") != "synth":
         raise UserError(f"`rfmpose data synth` generates the synthetic world; data={data.get('name')} "

@@ -26,8 +26,8 @@ def _atomic_checkpoint_class():
     from lightning.pytorch.callbacks import ModelCheckpoint
 
     class AtomicModelCheckpoint(ModelCheckpoint):
-        """A ModelCheckpoint that writes ``name.tmp`` and renames it onto ``name``, so an
-        interrupted save never leaves a truncated checkpoint (``os.replace`` is atomic)."""
+        """A ModelCheckpoint that saves atomically (``save_checkpoint_atomically``): an
+        interrupted save leaves neither a truncated checkpoint nor a temporary file."""
 
         def _save_checkpoint(self, trainer: Any, filepath: str) -> None:
             from rfmpose.training.resume import save_checkpoint_atomically
@@ -51,13 +51,29 @@ def _check_resume(path: Path, stage: str) -> None:
 
     if not path.is_file():
         raise UserError(f"stage.resume={path}: no such checkpoint file")
-    ckpt, _ = read_checkpoint(path)  # UserError naming the file if unreadable or foreign
+    ckpt = read_checkpoint(path)  # UserError naming the file if unreadable or foreign
     found = (ckpt.get("rfmpose") or {}).get("stage")
     if found != stage:
         raise UserError(f"stage.resume={path} is a stage={found} checkpoint; this run is stage={stage}")
     if "loops" not in ckpt or "optimizer_states" not in ckpt:
         raise UserError(f"stage.resume={path} holds no training state (an exported model?); "
                         "resume from RUN/checkpoints/last.ckpt")
+    return ckpt
+
+
+def _check_resume_fits(cfg: Any, stage: str, path: Path, ckpt: dict[str, Any]) -> None:
+    """Refuse a ``stage.resume`` whose weights do not fit the module this config builds (another
+    encoder, size head or critic): compare them with a module built here, nothing written."""
+    module = _build_module(cfg, stage)
+    module.on_load_checkpoint(ckpt)  # stage 2: refuses settings that shape the weights
+    own, theirs = module.state_dict(), ckpt.get("state_dict") or {}
+    differ = sorted(set(own) ^ set(theirs)) + [k for k in own if k in theirs and own[k].shape != theirs[k].shape]
+    if differ:
+        key = differ[0]
+        shapes = " vs ".join(str(tuple(d[key].shape)) if key in d else "absent" for d in (own, theirs))
+        raise UserError(f"stage.resume={path}: its weights do not fit the model this config builds ({len(differ)} "
+                        f"tensors differ, e.g. {key}: {shapes}); resume with the settings the run started with "
+                        "(its config.yaml)")
 
 
 def _csv_logger(run_dir: Path, resuming: bool) -> Any:
@@ -111,28 +127,57 @@ def check(cfg: Any) -> str:
     if preset.get("stage") and preset.get("stage") != stage:
         raise UserError(f"experiment={preset.get('name')} is a stage={preset.get('stage')} preset, this run is "
                         f"stage={stage}; use the preset of stage {stage} (docs/training.md, presets)")
+    if stage == "ppo":
+        from rfmpose.inference.loading import load_pose_model
+
+        if not cfg.get("init_from"):
+            raise UserError("stage=ppo needs init_from=PATH, a stage=fm checkpoint (e.g. RUN/checkpoints/last.ckpt)")
+        load_pose_model(str(cfg.init_from), expect_stage="fm", option="init_from")
     resume = cfg.stage.get("resume")
     if resume:
-        _check_resume(Path(str(resume)), stage)
+        ckpt = _check_resume(Path(str(resume)), stage)
+        _check_resume_fits(cfg, stage, Path(str(resume)), ckpt)
     return stage
 
 
 def _build(cfg: Any, stage: str) -> tuple[Any, Any]:
     """The data module and the stage's LightningModule of a composed config."""
     from rfmpose.registry import RegistryError, build
+
+    # fitting may generate the synthetic world on first use; the tasks that only read data never do
+    generate = {"generate": True} if cfg.data.get("name") == "synth" else {}
+    try:
+        datamodule = build("datamodule", cfg.data, **generate)
+    except (RegistryError, TypeError) as exc:
+        raise UserError(f"data: {exc}") from None
+    return datamodule, _build_module(cfg, stage)
+
+
+def _build_module(cfg: Any, stage: str) -> Any:
+    """The stage's LightningModule of a composed config."""
+    from rfmpose.registry import RegistryError
     from rfmpose.training.fm import FlowMatchingModule
     from rfmpose.training.ppo import PPOModule
 
-    try:
-        datamodule = build("datamodule", cfg.data)
-    except (RegistryError, TypeError) as exc:
-        raise UserError(f"data: {exc}") from None
     module_class = FlowMatchingModule if stage == "fm" else PPOModule
     try:
-        module = module_class.from_config(cfg)
+        return module_class.from_config(cfg)
     except (RegistryError, ValueError, TypeError) as exc:
         raise UserError(f"stage={stage}: {exc}") from None
-    return datamodule, module
+
+
+def _checkpoint_plugins(plugins: Any) -> list[Any]:
+    """``plugins`` plus :class:`~rfmpose.training.resume.AtomicCheckpointIO`, unless they hold
+    a checkpoint I/O of their own (every checkpoint is then written in its own folder, and a
+    killed save leaves nothing in the system temp folder)."""
+    from lightning.fabric.plugins import CheckpointIO
+
+    from rfmpose.training.resume import AtomicCheckpointIO
+
+    plugins = [] if plugins is None else list(plugins) if isinstance(plugins, (list, tuple)) else [plugins]
+    if not any(isinstance(p, CheckpointIO) for p in plugins):
+        plugins.append(AtomicCheckpointIO())
+    return plugins
 
 
 def _trainer(cfg: Any, run_dir: Path, resuming: bool) -> tuple[Any, Any]:
@@ -153,7 +198,8 @@ def _trainer(cfg: Any, run_dir: Path, resuming: bool) -> tuple[Any, Any]:
     kwargs = trainer_kwargs(cfg.get("trainer"))
     kwargs.setdefault("default_root_dir", str(run_dir))
     periodic = ResumableTraining(ckpt_dir, int(cfg.stage.get("save_every_n_batches") or 0))
-    trainer = L.Trainer(logger=loggers, callbacks=[checkpoint, periodic, LearningRateMonitor("step")], **kwargs)
+    trainer = L.Trainer(logger=loggers, callbacks=[checkpoint, periodic, LearningRateMonitor("step")],
+                        plugins=_checkpoint_plugins(kwargs.pop("plugins", None)), **kwargs)
     return trainer, checkpoint
 
 

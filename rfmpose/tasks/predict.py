@@ -13,7 +13,8 @@ Inputs (``cfg.predict.*``, set by the CLI flags):
 
 Output (``--output F.json``, written atomically): a list with one entry per object in input
 order, ``{"index", "category", "R" (3×3), "t" (3)}`` plus ``"size"`` when the model predicts
-one. Every bad input raises :class:`rfmpose.errors.UserError` before the output is touched.
+one. Every bad input raises :class:`rfmpose.errors.UserError` before the output is touched; an
+output that is one of the input files, or read-only, is refused before any work.
 """
 
 from __future__ import annotations
@@ -266,6 +267,12 @@ def _load_depth_mask(cfg: Any) -> np.ndarray:
     points = backproject(depth, select, intr)
     if len(points) == 0:
         raise UserError(f"--mask {mask_path}: the selected pixels have no valid depth (> 0) in {depth_path}")
+    from rfmpose.api import MAX_DISTANCE_M
+
+    median = float(np.median(points[:, 2]))
+    if median > MAX_DISTANCE_M:
+        raise UserError(f"--depth {depth_path}: the masked pixels are {median:.3g} m away (median); expected an "
+                        f"object within {MAX_DISTANCE_M:g} m: the depth PNG must hold millimetres (uint16)")
     return points
 
 
@@ -324,6 +331,42 @@ def records(poses: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def check_output(cfg: Any) -> Path:
+    """The ``--output`` path, refused before any work if it cannot or must not be written.
+
+    Raises:
+        UserError: No ``--output``, a folder, an input file (``--input``, ``--depth``,
+            ``--mask``, ``--intrinsics``, ``--ckpt``), a read-only file, or an unwritable folder.
+    """
+    from rfmpose.fileio import check_writable
+
+    output = _get(cfg, "output")
+    if output is None:
+        raise UserError("no --output FILE.json given")
+    output = Path(str(output)).expanduser()
+    if output.is_dir():
+        raise UserError(f"--output {output} is a folder; expected a .json file path")
+    for flag in ("input", "depth", "mask", "intrinsics", "ckpt"):
+        value = _get(cfg, flag, cfg.get("ckpt") if flag == "ckpt" else None)
+        try:  # the same file also through a symlink, a hard link or another spelling of the path
+            same = value is not None and os.path.samefile(output, Path(str(value)).expanduser())
+        except OSError:  # either does not exist (or --ckpt is not a path)
+            same = False
+        if same:
+            raise UserError(f"--output {output} is the same file as --{flag} {value}; choose another output "
+                            f"path (writing it would overwrite the input)")
+    existing = output.parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent  # the output's folders are created when it is written
+    if not existing.is_dir() or not os.access(existing, os.W_OK):
+        raise UserError(f"--output {output}: cannot create it under {existing} (not a writable folder)")
+    try:
+        check_writable(output)
+    except UserError as exc:
+        raise UserError(f"--output {exc}") from None
+    return output
+
+
 def run(cfg: Any) -> int:
     """Estimate poses for ``cfg.predict`` and write them to ``cfg.predict.output``.
 
@@ -333,12 +376,7 @@ def run(cfg: Any) -> int:
     from rfmpose.api import PoseEstimator, validate_inputs
     from rfmpose.fileio import write_json
 
-    output = _get(cfg, "output")
-    if output is None:
-        raise UserError("no --output FILE.json given")
-    output = Path(str(output)).expanduser()
-    if output.is_dir():
-        raise UserError(f"--output {output} is a folder; expected a .json file path")
+    output = check_output(cfg)
     clouds, categories = load_inputs(cfg)
     clouds, categories = validate_inputs(clouds, categories)
     if cfg.get("torch_threads"):
@@ -354,11 +392,6 @@ def run(cfg: Any) -> int:
         seed = int(cfg.get("seed", 0) or 0)
     except (TypeError, ValueError) as exc:
         raise UserError(f"sampling settings: {exc}") from None
-    existing = output.parent
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent  # the output's folders are created when it is written
-    if not existing.is_dir() or not os.access(existing, os.W_OK):
-        raise UserError(f"--output {output}: cannot create it under {existing} (not a writable folder)")
     estimator = PoseEstimator.from_checkpoint(
         ckpt, device=str(_get(cfg, "device", "cpu")), num_candidates=num_candidates, steps=steps,
         keep_ratio=keep_ratio, seed=seed, ranker=_plain(cfg.get("ranker")),

@@ -4,10 +4,10 @@ A fit resumed with ``stage.resume=RUN/checkpoints/last.ckpt`` continues to the s
 an uninterrupted run with the same seed, because everything random is either in the checkpoint
 or a function of it:
 
-* :class:`ResumableTraining` writes ``last.ckpt`` atomically every ``every_n_batches`` training
-  batches (a SIGKILL loses at most that many), at every epoch end and at the end, and stores
-  the torch, numpy and Python RNG states in it; they are restored when training restarts,
-  after Lightning's own restore.
+* :class:`ResumableTraining` writes ``last.ckpt`` atomically (:class:`AtomicCheckpointIO`)
+  every ``every_n_batches`` training batches (a SIGKILL loses at most that many), at every
+  epoch end and at the end, and stores the torch, numpy and Python RNG states in it; they are
+  restored when training restarts, after Lightning's own restore.
 * :class:`ResumableDataLoader` shuffles each epoch with a permutation seeded by
   ``(seed, epoch)`` and has its own torch generator, so neither the order nor the creation of
   an iterator touches the global RNG; it reports how many batches of the epoch it has handed
@@ -36,14 +36,49 @@ from typing import Any
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 from torch.utils.data import DataLoader, Sampler
+
+from rfmpose.fileio import torch_save
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint I/O, saving with :func:`rfmpose.fileio.torch_save`.
+
+    Lightning's own save stages the bytes in the system temp folder, where a killed save
+    leaves them; this one writes in the checkpoint's folder, into a file that vanishes if the
+    save is killed (see :mod:`rfmpose.fileio`). Loading is Lightning's, as data only
+    (``weights_only=True``, as everywhere in rfmpose); remote paths (``s3://...``) and
+    ``storage_options`` are left to Lightning too.
+    """
+
+    def load_checkpoint(self, path: Any, map_location: Any = None, weights_only: bool | None = None) -> dict[str, Any]:
+        """Lightning's load, never with the full unpickler (a resumed file cannot run code)."""
+        if map_location is None:
+            return super().load_checkpoint(path, weights_only=True)
+        return super().load_checkpoint(path, map_location=map_location, weights_only=True)
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any = None) -> None:
+        """Write ``checkpoint`` to the local ``path`` atomically."""
+        if storage_options is not None or "://" in str(path):
+            return super().save_checkpoint(checkpoint, path, storage_options)
+        torch_save(checkpoint, path)
+        return None
 
 
 def save_checkpoint_atomically(trainer: Any, path: str | os.PathLike, weights_only: bool = False) -> None:
-    """``trainer.save_checkpoint`` into ``path.tmp``, then an atomic rename onto ``path``.
+    """``trainer.save_checkpoint(path)``: the previous ``path`` stays until the new one is complete.
 
-    An interrupted save leaves the previous file intact and no temporary file behind.
+    Saves through :class:`AtomicCheckpointIO`, which replaces Lightning's default I/O if the
+    trainer still has it. Call it on every rank: rank 0 writes, the others wait for it.
+    A trainer with some other checkpoint I/O saves to ``path.tmp``, renamed onto ``path``.
     """
+    strategy = getattr(trainer, "strategy", None)
+    if strategy is not None and type(strategy.checkpoint_io) is TorchCheckpointIO:
+        strategy.checkpoint_io = AtomicCheckpointIO()
+    if strategy is not None and isinstance(strategy.checkpoint_io, AtomicCheckpointIO):
+        trainer.save_checkpoint(str(path), weights_only)
+        return
     path = str(path)
     tmp = f"{path}.tmp"
     try:

@@ -209,3 +209,45 @@ def test_a_non_finite_pose_from_the_model_is_refused(fm_ckpt):
     est.model.estimate = poisoned
     with pytest.raises(UserError, match=r"object 1: the model returned a non-finite pose .*metres"):
         est.estimate_batch([cloud(100), cloud(100, seed=1)], "mug")
+
+
+@pytest.mark.parametrize("which", ["fm", "ppo"])
+def test_a_cloud_gets_the_same_pose_alone_in_any_batch_and_order(fm_ckpt, ppo_ckpt, which):
+    """The prior draws and the resampling of an object depend on the seed and its cloud only."""
+    est = PoseEstimator.from_checkpoint(fm_ckpt if which == "fm" else ppo_ckpt, max_batch=3, **SMALL)
+    clouds = [cloud(200 + 40 * i, centre=(0.05 * i, 0.0, 0.7), seed=i) for i in range(5)]
+    cats = ["mug", "camera", "bowl", "laptop", "can"]
+    alone = [est.estimate(c, k) for c, k in zip(clouds, cats)]
+    for order in ([0, 1, 2, 3, 4], [4, 3, 2, 1, 0], [2, 0, 4, 1, 3]):
+        batch = est.estimate_batch([clouds[i] for i in order], [cats[i] for i in order])
+        for pose, i in zip(batch, order):
+            np.testing.assert_allclose(pose["R"], alone[i]["R"], atol=1e-5)
+            np.testing.assert_allclose(pose["t"], alone[i]["t"], atol=1e-6)
+    other_seed = PoseEstimator.from_checkpoint(fm_ckpt if which == "fm" else ppo_ckpt, seed=1, **SMALL)
+    assert not np.allclose(other_seed.estimate(clouds[0], cats[0])["t"], alone[0]["t"], atol=1e-6)
+
+
+def test_implausible_clouds_are_refused(fm_ckpt):
+    est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
+    good = cloud(300, centre=(0.0, 0.0, 0.8))
+    line = np.zeros((300, 3), np.float32)
+    line[:, 2] = np.linspace(0.7, 0.9, 300)
+    cases = [
+        ((good * 1000).astype(np.int64), "integer coordinates"),
+        (good * 1000, "m from the camera"),  # millimetres as floats
+        ((cloud(300, centre=(0.0, 0.0, 5.0), radius=2.0)), "spans"),
+        (np.zeros((300, 3), np.float32), "are the same point"),
+        (np.full((300, 3), 0.5, np.float32), "are the same point"),
+        (line, "lie on one line"),
+    ]
+    for points, message in cases:
+        with pytest.raises(UserError, match=message) as info:
+            est.estimate(points, "mug")
+        assert "\n" not in str(info.value)
+    # a few stray points far behind the object (a mask that bleeds onto the wall) are not refused
+    stray = good.copy()
+    stray[:10, 2] += 4.0
+    assert est.estimate(stray, "mug")["R"].shape == (3, 3)
+    flat = good.copy()
+    flat[:, 2] = 0.8  # a planar face is a surface
+    assert est.estimate(flat, "mug")["R"].shape == (3, 3)

@@ -288,3 +288,60 @@ def test_two_million_point_npy_is_resampled(tmp_path, fm_ckpt):
     (rec,) = read(out)
     assert_rotation(rec["R"])
     assert np.linalg.norm(np.asarray(rec["t"]) - np.array([0.0, 0.1, 1.3])) < 0.2
+
+
+def test_an_output_that_is_an_input_is_refused_and_the_input_kept(tmp_path, fm_ckpt, capsys, monkeypatch):
+    import os
+    import shutil
+
+    _depth_and_mask(tmp_path)
+    np.save(tmp_path / "c.npy", cloud(100))
+    ckpt = tmp_path / "model.ckpt"
+    shutil.copy(fm_ckpt, ckpt)
+    (tmp_path / "link.json").symlink_to(tmp_path / "c.npy")
+    os.link(tmp_path / "c.npy", tmp_path / "hard.json")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    monkeypatch.chdir(tmp_path)
+    npy = ["--ckpt", ckpt, "--input", "c.npy", "--category", "mug"]
+    depth = ["--ckpt", ckpt, "--depth", tmp_path / "depth.png", "--mask", "mask.png", "--instance", "1",
+             "--intrinsics", "60,62,32,24", "--category", "mug"]
+    cases = [(npy, "c.npy", "--input c.npy"), (npy, "./c.npy", "--input c.npy"),
+             (npy, tmp_path / "c.npy", "--input c.npy"), (npy, "link.json", "--input c.npy"),
+             (npy, "hard.json", "--input c.npy"), (npy, ckpt, f"--ckpt {ckpt}"),
+             (depth, "./depth.png", f"--depth {tmp_path / 'depth.png'}"), (depth, tmp_path / "mask.png", "--mask mask.png")]
+    for args, out, named in cases:
+        code = predict(*args, "--output", out)
+        err = capsys.readouterr().err
+        assert code == 2, (out, err)
+        assert f"--output {os.path.normpath(out)} is the same file as {named}; choose another" in err, err
+        assert err.startswith("rfmpose predict: error: ") and err.count("\n") == 1, err
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_a_read_only_output_is_refused_before_any_work(tmp_path, fm_ckpt, capsys):
+    import os
+
+    np.save(tmp_path / "c.npy", cloud(100))
+    out = tmp_path / "p.json"
+    out.write_text("previous run\n")
+    os.chmod(out, 0o444)
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.npy", "--category", "mug", "--output", out) == 2
+    err = capsys.readouterr().err
+    assert err == f"rfmpose predict: error: --output {out} is read-only; not replacing it (make it writable or write elsewhere)\n"
+    assert out.read_text() == "previous run\n" and sorted(p.name for p in tmp_path.iterdir()) == ["c.npy", "p.json"]
+
+
+def test_depth_in_the_wrong_unit_is_refused(tmp_path, fm_ckpt, capsys):
+    from PIL import Image
+
+    depth = np.full((48, 64), 0, np.uint16)
+    mask = np.full((48, 64), 0, np.uint8)
+    mask[5:40, 5:50], depth[5:40, 5:50] = 1, 14800  # 14.8 m: a depth PNG in tenths of millimetres
+    Image.fromarray(depth).save(tmp_path / "d.png")
+    Image.fromarray(mask).save(tmp_path / "m.png")
+    out = tmp_path / "p.json"
+    assert predict("--ckpt", fm_ckpt, "--depth", tmp_path / "d.png", "--mask", tmp_path / "m.png",
+                   "--intrinsics", "60,62,32,24", "--category", "mug", "--output", out) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the masked pixels are 14.8 m away (median)" in err and "millimetres" in err
+    assert not out.exists()

@@ -33,14 +33,39 @@ def test_synth_datamodule_batches(tiny_world):
     assert (tiny_world / "cache").is_dir()
 
 
-def test_prepare_data_generates_a_missing_world(tmp_path):
+def test_prepare_data_generates_a_missing_world_only_when_asked(tmp_path, capsys):
+    from rfmpose.errors import UserError
+
     world = dict(train_scenes=1, test_scenes=1, seq_count=0, frames_per_scene=1,
                  test_frames_per_scene=1, train_shapes=1, test_shapes=1, progress=False)
-    dm = build("datamodule", {"name": "synth", "root": str(tmp_path / "w"), "world": world})
+    spec = {"name": "synth", "root": str(tmp_path / "w"), "world": world}
+    reader = build("datamodule", spec)
+    for step in (reader.prepare_data, reader.setup):
+        with pytest.raises(UserError, match=f"no synthetic world at {tmp_path / 'w'} .*"
+                                            f"`rfmpose data synth data.root={tmp_path / 'w'}`"):
+            step()
+    assert not (tmp_path / "w").exists() and not list(tmp_path.iterdir())
+    dm = build("datamodule", spec, generate=True)
     dm.prepare_data()
     assert (tmp_path / "w" / "world.json").exists()
+    said = [ln for ln in capsys.readouterr().err.splitlines() if "generating" in ln]
+    assert said == [f"[rfmpose.data] no synthetic world at {tmp_path / 'w'}: generating it there "
+                    "(first use; `rfmpose data synth` builds one explicitly)"]
     dm.setup()
     assert len(dm.train_set) > 0 and len(dm.test_set) > 0
+    reader.setup("test")  # a world that exists is read without the flag
+    assert len(reader.test_set) == len(dm.test_set)
+
+
+@pytest.mark.parametrize("data, generate", [("synth_tiny", True), ("nocs", None)])
+def test_fit_builds_a_generating_synth_datamodule(data, generate, tmp_path):
+    from rfmpose.cli import compose_config
+    from rfmpose.tasks.fit import _build
+
+    cfg = compose_config("fit", ["stage=fm", f"data={data}", f"data.root={tmp_path / 'w'}"])
+    dm, _ = _build(cfg, "fm")
+    assert getattr(dm, "generate", None) is generate
+    assert not (tmp_path / "w").exists()  # building generates nothing; prepare_data does
 
 
 @pytest.mark.parametrize("name", ["synth", "synth_tiny", "nocs", "omni6dpose"])

@@ -2,6 +2,7 @@
 as a UserError."""
 
 import sys
+from pathlib import Path
 
 import lightning
 import pytest
@@ -11,6 +12,8 @@ from rfmpose import PoseEstimator
 from rfmpose.errors import UserError
 from rfmpose.inference.estimators import CentroidEstimator
 from rfmpose.inference.loading import load_estimator
+
+ROOT = Path(__file__).resolve().parents[2]
 
 TINY = {"encoder": {"name": "pointnet", "widths": [16, 32]},
         "velocity": {"time_embed_dim": 16, "pose_embed_dim": 32, "hidden_dim": 32}}
@@ -126,7 +129,7 @@ def test_a_ppo_checkpoint_loads_without_the_training_recipes(tmp_path, monkeypat
     assert out["R"].shape == (2, 3, 3) and out["candidates_v_rot"].shape == (2, 4)
     bare = tmp_path / "bare.ckpt"
     torch.save({"rfmpose": {"stage": "ppo"}}, bare)
-    with pytest.raises(UserError, match=f"checkpoint {bare}: its model cannot be built") as info:
+    with pytest.raises(UserError, match=f"checkpoint {bare}: holds no .state_dict.") as info:
         load_estimator(str(bare))
     assert "\n" not in str(info.value)
 
@@ -138,18 +141,42 @@ class Opaque:
         self.value = value
 
 
-def test_checkpoint_needing_full_unpickling_falls_back(tmp_path, monkeypatch):
+def test_a_checkpoint_holding_objects_is_refused_not_unpickled(tmp_path):
     from rfmpose.inference.loading import read_checkpoint
 
     path = tmp_path / "hp.ckpt"
     torch.save({"rfmpose": {"stage": "fm"}, "hyper_parameters": {"cfg": Opaque()}}, path)
     with pytest.raises(Exception):
         torch.load(path, weights_only=True)  # the premise
-    ckpt, weights_only = read_checkpoint(path)
-    assert weights_only is False and ckpt["hyper_parameters"]["cfg"].value == 3
+    with pytest.raises(UserError, match=f"checkpoint {path} holds Python objects that are not plain data .*Opaque.*"
+                                        "convert_checkpoint.py --i-trust-this-file") as info:
+        read_checkpoint(path)
+    assert "\n" not in str(info.value)
     plain = tmp_path / "plain.ckpt"
     torch.save({"rfmpose": {"stage": "fm"}, "state_dict": {"w": torch.zeros(2)}}, plain)
-    assert read_checkpoint(plain)[1] is True
+    assert torch.equal(read_checkpoint(plain)["state_dict"]["w"], torch.zeros(2))
+
+
+def test_convert_checkpoint_tool_makes_a_refused_file_loadable(tmp_path):
+    import importlib.util
+
+    from rfmpose.inference.loading import read_checkpoint
+
+    spec = importlib.util.spec_from_file_location("convert_checkpoint", ROOT / "tools" / "convert_checkpoint.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    from omegaconf import OmegaConf
+
+    old, new = tmp_path / "old.ckpt", tmp_path / "new.ckpt"
+    torch.save({"rfmpose": {"stage": "fm"}, "hyper_parameters": {"cfg": OmegaConf.create({"lr": 0.1})},
+                "state_dict": {"w": torch.ones(2)}}, old)
+    with pytest.raises(UserError):
+        read_checkpoint(old)
+    with pytest.raises(SystemExit):
+        tool.main([str(old), str(new)])  # the confirmation flag is required
+    assert tool.main(["--i-trust-this-file", str(old), str(new)]) == 0
+    ckpt = read_checkpoint(new)
+    assert ckpt["hyper_parameters"] == {"cfg": {"lr": 0.1}} and torch.equal(ckpt["state_dict"]["w"], torch.ones(2))
 
 
 def test_real_flow_matching_checkpoint(tmp_path):
@@ -231,9 +258,8 @@ def test_torch_files_that_are_not_checkpoint_dicts(tmp_path, content, message):
     assert "\n" not in str(info.value)
 
 
-def test_checkpoints_are_read_with_weights_only_first(tmp_path, monkeypatch):
-    """weights_only=True is always tried first; the full unpickler only after torch's weights-only
-    refusal of the file the user named."""
+def test_checkpoints_are_read_with_weights_only_and_once(tmp_path, monkeypatch):
+    """Every read is weights_only=True, once: a refused or broken file is never read again."""
     from rfmpose.inference import loading
 
     calls = []
@@ -246,17 +272,15 @@ def test_checkpoints_are_read_with_weights_only_first(tmp_path, monkeypatch):
     monkeypatch.setattr(loading.torch, "load", spy)
     plain = tmp_path / "plain.ckpt"
     torch.save({"rfmpose": {"stage": "fm"}, "state_dict": {"w": torch.zeros(2)}}, plain)
-    assert loading.read_checkpoint(plain)[1] is True and calls == [True]
-    calls.clear()
+    loading.read_checkpoint(plain)
     opaque = tmp_path / "opaque.ckpt"
     torch.save({"rfmpose": {"stage": "fm"}, "hyper_parameters": {"cfg": Opaque()}}, opaque)
-    assert loading.read_checkpoint(opaque)[1] is False and calls == [True, False]
-    calls.clear()
     truncated = tmp_path / "truncated.ckpt"
     truncated.write_bytes(plain.read_bytes()[:300])
-    with pytest.raises(UserError, match="cannot be read"):
-        loading.read_checkpoint(truncated)
-    assert calls == [True]  # a broken zip is refused without a second, full unpickling
+    for bad, message in ((opaque, "not plain data"), (truncated, "cannot be read")):
+        with pytest.raises(UserError, match=message):
+            loading.read_checkpoint(bad)
+    assert calls == [True, True, True]
 
 
 @pytest.mark.parametrize("sampling, message", [

@@ -81,3 +81,25 @@ def test_bad_track_settings_are_one_line_errors(override, named, seq_dir, fm_ckp
     assert _track(seq_dir, fm_ckpt, tmp_path, override) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and named in err
+
+
+def test_a_first_frame_meta_that_is_not_utf8_is_a_one_line_error(seq_dir, fm_ckpt, tmp_path, capsys):
+    scene = tmp_path / "scene_1"
+    shutil.copytree(seq_dir, scene)
+    meta = scene / "0000_meta.txt"
+    meta.write_bytes(meta.read_bytes().replace(b"\n", " caf\xe9\n".encode("latin-1"), 1))
+    assert _track(scene, fm_ckpt, tmp_path / "run") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert err.startswith(f"rfmpose track: error: meta file {meta} is not UTF-8 text (byte 0xe9 at offset")
+    assert not (tmp_path / "run" / TRACK_FILE).exists()
+
+
+def test_a_sequence_of_a_world_of_an_unknown_version_is_refused(seq_dir, fm_ckpt, tmp_path, capsys):
+    world = tmp_path / "world"
+    shutil.copytree(seq_dir, world / "seq" / "scene_1")
+    info = json.loads((seq_dir.parent.parent / "world.json").read_text())
+    (world / "world.json").write_text(json.dumps({**info, "version": 999}))
+    assert _track(world / "seq" / "scene_1", fm_ckpt, tmp_path / "run") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{world / 'world.json'} has version 999; expected version 1" in err

@@ -133,3 +133,109 @@ def test_an_interrupted_checkpoint_save_leaves_the_previous_file_intact(tmp_path
         pass
     assert last.read_bytes() == b"the good checkpoint"
     assert [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]
+
+
+# `rfmpose fit`'s own Trainer (`rfmpose.tasks.fit._trainer`) training a module of 8 MB of
+# weights for one epoch; the write of `last.ckpt` at the epoch end stalls after 1 MB, wherever
+# it is written (in the checkpoint folder or in the system temp folder).
+STALLED_FIT = """
+import os, pathlib, tempfile
+import lightning as L
+import torch
+from omegaconf import OmegaConf
+from rfmpose.tasks.fit import _trainer
+
+class Big(L.LightningModule):
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(2_000_000))
+    def training_step(self, batch, batch_idx):
+        return (self.w[:10] * batch).sum()
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+    def train_dataloader(self):
+        return torch.utils.data.DataLoader(torch.ones(2, 10), batch_size=1)
+
+cfg = OmegaConf.create({"trainer": {"accelerator": "cpu", "devices": 1, "max_epochs": 1, "enable_progress_bar": False,
+                                    "enable_model_summary": False, "num_sanity_val_steps": 0},
+                        "stage": {"save_every_n_batches": 0}})
+stalled_writes.install(os.path.join(RUN, "checkpoints"), tempfile.gettempdir())
+trainer, _ = _trainer(cfg, pathlib.Path(RUN), False)
+trainer.fit(Big())
+"""
+
+
+def test_a_killed_checkpoint_save_leaves_nothing_in_the_checkpoint_or_temp_folder(tmp_path):
+    import stalled_writes
+
+    run, system_tmp = tmp_path / "run", tmp_path / "system_tmp"
+    system_tmp.mkdir()
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.ckpt").write_bytes(b"the previous checkpoint")
+    env = {**os.environ, "TMPDIR": str(system_tmp)}
+    stalled_writes.kill_when_stalled(f"RUN = {str(run)!r}\n{STALLED_FIT}", env=env)
+    assert os.listdir(run / "checkpoints") == ["last.ckpt"]
+    assert (run / "checkpoints" / "last.ckpt").read_bytes() == b"the previous checkpoint"
+    assert os.listdir(system_tmp) == []
+
+
+def _tiny_module():
+    import lightning as L
+
+    class Tiny(L.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(10))
+
+        def training_step(self, batch, batch_idx):
+            return (self.w * batch).sum()
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.1)
+
+        def train_dataloader(self):
+            return torch.utils.data.DataLoader(torch.ones(2, 10), batch_size=1)
+
+    return Tiny()
+
+
+def test_fit_trainers_save_and_resume_through_the_atomic_checkpoint_io(tmp_path, monkeypatch):
+    from lightning.pytorch.plugins.io import TorchCheckpointIO
+    from omegaconf import OmegaConf
+
+    from rfmpose.tasks.fit import _trainer
+    from rfmpose.training.resume import AtomicCheckpointIO
+
+    loaded = []
+    monkeypatch.setattr(AtomicCheckpointIO, "load_checkpoint",
+                        lambda self, path, **kw: loaded.append(path) or TorchCheckpointIO.load_checkpoint(self, path, **kw))
+
+    def fit(epochs, resume=None, **trainer):
+        cfg = OmegaConf.create({"trainer": {"accelerator": "cpu", "devices": 1, "max_epochs": epochs,
+                                            "enable_progress_bar": False, "enable_model_summary": False, **trainer},
+                                "stage": {"save_every_n_batches": 0}})
+        tr, _ = _trainer(cfg, tmp_path, resume is not None)
+        assert type(tr.strategy.checkpoint_io) is AtomicCheckpointIO
+        if epochs:
+            tr.fit(_tiny_module(), ckpt_path=resume)
+        return tr
+
+    fit(0, devices=2, strategy="ddp")  # the DDP strategy gets it too (not run here)
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    fit(1)
+    assert torch.load(last, weights_only=True)["global_step"] == 2
+    assert fit(2, resume=str(last)).global_step == 4 and [str(p) for p in loaded] == [str(last)]
+    assert sorted(os.listdir(last.parent)) == ["last.ckpt"]
+
+
+def test_a_trainer_with_lightnings_default_io_is_switched_to_the_atomic_one(tmp_path):
+    import lightning as L
+
+    from rfmpose.training.resume import AtomicCheckpointIO, ResumableTraining
+
+    trainer = L.Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, callbacks=[ResumableTraining(tmp_path)])
+    trainer.fit(_tiny_module())
+    assert type(trainer.strategy.checkpoint_io) is AtomicCheckpointIO
+    assert torch.load(tmp_path / "last.ckpt", weights_only=True)["global_step"] == 2
+    assert os.listdir(tmp_path) == ["last.ckpt"]
