@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from rfmpose.geometry import rotations as rot
-from rfmpose.training.ppo.exploration import OneStepExploration, Rollout, rollout_stats, simulate
+from rfmpose.training.ppo.exploration import OneStepExploration
 from rfmpose.training.ppo.objectives import group_advantages, step_rewards, symmetric_for
 
 
@@ -60,35 +60,13 @@ class OneStepAggregateExploration(OneStepExploration):
     roll out the same trajectories.
     """
 
-    def check(self, settings):
-        """A group baseline needs two trajectories or more per group."""
-        if int(settings.rollouts_per_object) < 2:
-            raise ValueError("ppo.exploration=one_step_aggregate needs ppo.rollouts_per_object >= 2 "
-                             f"(a group baseline), got {settings.rollouts_per_object}")
+    name = "one_step_aggregate"
 
-    def rollout(self, model, batch, settings, generator=None):
-        """``groups_per_object × rollouts_per_object`` trajectories per object."""
-        points, s = batch["points"], settings
-        b, group, h, d = points.shape[0], int(s.rollouts_per_object), int(s.rollout_steps), model.pose.dim
-        groups = int(s.groups_per_object)
-        x = torch.randn(b, groups, d, generator=generator, dtype=points.dtype).to(points.device)
-        noisy = torch.randint(0, h, (b, groups), generator=generator).to(points.device)
-        x, noisy = x.repeat_interleave(group, dim=1), noisy.repeat_interleave(group, dim=1)
-        sim = simulate(model, batch, x, s, noisy_step=noisy, generator=generator)
+    def advantages(self, model, batch, sim, noisy, settings):
+        """The reward of each trajectory's final pose averaged with the other groups', minus its
+        group's mean; the mean aggregate rewards for the logs."""
+        h, group = int(settings.rollout_steps), int(settings.rollouts_per_object)
         final = sim["x"][:, :, -1] + sim["a"][:, :, -1] / h
-        r_rot, r_trans = aggregate_rewards(model.pose, final, batch, groups, s)
+        r_rot, r_trans = aggregate_rewards(model.pose, final, batch, int(settings.groups_per_object), settings)
         adv = 0.5 * (group_advantages(r_rot, group) + group_advantages(r_trans, group))
-        k = groups * group
-        bi, ki = torch.arange(b, device=x.device)[:, None], torch.arange(k, device=x.device)[None, :]
-        obj = torch.arange(b, device=x.device).repeat_interleave(k)
-        actor = {"obj": obj, "adv": adv.reshape(-1), "logp": sim["logp"][bi, ki, noisy].reshape(-1)}
-        for key in ("x", "t", "a"):
-            actor[key] = sim[key][bi, ki, noisy].reshape(b * k, *sim[key].shape[3:])
-        values = sim["values"][:, :, -1].reshape(-1, 2)
-        reward = torch.stack([sim["r_rot"][..., -1], sim["r_trans"][..., -1]], -1).reshape(-1, 2)
-        target = reward if s.value_target == "return" else reward - values
-        critic = {"obj": obj, "x": sim["x"][:, :, -1].reshape(b * k, d), "t": sim["t"][:, :, -1].reshape(-1),
-                  "target": target}
-        stats = {**rollout_stats(sim), "aggregate_reward_rot": float(r_rot.mean()),
-                 "aggregate_reward_trans": float(r_trans.mean())}
-        return Rollout(actor, critic, values, sim["feature"], stats)
+        return adv, {"aggregate_reward_rot": float(r_rot.mean()), "aggregate_reward_trans": float(r_trans.mean())}

@@ -138,14 +138,28 @@ class OneStepExploration(Exploration):
     mean except at one random step, where each draws its action; the actor learns from that step
     alone, with the group's mean return from it as the baseline (no critic needed), so return
     differences within a group come from the one action. The critic learns the states
-    ``s_{H−1}`` it ranks candidates at, whose return is the last step's reward.
+    ``s_{H−1}`` it ranks candidates at, whose return is the last step's reward. A subclass
+    changes what the actor learns by overriding :meth:`advantages`.
     """
+
+    name = "one_step"
 
     def check(self, settings):
         """A group baseline needs two trajectories or more per group."""
         if int(settings.rollouts_per_object) < 2:
-            raise ValueError("ppo.exploration=one_step needs ppo.rollouts_per_object >= 2 (a group baseline), "
+            raise ValueError(f"ppo.exploration={self.name} needs ppo.rollouts_per_object >= 2 (a group baseline), "
                              f"got {settings.rollouts_per_object}")
+
+    def advantages(self, model: Any, batch: Mapping[str, Any], sim: Mapping[str, Tensor], noisy: Tensor,
+                   settings: Any) -> tuple[Tensor, dict[str, float]]:
+        """Joint advantages ``(B, G·K')`` of the trajectories of :func:`simulate` whose noisy steps
+        are ``noisy (B, G·K')``: the return from the noisy step minus the group's mean; and any
+        statistics for the logs."""
+        b, k = noisy.shape
+        bi, ki = torch.arange(b, device=noisy.device)[:, None], torch.arange(k, device=noisy.device)[None, :]
+        to_go = lambda r: r.flip(-1).cumsum(-1).flip(-1)[bi, ki, noisy]  # noqa: E731
+        group = int(settings.rollouts_per_object)
+        return 0.5 * (group_advantages(to_go(sim["r_rot"]), group) + group_advantages(to_go(sim["r_trans"]), group)), {}
 
     def rollout(self, model, batch, settings, generator=None):
         """``groups_per_object × rollouts_per_object`` trajectories per object."""
@@ -156,10 +170,9 @@ class OneStepExploration(Exploration):
         noisy = torch.randint(0, h, (b, groups), generator=generator).to(points.device)
         x, noisy = x.repeat_interleave(group, dim=1), noisy.repeat_interleave(group, dim=1)
         sim = simulate(model, batch, x, s, noisy_step=noisy, generator=generator)
+        adv, extra = self.advantages(model, batch, sim, noisy, s)
         k = groups * group
         bi, ki = torch.arange(b, device=x.device)[:, None], torch.arange(k, device=x.device)[None, :]
-        to_go = lambda r: r.flip(-1).cumsum(-1).flip(-1)[bi, ki, noisy]  # noqa: E731
-        adv = 0.5 * (group_advantages(to_go(sim["r_rot"]), group) + group_advantages(to_go(sim["r_trans"]), group))
         obj = torch.arange(b, device=x.device).repeat_interleave(k)
         actor = {"obj": obj, "adv": adv.reshape(-1), "logp": sim["logp"][bi, ki, noisy].reshape(-1)}
         for key in ("x", "t", "a"):
@@ -169,7 +182,7 @@ class OneStepExploration(Exploration):
         target = reward if s.value_target == "return" else reward - values
         critic = {"obj": obj, "x": sim["x"][:, :, -1].reshape(b * k, d), "t": sim["t"][:, :, -1].reshape(-1),
                   "target": target}
-        return Rollout(actor, critic, values, sim["feature"], rollout_stats(sim))
+        return Rollout(actor, critic, values, sim["feature"], {**rollout_stats(sim), **extra})
 
 
 @register("exploration", "every_step")
