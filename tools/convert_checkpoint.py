@@ -7,15 +7,20 @@ FULLY, which runs whatever code the file holds: use it only on files you made yo
 
     python tools/convert_checkpoint.py --i-trust-this-file OLD.ckpt NEW.ckpt
 
-The hyper-parameters and the ``rfmpose`` entry become plain dicts, lists and numbers; the new
-file loads everywhere rfmpose takes a checkpoint. OLD is left as it is.
+The hyper-parameters and the ``rfmpose`` entry become plain dicts, lists and numbers (weights and
+optimiser states are kept as they are); NEW is written only if it then loads as data only, and
+then loads everywhere rfmpose takes a checkpoint. OLD is left as it is.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import sys
 from pathlib import Path
+
+#: The checkpoint entries whose Python objects become plain dicts, lists and numbers.
+METADATA = ("hyper_parameters", "rfmpose", "datamodule_hyper_parameters")
 
 
 def convert(src: Path, dst: Path) -> None:
@@ -23,13 +28,25 @@ def convert(src: Path, dst: Path) -> None:
     import torch
 
     from rfmpose.config import to_plain
+    from rfmpose.errors import UserError
     from rfmpose.fileio import torch_save
     from rfmpose.inference.loading import read_checkpoint
 
-    ckpt = torch.load(src, map_location="cpu", weights_only=False)  # the step this tool exists for
-    plain = {key: value if key == "state_dict" else to_plain(value) for key, value in dict(ckpt).items()}
-    torch_save(plain, dst)
-    read_checkpoint(dst)  # the result must load as data only
+    ckpt = dict(torch.load(src, map_location="cpu", weights_only=False))  # the step this tool exists for
+    # only the metadata: to_plain would turn the optimiser states' integer keys into strings
+    for key in METADATA:
+        if key in ckpt:
+            ckpt[key] = to_plain(ckpt[key])
+    buffer = io.BytesIO()
+    torch.save(ckpt, buffer)
+    buffer.seek(0)
+    try:
+        torch.load(buffer, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any refusal: NEW would not load either
+        raise UserError(f"{src} still holds objects other than plain data after conversion "
+                        f"({str(exc).splitlines()[0][:160]}); NEW was not written") from None
+    torch_save(ckpt, dst)
+    read_checkpoint(dst)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,7 +58,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.src.resolve() == args.dst.resolve():
         parser.error("NEW must be another file than OLD")
-    convert(args.src, args.dst)
+    from rfmpose.errors import UserError
+
+    try:
+        convert(args.src, args.dst)
+    except UserError as exc:
+        print(f"convert_checkpoint: error: {exc}", file=sys.stderr)
+        return 2
     print(f"wrote {args.dst}")
     return 0
 

@@ -11,9 +11,16 @@ stage:
   save_every_n_batches: 20  # also write checkpoints/last.ckpt every this many batches (0: off)
   resume: null              # a checkpoint (e.g. RUN/checkpoints/last.ckpt) to continue training from
 model:
-  velocity: {}              # keyword arguments of rfmpose.models.velocity.VelocityNet (its defaults: the paper's sizes)
+  velocity:                 # rfmpose.models.velocity.VelocityNet (the paper's sizes)
+    time_embed_dim: 128     # Gaussian Fourier features of t
+    time_scale: 16.0        # std of the Fourier frequencies
+    pose_embed_dim: 256     # pose MLP 9 -> 256 -> 256
+    hidden_dim: 256         # hidden width of each head (r1, r2, tau)
+    activation: relu
   size_head:                # metric box size from the point feature (kind size_head); null: none
     name: mlp
+    hidden_dim: 256
+    prior_size: 0.15        # metres, the output before training
 val:
   aggregator: mean          # chordal mean of the K validation candidates
 trainer:

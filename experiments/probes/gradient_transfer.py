@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     from rfmpose.registry import build
     from rfmpose.training.fm import cfm_loss, sample_times
     from rfmpose.training.ppo.module import PPOModule
-    from rfmpose.training.ppo.objectives import gaussian_log_prob, pose_errors, step_rewards, symmetric_for
+    from rfmpose.training.ppo.objectives import gaussian_log_prob, vector_pose_errors, step_rewards, symmetric_for
     from rfmpose.training.settings import LossSettings, settings
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         reward, hits, n, acc = 0.0, 0.0, 0, PoseAccuracy()
         for i, b in enumerate(batches):
             cands = net.sample(b["points"], 30, 20, generator=torch.Generator().manual_seed(100 + i))
-            e_rot, e_trans = pose_errors(net.pose, cands["x"], b["points"].mean(1), b["R"], b["t"], symmetric_for(b))
+            e_rot, e_trans = vector_pose_errors(net.pose, cands["x"], b["points"].mean(1), b["R"], b["t"], symmetric_for(b))
             r1, r2 = step_rewards(e_rot, e_trans, s.tau_rot_deg, s.tau_trans_cm, s.reward_bonus)
             reward += float((r1 + r2).sum())
             hits += float(((e_rot < 5) & (e_trans < 2)).float().sum())

@@ -100,9 +100,9 @@ def test_rollout_advantages_sum_to_zero_per_group_and_match_a_recomputation(tiny
 
 
 def step_rewards_of(net, x, batch, s):
-    from rfmpose.training.ppo.objectives import pose_errors, step_rewards, symmetric_for
+    from rfmpose.training.ppo.objectives import vector_pose_errors, step_rewards, symmetric_for
 
-    e_rot, e_trans = pose_errors(net.pose, x, batch["points"].mean(1), batch["R"], batch["t"], symmetric_for(batch))
+    e_rot, e_trans = vector_pose_errors(net.pose, x, batch["points"].mean(1), batch["R"], batch["t"], symmetric_for(batch))
     return step_rewards(e_rot, e_trans, s.tau_rot_deg, s.tau_trans_cm, s.reward_bonus)
 
 

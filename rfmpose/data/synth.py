@@ -389,5 +389,5 @@ def load_model(root: str | Path, name: str) -> Mesh:
     if not path.exists():
         raise UserError(f"missing model file {path}")
     cat = name.split("_")[0]
-    with np.load(path) as z:
+    with np.load(path, allow_pickle=False) as z:
         return Mesh(z["vertices"].astype(np.float64), z["triangles"], z["part_ids"], cat, name)

@@ -57,6 +57,10 @@ def _build_baseline(name: str) -> Any:
         est = registry.build("estimator", name)
     except registry.RegistryError as exc:
         raise UserError(f"ckpt={BASELINE_PREFIX}{name}: {exc}") from None
+    if not callable(getattr(est, "estimate_samples", None)):
+        raise UserError(f"ckpt={BASELINE_PREFIX}{name}: the estimator has no estimate_samples(batch) method "
+                        "(the estimator interface's method, called estimate(batch) before rfmpose's model/recipe "
+                        "split); see docs/developer/contracts.md")
     if not getattr(est, "name", None):
         est.name = f"baseline: {name}"
     return est

@@ -45,7 +45,7 @@ def _atomic_checkpoint_class():
     return AtomicModelCheckpoint
 
 
-def _check_resume(path: Path, stage: str) -> None:
+def _check_resume(path: Path, stage: str) -> dict[str, Any]:
     """Refuse a missing, unreadable, foreign or other-stage ``stage.resume`` before training."""
     from rfmpose.inference.loading import read_checkpoint
 
@@ -61,10 +61,9 @@ def _check_resume(path: Path, stage: str) -> None:
     return ckpt
 
 
-def _check_resume_fits(cfg: Any, stage: str, path: Path, ckpt: dict[str, Any]) -> None:
-    """Refuse a ``stage.resume`` whose weights do not fit the module this config builds (another
-    encoder, size head or critic): compare them with a module built here, nothing written."""
-    module = _build_module(cfg, stage)
+def _check_resume_fits(module: Any, path: Path, ckpt: dict[str, Any]) -> None:
+    """Refuse a ``stage.resume`` whose weights do not fit ``module``, the one this config builds
+    (another encoder, size head or critic); nothing is written."""
     module.on_load_checkpoint(ckpt)  # stage 2: refuses settings that shape the weights
     own, theirs = module.state_dict(), ckpt.get("state_dict") or {}
     differ = sorted(set(own) ^ set(theirs)) + [k for k in own if k in theirs and own[k].shape != theirs[k].shape]
@@ -117,9 +116,8 @@ def format_table(metrics: dict[str, float]) -> str:
     return "\n".join(rows)
 
 
-def check(cfg: Any) -> str:
-    """The stage to train; a config that cannot train it is refused (the CLI calls this before
-    it writes anything of the run)."""
+def _stage(cfg: Any) -> str:
+    """The stage to train, refused if unknown or if the config's preset belongs to the other."""
     stage = str(cfg.stage.name)
     if stage not in ("fm", "ppo"):
         raise UserError(f"unknown stage {stage!r}; expected stage=fm or stage=ppo")
@@ -127,21 +125,33 @@ def check(cfg: Any) -> str:
     if preset.get("stage") and preset.get("stage") != stage:
         raise UserError(f"experiment={preset.get('name')} is a stage={preset.get('stage')} preset, this run is "
                         f"stage={stage}; use the preset of stage {stage} (docs/training.md, presets)")
-    if stage == "ppo":
-        from rfmpose.inference.loading import load_pose_model
+    return stage
 
-        if not cfg.get("init_from"):
-            raise UserError("stage=ppo needs init_from=PATH, a stage=fm checkpoint (e.g. RUN/checkpoints/last.ckpt)")
-        load_pose_model(str(cfg.init_from), expect_stage="fm", option="init_from")
+
+def _checked_module(cfg: Any, stage: str) -> Any:
+    """The stage's module of the config (its settings validated, ``init_from`` read), with a
+    ``stage.resume`` checked against it."""
+    module = _build_module(cfg, stage)
     resume = cfg.stage.get("resume")
     if resume:
-        ckpt = _check_resume(Path(str(resume)), stage)
-        _check_resume_fits(cfg, stage, Path(str(resume)), ckpt)
+        _check_resume_fits(module, Path(str(resume)), _check_resume(Path(str(resume)), stage))
+    return module
+
+
+def check(cfg: Any) -> str:
+    """The stage to train; a config that cannot train it (stage, preset, settings, ``init_from``,
+    ``stage.resume``) is refused. The CLI calls this before it writes anything of the run; the
+    module built here is thrown away (``run`` builds its own after seeding)."""
+    import torch
+
+    stage = _stage(cfg)
+    with torch.random.fork_rng(devices=[]):
+        _checked_module(cfg, stage)
     return stage
 
 
 def _build(cfg: Any, stage: str) -> tuple[Any, Any]:
-    """The data module and the stage's LightningModule of a composed config."""
+    """The data module and the stage's (checked) LightningModule of a composed config."""
     from rfmpose.registry import RegistryError, build
 
     # fitting may generate the synthetic world on first use; the tasks that only read data never do
@@ -150,7 +160,7 @@ def _build(cfg: Any, stage: str) -> tuple[Any, Any]:
         datamodule = build("datamodule", cfg.data, **generate)
     except (RegistryError, TypeError) as exc:
         raise UserError(f"data: {exc}") from None
-    return datamodule, _build_module(cfg, stage)
+    return datamodule, _checked_module(cfg, stage)
 
 
 def _build_module(cfg: Any, stage: str) -> Any:
@@ -205,7 +215,7 @@ def _trainer(cfg: Any, run_dir: Path, resuming: bool) -> tuple[Any, Any]:
 
 def run(cfg: Any) -> int:
     """Train the stage ``cfg.stage.name`` with the composed config; 0 on success."""
-    stage = check(cfg)
+    stage = _stage(cfg)
     if not cfg.get("run_dir"):
         raise UserError("run_dir is not set (the CLI makes it; pass run_dir=DIR)")
     resume = cfg.stage.get("resume")

@@ -4,7 +4,8 @@
 and keeps an exponential moving average of it (``ema_net``), which validation, checkpoints'
 inference weights and stage 2 use. It is built from the model's plain ``spec`` and the typed
 settings of :mod:`rfmpose.training.settings`, so ``save_hyperparameters`` stores plain values and
-``FlowMatchingModule.load_from_checkpoint(path)`` needs no Hydra.
+``FlowMatchingModule.load_from_checkpoint(path)`` needs no Hydra (for checkpoints of this layout;
+:func:`rfmpose.inference.loading.load_pose_model` reads every version for inference).
 
 Training (docs/concepts.md): straight paths ``x_t = (1 − t) x0 + t x1`` from ``x0 ~ N(0, I)`` to
 the data pose ``x1``, target velocity ``u = x1 − x0``, loss ``E‖Γθ(x_t, t | O) − u‖²``. Each
@@ -27,12 +28,11 @@ import lightning as L
 import torch
 from torch import Tensor, nn
 
-import rfmpose
 from rfmpose.config import to_plain
 from rfmpose.inference.pipeline import build_component, build_ranker
 from rfmpose.models.pose_model import PoseModel
 from rfmpose.training.settings import LossSettings, OptimSettings, ValidationSettings, as_dict, settings
-from rfmpose.training.validation import log_accuracy, log_size_error
+from rfmpose.training.validation import checkpoint_entry, log_accuracy, log_size_error, validation_settings
 
 _OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
 
@@ -143,9 +143,7 @@ class FlowMatchingModule(L.LightningModule):
         model = c.get("model") or {}
         spec = dict(encoder=c["encoder"], pose=c["pose"], velocity=model.get("velocity"),
                     size_head=model.get("size_head"), integrator=c.get("integrator", "euler"))
-        sampling = c.get("sampling") or {}
-        validation = {key: sampling[key] for key in ("num_candidates", "steps", "keep_ratio") if key in sampling}
-        validation.update(ranker=c.get("ranker", "auto"), aggregator=(c.get("val") or {}).get("aggregator", "mean"))
+        validation = validation_settings(c, (c.get("val") or {}).get("aggregator", "mean"))
         return cls(spec, loss=c.get("loss"), optim=c.get("optim"), validation=validation,
                    num_points=(c.get("data") or {}).get("num_points"))
 
@@ -244,5 +242,4 @@ class FlowMatchingModule(L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Mark the checkpoint as an rfmpose stage-1 checkpoint with its model's spec."""
-        checkpoint["rfmpose"] = {"stage": "fm", "version": rfmpose.__version__, "format": 2,
-                                 "model": self.net.spec, "num_points": self.hparams.get("num_points")}
+        checkpoint["rfmpose"] = checkpoint_entry("fm", self)

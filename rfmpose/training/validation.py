@@ -1,4 +1,5 @@
-"""Validation logging shared by both recipes: the NOCS accuracies and the size error."""
+"""What both recipes share around validation and checkpoints: the validation settings of a
+config, the NOCS accuracies and size error in the logs, and the checkpoint's ``rfmpose`` entry."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ from typing import Any
 
 import torch
 from torch import Tensor
+
+import rfmpose
 
 
 def log_size_error(module: Any, out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> None:
@@ -31,3 +34,18 @@ def log_accuracy(module: Any, accuracy: Any) -> None:
     module.log("val/rot_err_deg", res["mean_rot_err"].float())
     module.log("val/trans_err_cm", res["mean_trans_err"].float())
     accuracy.reset()
+
+
+def validation_settings(cfg: Mapping[str, Any], aggregator: Any) -> dict[str, Any]:
+    """The ``ValidationSettings`` of a plain composed config: K, H and ρ of ``sampling``, the
+    ``ranker`` group and the given aggregator."""
+    sampling = cfg.get("sampling") or {}
+    settings = {key: sampling[key] for key in ("num_candidates", "steps", "keep_ratio") if key in sampling}
+    return {**settings, "ranker": cfg.get("ranker", "auto"), "aggregator": aggregator}
+
+
+def checkpoint_entry(stage: str, module: Any) -> dict[str, Any]:
+    """The ``checkpoint["rfmpose"]`` entry of a recipe's checkpoint: the stage, the version, the
+    model's spec and the training point count (what inference reads)."""
+    return {"stage": stage, "version": rfmpose.__version__, "format": 2, "model": module.net.spec,
+            "num_points": module.hparams.get("num_points")}

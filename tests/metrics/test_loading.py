@@ -177,6 +177,30 @@ def test_convert_checkpoint_tool_makes_a_refused_file_loadable(tmp_path):
     assert tool.main(["--i-trust-this-file", str(old), str(new)]) == 0
     ckpt = read_checkpoint(new)
     assert ckpt["hyper_parameters"] == {"cfg": {"lr": 0.1}} and torch.equal(ckpt["state_dict"]["w"], torch.ones(2))
+    # optimiser states keep their integer parameter keys (Adam's moments survive a resume)
+    opt = tmp_path / "opt.ckpt"
+    torch.save({"rfmpose": {"stage": "fm"}, "hyper_parameters": {"cfg": OmegaConf.create({"a": 1})},
+                "optimizer_states": [{"state": {0: {"exp_avg": torch.ones(3)}}, "param_groups": [{"params": [0]}]}]}, opt)
+    assert tool.main(["--i-trust-this-file", str(opt), str(new)]) == 0
+    assert list(read_checkpoint(new)["optimizer_states"][0]["state"]) == [0]
+    # a file that stays non-plain after conversion is refused, and NEW is not written
+    still = tmp_path / "still.ckpt"
+    torch.save({"rfmpose": {"stage": "fm"}, "loops": {"x": Opaque()}}, still)
+    fresh = tmp_path / "fresh.ckpt"
+    assert tool.main(["--i-trust-this-file", str(still), str(fresh)]) == 2 and not fresh.exists()
+
+
+def test_a_plugin_estimator_without_estimate_samples_is_a_one_line_error(monkeypatch):
+    from rfmpose import registry
+
+    class OldStyle:
+        def estimate(self, batch):
+            return {}
+
+    monkeypatch.setattr(registry, "build", lambda kind, spec, **kw: OldStyle())
+    with pytest.raises(UserError, match="no estimate_samples.batch. method") as info:
+        load_estimator("baseline:old_style")
+    assert "\n" not in str(info.value)
 
 
 def test_real_flow_matching_checkpoint(tmp_path):

@@ -23,7 +23,7 @@ from rfmpose.training.ppo.objectives import (
     gae,
     gaussian_log_prob,
     group_advantages,
-    pose_errors,
+    vector_pose_errors,
     step_rewards,
     symmetric_for,
 )
@@ -143,7 +143,7 @@ def test_rewards_use_the_symmetric_error_for_symmetric_objects():
     x = pose.encode(R_off, batch["t"], centroid)[:, None]
     sym = symmetric_for(batch)
     assert sym.tolist() == [True, True, False, False]
-    rot_err, trans_err = pose_errors(pose, x, centroid, batch["R"], batch["t"], sym)
+    rot_err, trans_err = vector_pose_errors(pose, x, centroid, batch["R"], batch["t"], sym)
     assert rot_err[0, 0] < 1e-3 and rot_err[1, 0] < 1e-3
     assert rot_err[2, 0] == pytest.approx(math.degrees(1.0), abs=1e-3)
     assert rot_err[3, 0] == pytest.approx(math.degrees(1.0), abs=1e-3)
@@ -611,7 +611,7 @@ def test_one_step_exploration_returns_a_rollout_whose_critic_targets_are_the_las
     assert torch.allclose(roll.old_values, values, atol=1e-6)
     # value_target=return: the target of s_{H-1} is its return, the reward of the final pose
     final = sim["x"][:, :, -1] + sim["a"][:, :, -1] / h
-    rot_err, trans_err = pose_errors(model.pose, final, batch["points"].mean(1), batch["R"], batch["t"],
+    rot_err, trans_err = vector_pose_errors(model.pose, final, batch["points"].mean(1), batch["R"], batch["t"],
                                      symmetric_for(batch))
     r_rot, r_trans = step_rewards(rot_err, trans_err, s.tau_rot_deg, s.tau_trans_cm, s.reward_bonus)
     assert torch.allclose(roll.critic["target"], torch.stack([r_rot, r_trans], -1).reshape(m, 2), atol=1e-5)

@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from rfmpose.registry import register
-from rfmpose.training.ppo.objectives import gae, gaussian_log_prob, group_advantages, pose_errors, step_rewards, symmetric_for
+from rfmpose.training.ppo.objectives import gae, gaussian_log_prob, group_advantages, vector_pose_errors, step_rewards, symmetric_for
 
 
 @dataclass
@@ -105,7 +105,7 @@ def simulate(model: Any, batch: Mapping[str, Any], x: Tensor, settings: Any, noi
             steps["values"].append(model.critic_values(x, t_h, ctx))
         x = x + a / h
         x_hat = x + (1.0 - (step + 1) / h) * a
-        rot_err, trans_err = pose_errors(model.pose, x_hat, centroid, batch["R"], batch["t"], symmetric)
+        rot_err, trans_err = vector_pose_errors(model.pose, x_hat, centroid, batch["R"], batch["t"], symmetric)
         r_rot, r_trans = step_rewards(rot_err, trans_err, s.tau_rot_deg, s.tau_trans_cm, s.reward_bonus)
         steps["r_rot"].append(r_rot)
         steps["r_trans"].append(r_trans)

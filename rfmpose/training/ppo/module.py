@@ -28,17 +28,15 @@ import lightning as L
 import torch
 from torch import Tensor
 
-import rfmpose
 from rfmpose.config import to_plain
 from rfmpose.errors import UserError
 from rfmpose.inference.pipeline import build_component, build_ranker
 from rfmpose.models.pose_model import PoseModel
-from rfmpose.registry import build
 from rfmpose.training import distributed
 from rfmpose.training.ppo.exploration import Rollout
 from rfmpose.training.ppo.objectives import explained_variance, gaussian_log_prob
 from rfmpose.training.settings import PPOSettings, ValidationSettings, as_dict, settings
-from rfmpose.training.validation import log_accuracy, log_size_error
+from rfmpose.training.validation import checkpoint_entry, log_accuracy, log_size_error, validation_settings
 
 #: PPO settings a resumed run must share with its checkpoint (they shape the weights or the
 #: optimiser state).
@@ -60,7 +58,7 @@ class PPOModule(L.LightningModule):
 
     Build it with :meth:`from_fm_checkpoint` (or :meth:`from_config`); the constructor takes the
     stage-1 model's ``spec``, so ``PPOModule.load_from_checkpoint(path)`` needs neither Hydra nor
-    the stage-1 file.
+    the stage-1 file (for checkpoints of this layout; ``load_pose_model`` reads every version).
 
     Args:
         model: The stage-1 :attr:`PoseModel.spec`; the critic and Euler integration are added.
@@ -112,9 +110,7 @@ class PPOModule(L.LightningModule):
         c = to_plain(cfg)
         if not c.get("init_from"):
             raise UserError("stage=ppo needs init_from=PATH, a stage=fm checkpoint (e.g. RUN/checkpoints/last.ckpt)")
-        sampling = c.get("sampling") or {}
-        validation = {key: sampling[key] for key in ("num_candidates", "steps", "keep_ratio") if key in sampling}
-        validation.update(ranker=c.get("ranker", "auto"), aggregator=c.get("aggregator", "markley"))
+        validation = validation_settings(c, c.get("aggregator", "markley"))
         return cls.from_fm_checkpoint(str(c["init_from"]), validation=validation, **(c.get("ppo") or {}))
 
     def configure_optimizers(self):
@@ -267,8 +263,7 @@ class PPOModule(L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Mark the checkpoint as an rfmpose stage-2 checkpoint with its model's spec."""
-        checkpoint["rfmpose"] = {"stage": "ppo", "version": rfmpose.__version__, "format": 2,
-                                 "model": self.net.spec, "num_points": self.hparams.get("num_points")}
+        checkpoint["rfmpose"] = checkpoint_entry("ppo", self)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Resuming: refuse settings that do not fit the checkpoint, and read checkpoints written

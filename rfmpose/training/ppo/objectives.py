@@ -74,7 +74,7 @@ def symmetric_for(batch: Mapping[str, Any]) -> Tensor:
     return symmetric_mask(category, handle).to(batch["points"].device)
 
 
-def pose_errors(pose: Any, x: Tensor, centroid: Tensor, gt_R: Tensor, gt_t: Tensor,
+def vector_pose_errors(pose: Any, x: Tensor, centroid: Tensor, gt_R: Tensor, gt_t: Tensor,
                 symmetric: Tensor) -> tuple[Tensor, Tensor]:
     """Rotation (°, symmetry-aware) and translation (cm) errors of pose vectors ``x (B, K, D)``
     decoded by the parameterisation ``pose`` about the clouds' centroids ``(B, 3)``."""
