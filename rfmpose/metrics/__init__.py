@@ -1,4 +1,4 @@
-"""Evaluation metrics of the NOCS / REAL275 protocol (``shared/design/protocol.md``).
+"""Evaluation metrics of the NOCS / REAL275 protocol (``docs/evaluation.md``).
 
 - :mod:`~rfmpose.metrics.errors`: per-instance rotation (°) and translation (cm) errors;
 - :class:`PoseAccuracy`: accuracy at 5°2cm … 10°5cm per category and averaged, mean errors;
