@@ -42,6 +42,8 @@ BUILTIN_MODULES: dict[str, tuple[str, ...]] = {
     "estimator": ("rfmpose.inference.estimators",),
     "size_head": ("rfmpose.models.size_heads",),
     "exploration": ("rfmpose.training.ppo.exploration",),
+    "mask_noise": ("rfmpose.data.noise",),
+    "cloud_filter": ("rfmpose.inference.filters",),
 }
 
 #: Entry-point group of each kind.
@@ -55,6 +57,8 @@ ENTRY_POINT_GROUPS: dict[str, str] = {
     "estimator": "rfmpose.estimators",
     "size_head": "rfmpose.size_heads",
     "exploration": "rfmpose.explorations",
+    "mask_noise": "rfmpose.mask_noise",
+    "cloud_filter": "rfmpose.cloud_filters",
 }
 
 #: Entry-point group under which a plugin names its Hydra config package.

@@ -10,6 +10,15 @@ test_split: test         # what `rfmpose eval` scores; test_seen: new views of t
 cache_points: 2048       # points kept per crop in the crop cache
 min_points: 50           # fewer points: instance skipped (and counted)
 seed: 0
+# Detector and sensor model (rfmpose.data.noise, docs/data.md): masks that bleed, flying pixels,
+# holes, quantisation. Strength 0 (or name none): the exact masks. Effect options: +data.train_mask_noise.dilation=0.1
+train_mask_noise:
+  name: detector
+  strength: 1.0          # training: on by default
+  prob: 0.75             # share of the objects corrupted (the rest keep exact masks)
+mask_noise:
+  name: detector
+  strength: 0.0          # validation / eval: exact masks unless asked (rfmpose eval data.mask_noise.strength=1)
 augment:
   enabled: true
   rot_deg: 15.0          # rotation perturbation about the object origin (max angle)

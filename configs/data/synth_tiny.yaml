@@ -8,6 +8,15 @@ val_split: test
 cache_points: 1024
 min_points: 50
 seed: 0
+# Detector and sensor model (rfmpose.data.noise, docs/data.md): masks that bleed, flying pixels,
+# holes, quantisation. Strength 0 (or name none): the exact masks. Effect options: +data.train_mask_noise.dilation=0.1
+train_mask_noise:
+  name: detector
+  strength: 1.0          # training: on by default
+  prob: 0.75             # share of the objects corrupted (the rest keep exact masks)
+mask_noise:
+  name: detector
+  strength: 0.0          # validation / eval: exact masks unless asked (rfmpose eval data.mask_noise.strength=1)
 augment:
   enabled: true
   rot_deg: 15.0

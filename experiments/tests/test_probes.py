@@ -48,3 +48,16 @@ def test_ppo_probe_smoke(tmp_path, tiny_world, tiny_fm, probe):
         assert set(rec["mean"]) == set(rec["value"]) == set(rec["train_mean"]) and "5deg2cm" in rec["mean"]
         assert rec["stochastic_median_rot_deg"] >= 0 and rec["stochastic_median_trans_cm"] >= 0
     assert all("reward_rot" in rec and "approx_kl" in rec for rec in updates)
+
+
+def test_connected_core_keeps_a_compact_cloud_and_drops_a_far_cluster(probe):
+    import torch
+
+    connected = probe("cloud_filters").ConnectedCore()
+    g = torch.Generator().manual_seed(0)
+    obj = torch.nn.functional.normalize(torch.randn(1, 200, 3, generator=g), dim=-1) * 0.05 + torch.tensor([0, 0, 0.7])
+    out, kept = connected(obj)
+    assert torch.equal(out, obj) and kept.item() == 1.0
+    wall = torch.rand(1, 20, 3, generator=g) * 0.05 + torch.tensor([0, 0, 2.5])
+    out, kept = connected(torch.cat([obj, wall], 1))
+    assert abs(kept.item() - 200 / 220) < 1e-6 and (out[0, :, 2] < 1.0).all()

@@ -272,12 +272,9 @@ def _crop_frames(frames: list[Path], name: str, kind: str, min_points: int, cach
                  progress: bool) -> tuple[list[np.ndarray], dict[str, list], int]:
     """Every frame's crops: clouds sub-sampled to ``cache_points``, per-field lists, skipped count."""
     clouds, fields, skipped = [], {k: [] for k in (*FIELD_KEYS, "frame_id", "model")}, 0
-    it: Iterable[Path] = frames
-    if progress:
-        from tqdm import tqdm
+    from rfmpose.progress import progress_bar
 
-        it = tqdm(frames, desc=f"cropping {name}", unit="frame", leave=False, disable=None)
-    for prefix in it:
+    for prefix in progress_bar(frames, f"cropping {name}", "frame", enabled=progress):
         crops, sk = crop_frame(prefix, kind, min_points, Path(detections) if detections else None, mug_meta)
         skipped += sk
         for c in crops:
@@ -329,7 +326,7 @@ def build_cropset(
         mug_meta: SPD's ``mug_meta.pkl``, to move mug origins back to the bbox centre.
         cache_dir: Where the ``.npz`` goes; None = no cache.
         seed: Seed of the cache sub-sampling.
-        progress: Show a tqdm bar while cropping.
+        progress: Report progress while cropping (:mod:`rfmpose.progress`).
         verbose: Print the summary line (always done when instances were skipped).
     """
     split_dir = Path(split_dir)

@@ -17,7 +17,7 @@ from torch.utils.data import ConcatDataset, DataLoader
 from rfmpose.config import to_plain as _plain
 from rfmpose.data.augment import build_augment
 from rfmpose.data.crops import build_cropset
-from rfmpose.data.dataset import ObjectDataset
+from rfmpose.data.dataset import NoisyCrops, ObjectDataset
 from rfmpose.errors import UserError
 from rfmpose.registry import register
 
@@ -28,19 +28,63 @@ def _nonempty(cs, path) -> None:
                         f"({cs.frames} frames read, {cs.skipped} instances too small)")
 
 
+def noise_spec(spec: Any, key: str) -> dict | None:
+    """A mask-noise spec as a mapping, or None for the exact masks (name ``none`` or strength 0)."""
+    spec = _plain(spec)
+    if spec is None or spec == "none":
+        return None
+    spec = {"name": spec} if isinstance(spec, str) else spec
+    if not isinstance(spec, dict) or "name" not in spec:
+        raise UserError(f"data.{key}={spec!r}; expected a mask-noise name or a mapping with a name "
+                        "(e.g. {name: detector, strength: 1.0})")
+    strength = spec.get("strength")
+    if strength is not None and (not isinstance(strength, (int, float)) or isinstance(strength, bool) or strength < 0):
+        raise UserError(f"data.{key}.strength={strength!r}; expected a number ≥ 0")
+    return None if spec["name"] == "none" or strength == 0 else dict(spec)
+
 
 class _ObjectDataModule(L.LightningDataModule):
     """Common loaders over train/val/test datasets set by ``setup``."""
 
     def __init__(self, num_points: int, batch_size: int, num_workers: int,
-                 augment: dict | None, seed: int = 0) -> None:
+                 augment: dict | None, seed: int = 0, mask_noise: Any = None,
+                 train_mask_noise: Any = None) -> None:
         super().__init__()
         if int(num_points) < 1:
             raise UserError(f"data.num_points={num_points}; expected a positive integer")
         self.num_points, self.batch_size = int(num_points), int(batch_size)
         self.num_workers, self.seed = int(num_workers), int(seed)
         self.augment = build_augment(_plain(augment))
+        self.mask_noise = noise_spec(mask_noise, "mask_noise")
+        self.train_mask_noise = noise_spec(train_mask_noise, "train_mask_noise")
+        for spec in (self.mask_noise, self.train_mask_noise):
+            if spec is not None:
+                from rfmpose.data.noise import build_mask_noise
+
+                build_mask_noise(spec)  # an unknown name or option fails here, not mid-run
         self.train_set = self.val_set = self.test_set = None
+
+    def _frame_split(self, path: Path, kind: str | None, train: bool, cache_dir: Path,
+                     detections: str | None = None, mug_meta: Any = None) -> ObjectDataset:
+        """The dataset of a split folder of frames: exact crops, or noisy crops when the
+        split's mask noise (``train_mask_noise`` for training, else ``mask_noise``) is on."""
+        noise = self.train_mask_noise if train else self.mask_noise
+        if noise is None:
+            cs = build_cropset(path, kind, self.min_points, self.cache_points, detections, mug_meta,
+                               cache_dir, self.seed)
+            _nonempty(cs, path)
+        else:
+            if detections:
+                raise UserError(f"data.detections={detections} and data.mask_noise: the noise models "
+                                "corrupt exact masks; use one or the other")
+            from rfmpose.data.windows import build_windowset
+
+            ws = build_windowset(path, kind, self.min_points, target_pixels=2 * self.num_points,
+                                 mug_meta=mug_meta, cache_dir=cache_dir)
+            if len(ws) == 0:
+                raise UserError(f"{path}: no object with at least the minimum number of points")
+            cs = NoisyCrops(ws, noise)
+        return ObjectDataset(cs, self.num_points, self.augment if train else None, train, self.seed)
 
     def _eval_loader(self, ds) -> DataLoader:
         return DataLoader(ds, batch_size=self.batch_size, shuffle=False,
@@ -91,7 +135,10 @@ class SynthDataModule(_ObjectDataModule):
             the training shapes, in a world generated with ``seen_test_scenes``).
         cache_points: Points kept per crop in the crop cache.
         min_points: Instances with fewer points are skipped (and counted).
-        seed: Seed of evaluation point sampling.
+        seed: Seed of evaluation point sampling (and of the evaluation splits' mask noise).
+        mask_noise: Detector and sensor model of the validation and test splits
+            (:mod:`rfmpose.data.noise`; name ``none`` or strength 0: the exact masks).
+        train_mask_noise: The same for the training split.
         generate: ``prepare_data`` generates the world under a ``root`` without ``world.json``
             (``rfmpose fit`` sets it); otherwise such a ``root`` is a one-line ``UserError``.
     """
@@ -100,8 +147,8 @@ class SynthDataModule(_ObjectDataModule):
                  batch_size: int = 32, num_workers: int = 0, augment: dict | None = None,
                  world: dict | None = None, val_split: str = "test", cache_points: int = 2048,
                  min_points: int = 50, seed: int = 0, test_split: str = "test",
-                 generate: bool = False) -> None:
-        super().__init__(num_points, batch_size, num_workers, augment, seed)
+                 mask_noise: Any = None, train_mask_noise: Any = None, generate: bool = False) -> None:
+        super().__init__(num_points, batch_size, num_workers, augment, seed, mask_noise, train_mask_noise)
         self.root = Path(str(root))
         self.world = dict(_plain(world) or {})
         self.val_split, self.cache_points, self.min_points = val_split, int(cache_points), int(min_points)
@@ -121,10 +168,7 @@ class SynthDataModule(_ObjectDataModule):
         generate_world(self.root, **self.world)
 
     def _split(self, split: str, train: bool) -> ObjectDataset:
-        cs = build_cropset(self.root / split, "synth", self.min_points, self.cache_points,
-                           cache_dir=self.root / "cache", seed=self.seed)
-        _nonempty(cs, self.root / split)
-        return ObjectDataset(cs, self.num_points, self.augment if train else None, train, self.seed)
+        return self._frame_split(self.root / split, "synth", train, self.root / "cache")
 
     def setup(self, stage: str | None = None) -> None:
         from rfmpose.data.synth import load_world_info, missing_world
@@ -163,7 +207,10 @@ class NocsDataModule(_ObjectDataModule):
         cache_dir: Crop cache (None = ``root/cache``).
         cache_points: Points kept per crop in the crop cache.
         min_points: Instances with fewer points are skipped (and counted).
-        seed: Seed of evaluation point sampling.
+        seed: Seed of evaluation point sampling (and of the evaluation splits' mask noise).
+        mask_noise: Detector and sensor model of the validation and test splits
+            (:mod:`rfmpose.data.noise`; name ``none`` or strength 0: the exact masks).
+        train_mask_noise: The same for the training splits.
     """
 
     def __init__(self, root: str = "data/NOCS", num_points: int = 1024, batch_size: int = 32,
@@ -172,8 +219,8 @@ class NocsDataModule(_ObjectDataModule):
                  val_split: str = "Real/test", test_split: str = "Real/test",
                  detections: str | None = None, mug_meta: str | None = None,
                  cache_dir: str | None = None, cache_points: int = 2048, min_points: int = 50,
-                 seed: int = 0) -> None:
-        super().__init__(num_points, batch_size, num_workers, augment, seed)
+                 seed: int = 0, mask_noise: Any = None, train_mask_noise: Any = None) -> None:
+        super().__init__(num_points, batch_size, num_workers, augment, seed, mask_noise, train_mask_noise)
         self.root = Path(str(root))
         self.train_splits, self.val_split, self.test_split = list(train_splits), val_split, test_split
         self.detections = detections
@@ -187,10 +234,7 @@ class NocsDataModule(_ObjectDataModule):
         if not path.is_dir():
             raise UserError(f"NOCS split folder {path} not found; expected data.root to hold "
                             "CAMERA/{train,val} and Real/{train,test} in the SPD layout")
-        cs = build_cropset(path, None, self.min_points, self.cache_points, detections,
-                           self.mug_meta, self.cache_dir, self.seed)
-        _nonempty(cs, path)
-        return ObjectDataset(cs, self.num_points, self.augment if train else None, train, self.seed)
+        return self._frame_split(path, None, train, self.cache_dir, detections, self.mug_meta)
 
     def setup(self, stage: str | None = None) -> None:
         if stage in (None, "fit") and self.train_set is None:

@@ -1,4 +1,5 @@
-"""Object samples (``docs/developer/contracts.md``) and the torch dataset of them over a crop set."""
+"""Object samples (``docs/developer/contracts.md``) and the torch dataset of them over a crop set,
+or over instance windows corrupted on the fly by a detector and sensor model."""
 
 from __future__ import annotations
 
@@ -33,11 +34,41 @@ def to_sample(crop: dict[str, Any], points: np.ndarray) -> dict[str, Any]:
     }
 
 
-class ObjectDataset:
-    """A torch ``Dataset`` of object samples over a :class:`CropSet`.
+class NoisyCrops:
+    """Object clouds made on the fly: each instance's window corrupted by a mask-noise model
+    (:mod:`rfmpose.data.noise`), then back-projected.
+
+    A corrupted mask with fewer than ``min_points`` valid pixels (a tiny object eroded away)
+    gives the exact mask's cloud instead.
 
     Args:
-        crops: The crop set.
+        windows: The instance windows of a split (:class:`~rfmpose.data.windows.WindowSet`).
+        noise: The mask-noise model or its spec.
+        min_points: Fewest points of a corrupted cloud.
+    """
+
+    def __init__(self, windows: Any, noise: Any, min_points: int = 16) -> None:
+        from rfmpose.data.noise import build_mask_noise
+
+        self.windows, self.noise, self.min_points = windows, build_mask_noise(noise), int(min_points)
+        self.fields = windows.fields
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def cloud(self, i: int, rng: np.random.Generator) -> np.ndarray:
+        """The ``(n, 3)`` cloud of instance ``i`` as the detector and sensor give it."""
+        window = self.windows.window(i)
+        depth, mask = self.noise.corrupt(window, rng)
+        points = window.points(depth, mask)
+        return points if len(points) >= self.min_points else window.points(window.depth, window.mask)
+
+
+class ObjectDataset:
+    """A torch ``Dataset`` of object samples over a :class:`CropSet` or :class:`NoisyCrops`.
+
+    Args:
+        crops: The crop set, or the noisy crops.
         num_points: Points per sample.
         augment (Callable | None): A callable on sample dicts (training only), or None.
         train: Random point sampling each access when True; a fixed sample per index otherwise.
@@ -61,7 +92,8 @@ class ObjectDataset:
             rng = np.random.default_rng([self.seed, i])
         f = self.crops.fields
         crop = {k: f[k][i] for k in (*FIELD_KEYS, "frame_id")}
-        sample = to_sample(crop, sample_points(self.crops.cloud(i), self.num_points, rng))
+        cloud = self.crops.cloud(i, rng) if isinstance(self.crops, NoisyCrops) else self.crops.cloud(i)
+        sample = to_sample(crop, sample_points(cloud, self.num_points, rng))
         for k in f:  # reader-specific extras (e.g. Omni6DPose symmetry labels) pass through
             if k not in FIELD_KEYS and k not in ("frame_id", "model"):
                 sample[k] = str(f[k][i])

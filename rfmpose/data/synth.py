@@ -277,10 +277,13 @@ def _replace_world(root: Path, tmp: Path) -> None:
 def _fill_world(tmp: Path, root: Path, jobs, shapes, params, seed, color, noise, progress) -> None:
     """Write models, scenes and ``world.json`` into ``tmp``, then move it to ``root``."""
     _write_models(tmp / "obj_models", shapes)
-    from tqdm import tqdm
+    from rfmpose.progress import progress as progress_counter
 
-    bar = tqdm(total=sum(j[2] for j in jobs), desc=f"synth world {root.name}", unit="frame",
-               disable=not progress or None, file=sys.stderr)
+    total = sum(j[2] for j in jobs)
+    if progress:
+        print(f"[rfmpose.data] rendering the synthetic world into {root}: {total} frames "
+              f"(a few minutes on 2 CPU cores; later runs reuse it)", file=sys.stderr, flush=True)
+    bar = progress_counter(total, f"rendering {root.name}", "frame", progress)
     counts = _render_scenes(tmp, jobs, shapes, params, seed, color, noise, bar)
     bar.close()
     info = _world_info(params, jobs, counts, shapes)
@@ -332,7 +335,7 @@ def generate_world(
         seen_test_scenes: Scene folders in the ``test_seen`` split (new scenes of the train
             shapes, ``test_frames_per_scene`` views each; 0: no such split).
         overwrite: Replace an existing world.
-        progress: Show a tqdm bar.
+        progress: Report progress (a bar on a terminal, one-line reports otherwise).
     """
     root = _target_folder(root, overwrite)
     params = _world_params(train_scenes, test_scenes, seq_count, seq_frames, objects_per_scene, seed,

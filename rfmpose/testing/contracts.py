@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
+import numpy as np
 import torch
 
 from rfmpose import registry
@@ -220,6 +221,58 @@ def check_exploration(obj: Any) -> None:
         assert torch.equal(value, again.actor[key]), f"rollout.actor[{key!r}] differs with the same generator seed"
 
 
+def tiny_window(seed: int = 0) -> Any:
+    """A rendered-like :class:`~rfmpose.data.windows.Window`: a 24 × 24 px disc of the instance
+    at 0.5 m in front of a table at 0.6 m, a neighbour instance at the side, a wall beyond."""
+    from rfmpose.data.camera import REAL_INTRINSICS
+    from rfmpose.data.windows import OTHER, THIS, Window
+
+    v, u = np.indices((64, 64))
+    depth = np.full((64, 64), 600, np.uint16)
+    depth[:, 56:] = 2500  # wall
+    labels = np.zeros((64, 64), np.uint8)
+    disc = (v - 32) ** 2 + (u - 28) ** 2 <= 12 ** 2
+    labels[disc], depth[disc] = THIS, 500
+    side = (v > 40) & (u < 10)
+    labels[side], depth[side] = OTHER, 550
+    return Window(depth, labels, (200, 280), REAL_INTRINSICS)
+
+
+def check_mask_noise(obj: Any) -> None:
+    """``corrupt(window, rng)`` returns ``(depth_mm (h, w) uint16, mask (h, w) bool)``; the same
+    seed gives the same result; a ``strength`` attribute ≥ 0."""
+    window = tiny_window()
+    assert isinstance(getattr(obj, "strength", None), (int, float)) and obj.strength >= 0, \
+        "a mask-noise model needs a numeric strength attribute ≥ 0"
+    depth, mask = obj.corrupt(window, np.random.default_rng(0))
+    assert isinstance(depth, np.ndarray) and depth.shape == window.depth.shape and depth.dtype == np.uint16, \
+        f"corrupt() must return the depth as a {window.depth.shape} uint16 array"
+    assert isinstance(mask, np.ndarray) and mask.shape == window.depth.shape and mask.dtype == bool, \
+        f"corrupt() must return the mask as a {window.depth.shape} bool array"
+    again_depth, again_mask = obj.corrupt(window, np.random.default_rng(0))
+    assert np.array_equal(depth, again_depth) and np.array_equal(mask, again_mask), \
+        "corrupt() differs with the same generator seed"
+    assert window.labels.sum() == tiny_window().labels.sum(), "corrupt() must not modify the window"
+
+
+def check_cloud_filter(obj: Any) -> None:
+    """Clouds ``(B, N, 3)`` in, the same shape out plus a kept fraction ``(B,)`` in (0, 1]; a
+    compact cloud comes back unchanged; the output points are input points."""
+    batch = fake_object_batch(3, 128)
+    points = batch["points"]
+    out, kept = obj(points)
+    assert isinstance(out, torch.Tensor) and out.shape == points.shape, \
+        f"a cloud filter must return clouds of shape {tuple(points.shape)}"
+    assert isinstance(kept, torch.Tensor) and kept.shape == (points.shape[0],), "the kept fraction must be (B,)"
+    assert bool(((kept > 0) & (kept <= 1)).all()), "the kept fraction must be in (0, 1]"
+    member = (out[:, :, None, :] == points[:, None, :, :]).all(-1).any(-1).all()
+    assert bool(member), "a cloud filter must return points of the input cloud"
+    ball = torch.nn.functional.normalize(torch.randn(2, 256, 3, generator=torch.Generator().manual_seed(0)), dim=-1)
+    compact = 0.05 * ball + torch.tensor([0.0, 0.0, 0.7])
+    same, _ = obj(compact)
+    assert torch.equal(same, compact), "a cloud filter must leave a compact cloud (a 5 cm sphere) unchanged"
+
+
 CHECKS: dict[str, Callable[[Any], None]] = {
     "size_head": check_size_head,
     "pose": check_pose,
@@ -230,6 +283,8 @@ CHECKS: dict[str, Callable[[Any], None]] = {
     "estimator": check_estimator,
     "datamodule": check_datamodule,
     "exploration": check_exploration,
+    "mask_noise": check_mask_noise,
+    "cloud_filter": check_cloud_filter,
 }
 
 

@@ -1,0 +1,2 @@
+# Keep every point of the cloud.
+name: none
