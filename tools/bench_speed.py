@@ -1,27 +1,30 @@
-"""Inference speed of RFM-Pose: latency, throughput, the H = 500 reference, scaling and GFLOP/s.
+"""Inference speed of RFM-Pose per backend: ms/object, objects/s, tracking FPS, share of matmul peak.
 
 Usage::
 
-    python tools/bench_speed.py                          # the bundled model, CPU, full run
-    python tools/bench_speed.py --untrained --quick      # an untrained default-config model
-    python tools/bench_speed.py --ckpt RUN/checkpoints/last.ckpt --device cuda --output gpu.md
+    python tools/bench_speed.py                          # the bundled model, every backend, CPU
+    python tools/bench_speed.py --quick                  # few repeats: checks the script works
+    python tools/bench_speed.py --backends torch,onnx --seq data_cache/synth/default/seq/scene_1
+    python tools/bench_speed.py --device cuda --precisions fp32,bf16,fp16 --output gpu.md
 
 Everything is measured in one run on one machine and printed as Markdown (``--output`` also
-writes it to a file):
+writes it to a file). The backends (:mod:`rfmpose.inference.backends`) are timed *interleaved*
+(each repetition runs every backend once, in rotating order), so a disturbance of a shared
+machine falls on all of them alike: read the ratios. The run prints:
 
-1. the machine (CPU model, cores, torch threads, device);
-2. per-object latency (median, p90; one object per call) and throughput (``--batch`` objects
-   per call) for K = 50 at H = 5, 10, 20, with the encoder, the sampling and the
-   ranking/aggregation timed separately, plus the same network at H = 500 (GenPose's step
-   count) as the in-run reference and the speed-up against it;
-3. the full :class:`rfmpose.PoseEstimator` call (validation and resampling included);
-4. scaling of latency with K, with the number of points N and with the objects per call;
-5. the pipeline's achieved GFLOP/s (matmul/conv FLOPs counted by
-   ``torch.utils.flop_counter``) against a large matmul's GFLOP/s measured in the same run.
-
-The staged timing re-runs the model's own ``estimate`` steps one by one (encoder → Euler
-integration → critic + ranker + aggregator); before timing it is checked to give the same poses
-as ``PoseModel.estimate`` with the same seed.
+1. the machine (CPU, cores, threads, device) and its load average (``os.getloadavg``) at the
+   start and the end;
+2. each backend's deviation from the torch backend on the same clouds and prior draws (a float32
+   backend off by more than 1e-4 is not timed);
+3. for H = 5, 10, 20 and K = 50: ms/object and objects/s at one object per call (median, p90) and
+   at ``--batch`` objects per call, and the speed-up over the torch backend, for the model's
+   pipeline (encoder, sampling, ranking and aggregation);
+4. the :class:`rfmpose.PoseEstimator` call end to end (validation, resampling of a 2000-point cloud);
+5. with ``--seq`` (default: the default world's ``seq/scene_1`` when it exists), tracking FPS
+   end to end over ``--track-frames`` frames, data loading included;
+6. each backend's matmul FLOPs per object (``torch.utils.flop_counter``; the onnx graphs compute
+   what ``fused`` does) and its achieved GFLOP/s against a 2048×2048 fp32 matmul measured in the
+   same run (before and after the timings).
 """
 
 from __future__ import annotations
@@ -30,33 +33,47 @@ import argparse
 import os
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rfmpose.inference.pipeline import rank_and_aggregate  # noqa: E402
+HS = (5, 10, 20)
+K = 50
+#: Deviation from the torch backend above which a float32 backend is not timed.
+FP32_TOLERANCE = 1e-4
 
 
 # -- machine ---------------------------------------------------------------------------------
-def machine(device: str) -> list[tuple[str, str]]:
+def machine_rows(device: str) -> list[tuple[str, str]]:
+    """Rows of the machine table."""
     from rfmpose.machine import cpu_model
 
-    cpu = cpu_model()
     try:
         usable = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover
         usable = os.cpu_count()
-    rows = [("CPU", cpu), ("cores", f"{os.cpu_count()} logical, {usable} usable by this process"),
-            ("torch", f"{torch.__version__}, {torch.get_num_threads()} threads"),
-            ("device", device)]
+    rows = [("CPU", cpu_model()), ("cores", f"{os.cpu_count()} logical, {usable} usable by this process"),
+            ("torch", f"{torch.__version__}, {torch.get_num_threads()} threads"), ("device", device)]
     if device.startswith("cuda"):
         rows.append(("GPU", torch.cuda.get_device_name(device)))
+    try:
+        import onnxruntime
+
+        rows.append(("onnxruntime", onnxruntime.__version__))
+    except ImportError:
+        rows.append(("onnxruntime", "not installed (no onnx backend)"))
     return rows
+
+
+def load() -> str:
+    """The load average over 1, 5 and 15 minutes."""
+    return " / ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def sync(device: torch.device) -> None:
@@ -64,8 +81,22 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-# -- model -----------------------------------------------------------------------------------
-def build_untrained(stage: str, device: str) -> Any:
+def matmul_gflops(device: torch.device, size: int, repeats: int) -> float:
+    """GFLOP/s of a ``size``×``size`` fp32 matmul (median)."""
+    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
+    times = []
+    for i in range(repeats + 1):
+        sync(device)
+        t0 = time.perf_counter()
+        a @ b
+        sync(device)
+        if i:
+            times.append(time.perf_counter() - t0)
+    return 2 * size ** 3 / statistics.median(times) / 1e9
+
+
+# -- model and backends ----------------------------------------------------------------------
+def build_untrained(stage: str, device: str) -> tuple[Any, int]:
     """A model of the default config (``rfmpose fit stage=fm``), randomly initialised."""
     from rfmpose.cli import compose_config
     from rfmpose.training.fm import FlowMatchingModule
@@ -90,206 +121,253 @@ def build_untrained(stage: str, device: str) -> Any:
     return model.eval().to(device), int(cfg.data.num_points)
 
 
-class Staged:
-    """The steps of :meth:`PoseModel.estimate` one by one, each timed."""
+def build_backends(model: Any, names: list[str], precisions: list[str], n_points: int) -> dict[str, Any]:
+    """``{label: runner}``: every backend in float32, and the torch backends in each half precision."""
+    from rfmpose.inference.backends import make_networks
 
-    def __init__(self, model: Any, ranker: Any, aggregator: Any, keep_ratio: float) -> None:
-        self.m, self.ranker, self.aggregator, self.keep_ratio = model, ranker, aggregator, keep_ratio
-        self.score = model.critic is not None and getattr(ranker, "uses_scores", False)
-
-    @torch.no_grad()
-    def __call__(self, points: torch.Tensor, k: int, h: int, gen: torch.Generator) -> tuple[dict, list[float]]:
-        dev, m = points.device, self.m
-        marks = [time.perf_counter()]
-        feature = m.encoder(points)
-        cond = m.velocity.condition(feature)
-        centroid = points.mean(1)
-        sync(dev)
-        marks.append(time.perf_counter())
-        b, d = points.shape[0], m.pose.dim
-        x0 = torch.randn(b, k, d, generator=gen, dtype=points.dtype).to(dev)
-        out = m.integrator(lambda x, t: m.velocity.velocity(x, t, cond), x0, 0.0, 1.0, steps=h, return_path=self.score)
-        x = out[-1] if self.score else out
-        R, t = m.pose.decode(x, centroid[:, None])
-        sync(dev)
-        marks.append(time.perf_counter())
-        v_rot = v_trans = None
-        if self.score:
-            values = m.critic_values(out[-2], (h - 1) * (1.0 / h), m.critic_context(feature, points))
-            v_rot, v_trans = values[..., 0], values[..., 1]
-        Rf, tf = rank_and_aggregate(R, t, self.ranker, self.aggregator, self.keep_ratio, v_rot, v_trans)
-        sync(dev)
-        marks.append(time.perf_counter())
-        return {"R": Rf, "t": tf}, [1e3 * (b_ - a_) for a_, b_ in zip(marks, marks[1:])]
+    runners = {}
+    for precision in precisions:
+        for name in names:
+            if precision != "fp32" and name == "onnx":
+                continue
+            label = name if precision == "fp32" else f"{name} {precision}"
+            t0 = time.perf_counter()
+            runners[label] = make_networks(model, name, precision, num_points=n_points)
+            print(f"[bench] {label}: built in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return runners
 
 
 def clouds(b: int, n: int, device: torch.device, seed: int = 0) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
-    pts = torch.randn(b, n, 3, generator=g) * 0.05 + torch.tensor([0.0, 0.0, 0.8])
-    return pts.to(device)
+    return (torch.randn(b, n, 3, generator=g) * 0.05 + torch.tensor([0.0, 0.0, 0.8])).to(device)
 
 
-def timed(fn, repeats: int, warmup: int = 1) -> list[list[float]]:
-    """Per-run lists of stage milliseconds after ``warmup`` untimed runs."""
-    for _ in range(warmup):
+class Pipeline:
+    """The model's ``estimate`` (encoder, sampling, ranking, aggregation) with a given runner."""
+
+    def __init__(self, model: Any, ranker: Any, aggregator: Any) -> None:
+        self.model, self.ranker, self.aggregator = model, ranker, aggregator
+
+    def __call__(self, networks: Any, points: torch.Tensor, h: int, seed: int = 0) -> dict[str, torch.Tensor]:
+        return self.model.estimate({"points": points}, K, h, ranker=self.ranker, aggregator=self.aggregator,
+                                   keep_ratio=0.6, generator=torch.Generator().manual_seed(seed), networks=networks)
+
+
+def deviations(pipe: Pipeline, runners: dict[str, Any], points: torch.Tensor) -> dict[str, tuple[float, float]]:
+    """Largest rotation-entry and translation (m) deviation of each runner from ``torch``."""
+    ref = pipe(runners["torch"], points, 20)
+    out = {}
+    for label, nets in runners.items():
+        got = pipe(nets, points, 20)
+        out[label] = (float((got["R"] - ref["R"]).abs().max()), float((got["t"] - ref["t"]).abs().max()))
+    return out
+
+
+def interleaved(fns: dict[str, Callable[[], Any]], repeats: int, device: torch.device) -> dict[str, list[float]]:
+    """Seconds per call of each function: one warm-up each, then ``repeats`` rounds that run
+    every function once, the order rotating from round to round."""
+    for fn in fns.values():
         fn()
-    return [fn() for _ in range(repeats)]
+    names, times = list(fns), {name: [] for name in fns}
+    for r in range(repeats):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            sync(device)
+            t0 = time.perf_counter()
+            fns[name]()
+            sync(device)
+            times[name].append(time.perf_counter() - t0)
+    return times
 
 
 def p90(xs: list[float]) -> float:
     return float(np.percentile(xs, 90))
 
 
+# -- sections --------------------------------------------------------------------------------
+def latency_section(pipe: Pipeline, runners: dict[str, Any], n_points: int, batch: int, reps: int,
+                    device: torch.device) -> tuple[list[str], dict[tuple[str, int], float]]:
+    """The H × backend table; returns its lines and the batched seconds per object."""
+    one, many = clouds(1, n_points, device, 1), clouds(batch, n_points, device, 2)
+    lines = [f"### Latency (1 object per call) and throughput ({batch} per call), K = {K}", "",
+             "| H | backend | ms/object (1/call) median | p90 | objects/s (1/call) | ms/object "
+             f"({batch}/call) | objects/s ({batch}/call) | speed-up over torch (1 / {batch} per call) |",
+             "|---|---|---|---|---|---|---|---|"]
+    per_object: dict[tuple[str, int], float] = {}
+    for h in HS:
+        single = interleaved({k: (lambda n=n: pipe(n, one, h)) for k, n in runners.items()}, reps, device)
+        batched = interleaved({k: (lambda n=n: pipe(n, many, h)) for k, n in runners.items()},
+                              max(2, reps // 3), device)
+        ref_single, ref_batched = statistics.median(single["torch"]), statistics.median(batched["torch"])
+        for label in runners:
+            s, b = statistics.median(single[label]), statistics.median(batched[label])
+            per_object[(label, h)] = b / batch
+            lines.append(f"| {h} | {label} | {1e3 * s:.1f} | {1e3 * p90(single[label]):.1f} | {1 / s:.1f} | "
+                         f"{1e3 * b / batch:.2f} | {batch / b:.1f} | {ref_single / s:.2f}× / {ref_batched / b:.2f}× |")
+    return lines + [""], per_object
+
+
+def api_section(model: Any, runners: dict[str, Any], api: Any, batch: int, reps: int,
+                device: torch.device) -> list[str]:
+    """``PoseEstimator.estimate`` and ``estimate_batch`` per backend, end to end."""
+    rng = np.random.default_rng(0)
+    cloud = (rng.normal(size=(2000, 3)) * 0.05 + [0, 0, 0.8]).astype(np.float32)
+    estimators = {}
+    for label, nets in runners.items():
+        est = type(api)(model, device=device, num_points=api.num_points, stage=api.stage, source=api.source)
+        est.networks = nets
+        estimators[label] = est
+    single = interleaved({k: (lambda e=e: e.estimate(cloud, "mug")) for k, e in estimators.items()}, reps, device)
+    many = interleaved({k: (lambda e=e: e.estimate_batch([cloud] * batch, "mug")) for k, e in estimators.items()},
+                       max(2, reps // 4), device)
+    lines = ["### `PoseEstimator` end to end (validation, resampling of a 2000-point cloud, K = 50, H = 20)", "",
+             f"| backend | estimate ms median | p90 | objects/s | estimate_batch ({batch}) objects/s |",
+             "|---|---|---|---|---|"]
+    for label in runners:
+        s = statistics.median(single[label])
+        lines.append(f"| {label} | {1e3 * s:.1f} | {1e3 * p90(single[label]):.1f} | {1 / s:.1f} | "
+                     f"{batch / statistics.median(many[label]):.1f} |")
+    return lines + [""]
+
+
+def tracking_section(model: Any, runners: dict[str, Any], seq: Path, frames: int, n_points: int) -> list[str]:
+    """Tracking FPS end to end (data loading included) per backend over the first ``frames`` frames."""
+    from rfmpose.data.sequences import FrameSource
+    from rfmpose.tracking import TrackSettings, track_sequence
+
+    source = FrameSource(seq, num_points=n_points)
+    subset = _FirstFrames(source, frames)
+    per_frame = len(source[0].samples)
+    lines = [f"### Tracking `{seq}` ({frames} frames, {per_frame} objects in the first; K = 10, H' = 6, t0 = 0.7)",
+             "", "| backend | FPS end to end | FPS network | FPS data |", "|---|---|---|---|"]
+    for label, nets in runners.items():
+        with tempfile.TemporaryDirectory() as run_dir:
+            callback = track_sequence(model, subset, run_dir, TrackSettings(), networks=nets,
+                                      device=str(model.device))
+        t = callback.summary["timing"]
+        lines.append(f"| {label} | {t['fps_end_to_end']:.1f} | {t['fps_network']:.1f} | {t['fps_data']:.1f} |")
+    return lines + [""]
+
+
+class _FirstFrames:
+    """The first ``n`` frames of a frame source."""
+
+    def __init__(self, source: Any, n: int) -> None:
+        self.source, self.n = source, min(int(n), len(source))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> Any:
+        if i >= self.n:
+            raise IndexError(i)
+        return self.source[i]
+
+
+def flops_section(pipe: Pipeline, runners: dict[str, Any], per_object: dict[tuple[str, int], float],
+                  n_points: int, peaks: list[float]) -> list[str]:
+    """GFLOP per object and the share of the matmul peak of each backend at H = 20."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    # compiled and onnx run fused's graph, a half precision its base's: count torch and fused only
+    points = clouds(4, n_points, pipe.model.device)
+    from rfmpose.models.networks import FusedNetworks
+
+    counts = {}
+    for label in ("torch", "fused"):
+        nets = runners.get(label) or FusedNetworks(pipe.model)
+        with FlopCounterMode(display=False) as fc:
+            pipe(nets, points, 20)
+        counts[label] = fc.get_total_flops() / 4
+    peak = statistics.mean(peaks)
+    lines = ["### Achieved GFLOP/s (K = 50, H = 20, batched)", "",
+             f"Matmul peak: {' and '.join(f'{p:.1f}' for p in peaks)} GFLOP/s (2048×2048 fp32, before and after "
+             f"the timings; mean {peak:.1f}).", "",
+             "| backend | GFLOP per object | GFLOP/s | share of matmul peak |", "|---|---|---|---|"]
+    for label in runners:
+        flops = counts.get("torch" if label.split()[0] == "torch" else "fused")
+        if flops is None:
+            continue
+        rate = flops / per_object[(label, 20)] / 1e9
+        lines.append(f"| {label} | {flops / 1e9:.3f} | {rate:.1f} | {100 * rate / peak:.0f}% |")
+    return lines + [""]
+
+
 # -- main ------------------------------------------------------------------------------------
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    from rfmpose.inference.backends import BACKENDS
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", help="checkpoint (default: the bundled model)")
     ap.add_argument("--untrained", action="store_true", help="an untrained model of the default config")
     ap.add_argument("--stage", choices=("fm", "ppo"), default="ppo", help="stage of --untrained (ppo: with critic)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, help="torch threads (default: torch's)")
-    ap.add_argument("--quick", action="store_true", help="few repeats and settings: checks the script works")
+    ap.add_argument("--backends", default=",".join(BACKENDS), help=f"comma-separated (default: {','.join(BACKENDS)})")
+    ap.add_argument("--precisions", default="fp32", help="comma-separated fp32,bf16,fp16 (half: torch backends)")
+    ap.add_argument("--quick", action="store_true", help="few repeats: checks the script works")
     ap.add_argument("--batch", type=int, help="objects per call of the throughput rows (default 32; quick 8)")
-    ap.add_argument("--repeats", type=int, help="timed runs per setting (default 20; quick 3)")
+    ap.add_argument("--repeats", type=int, help="timed rounds per setting (default 12; quick 2)")
+    ap.add_argument("--seq", help="sequence folder for the tracking rows (default: the default world's scene_1; "
+                                  "none: no tracking rows)")
+    ap.add_argument("--track-frames", type=int, default=60, help="frames of the tracking rows (default 60)")
     ap.add_argument("--output", help="also write the Markdown to this file")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    quick = args.quick
-    reps = args.repeats or (3 if quick else 20)
-    batch = args.batch or (8 if quick else 32)
-    device = torch.device(args.device)
 
+def load_model(args: argparse.Namespace) -> tuple[Any, Any, str]:
+    """``(model, PoseEstimator, source)`` of the arguments."""
     from rfmpose.api import PoseEstimator
 
     if args.untrained:
         model, n_points = build_untrained(args.stage, args.device)
-        api = PoseEstimator(model, device=device, num_points=n_points, stage=args.stage, source="untrained")
-        source = f"untrained default config (stage {args.stage})"
+        api = PoseEstimator(model, device=args.device, num_points=n_points, stage=args.stage, source="untrained")
+        return model, api, f"untrained default config (stage {args.stage})"
+    api = PoseEstimator.from_checkpoint(args.ckpt, device=args.device)
+    return api.model, api, api.source
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    reps, batch = args.repeats or (2 if args.quick else 12), args.batch or (8 if args.quick else 32)
+    device = torch.device(args.device)
+    from rfmpose.errors import UserError
+
+    load_start = load()
+    try:
+        model, api, source = load_model(args)
+        runners = build_backends(model, ["torch"] + [b for b in args.backends.split(",") if b and b != "torch"],
+                                 [p for p in args.precisions.split(",") if p], api.num_points)
+    except UserError as exc:
+        print(f"bench_speed: error: {exc}", file=sys.stderr)
+        return 2
+    n_points = api.num_points
+    peaks = [matmul_gflops(device, 1024 if args.quick else 2048, 4 if args.quick else 10)]
+    pipe = Pipeline(model, api.ranker, api.aggregator)
+    dev = deviations(pipe, runners, clouds(3, n_points, device, 3))
+    out = ["## Inference speed per backend (`tools/bench_speed.py" + (" --quick" if args.quick else "") + "`)", "",
+           "| machine | |", "|---|---|", *[f"| {k} | {v} |" for k, v in machine_rows(args.device)],
+           f"| model | {source}; {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; N = {n_points} |",
+           f"| timing | interleaved rounds, median over {reps} (1 object per call) and {max(2, reps // 3)} "
+           f"({batch} per call) after a warm-up; ρ = 0.6; ranker {type(api.ranker).__name__} |",
+           f"| load average (1/5/15 min) at the start | {load_start} |", "",
+           "Deviation from the torch backend (same clouds and prior draws, H = 20; largest rotation-matrix "
+           "entry / translation in m): " + ", ".join(f"{k} {r:.1e} / {t:.1e}" for k, (r, t) in dev.items()), ""]
+    for label, (r, t) in list(dev.items()):
+        if not label.endswith(("bf16", "fp16")) and max(r, t) > FP32_TOLERANCE:
+            print(f"bench_speed: {label} deviates from torch by {max(r, t):.2g}; not timed", file=sys.stderr)
+            del runners[label]
+    lines, per_object = latency_section(pipe, runners, n_points, batch, reps, device)
+    out += lines + api_section(model, runners, api, batch, reps, device)
+    seq = Path(args.seq) if args.seq else Path("data_cache/synth/default/seq/scene_1")
+    if seq.is_dir():
+        out += tracking_section(model, runners, seq, 10 if args.quick else args.track_frames, n_points)
     else:
-        from rfmpose.errors import UserError
-
-        try:
-            api = PoseEstimator.from_checkpoint(args.ckpt, device=args.device)
-        except UserError as exc:
-            print(f"bench_speed: error: {exc} (or time an untrained model with --untrained)", file=sys.stderr)
-            return 2
-        model, n_points = api.model, api.num_points
-        source = api.source
-    staged = Staged(model, api.ranker, api.aggregator, keep_ratio=0.6)
-    n_params = sum(p.numel() for p in model.parameters())
-
-    # The staged pipeline must be the model's estimate.
-    pts = clouds(3, n_points, device)
-    ref = model.estimate({"points": pts}, 50, 5, ranker=api.ranker, aggregator=api.aggregator, keep_ratio=0.6,
-                         generator=torch.Generator().manual_seed(1))
-    got, _ = staged(pts, 50, 5, torch.Generator().manual_seed(1))
-    if not (torch.allclose(ref["R"], got["R"], atol=1e-5) and torch.allclose(ref["t"], got["t"], atol=1e-6)):
-        print("staged timing does not reproduce PoseModel.estimate; refusing to report", file=sys.stderr)
-        return 1
-
-    out: list[str] = ["## Inference speed (`tools/bench_speed.py" + (" --quick" if quick else "") + "`)", ""]
-    out += ["| machine | |", "|---|---|"]
-    out += [f"| {k} | {v} |" for k, v in machine(args.device)]
-    out += [f"| model | {source}; {n_params / 1e6:.2f} M parameters; N = {n_points} points |",
-            f"| timing | median and p90 over {reps} runs after a warm-up; K = 50, ρ = 0.6 |", ""]
-
-    def run_stage(b: int, k: int, h: int, n: int, r: int) -> list[list[float]]:
-        p = clouds(b, n, device, seed=b + n)
-        g = torch.Generator().manual_seed(0)
-        return timed(lambda: staged(p, k, h, g)[1], r)
-
-    # 1. latency and throughput per H
-    out += ["### Latency (one object per call) and throughput (" + str(batch) + " objects per call)", "",
-            "| H | encoder ms | sampling ms | rank+agg ms | latency median ms | p90 ms | objects/s (1/call) "
-            f"| batched ms/object | objects/s ({batch}/call) |",
-            "|---|---|---|---|---|---|---|---|---|"]
-    lat: dict[int, float] = {}
-    thr: dict[int, float] = {}
-    for h in (5, 10, 20, 500):
-        r = max(2, reps // 5) if h == 500 else reps
-        single = run_stage(1, 50, h, n_points, r)
-        totals = [sum(s) for s in single]
-        med = [statistics.median(s[i] for s in single) for i in range(3)]
-        batched = run_stage(batch, 50, h, n_points, max(2, r // 2))
-        bt = statistics.median(sum(s) for s in batched)
-        lat[h], thr[h] = statistics.median(totals), batch / (bt / 1e3)
-        label = f"{h} (GenPose steps, reference)" if h == 500 else str(h)
-        out.append(f"| {label} | {med[0]:.1f} | {med[1]:.1f} | {med[2]:.1f} | {lat[h]:.1f} | {p90(totals):.1f} | "
-                   f"{1e3 / lat[h]:.1f} | {bt / batch:.2f} | {thr[h]:.1f} |")
-    out += ["", "Speed-up against H = 500 with the same network: "
-            + ", ".join(f"H = {h}: {lat[500] / lat[h]:.1f}× latency, {thr[h] / thr[500]:.1f}× throughput"
-                        for h in (5, 10, 20)), ""]
-
-    # 2. the public API, end to end
-    rng = np.random.default_rng(0)
-    cloud_np = (rng.normal(size=(2000, 3)) * 0.05 + [0, 0, 0.8]).astype(np.float32)
-    api_times = []
-    for i in range(reps + 1):
-        sync(device)
-        t0 = time.perf_counter()
-        api.estimate(cloud_np, "mug")
-        sync(device)
-        if i:
-            api_times.append(1e3 * (time.perf_counter() - t0))
-    many = [cloud_np] * batch
-    t0 = time.perf_counter()
-    r_api = max(2, reps // 4)
-    for _ in range(r_api):
-        api.estimate_batch(many, ["mug"] * batch)
-    api_batch = (time.perf_counter() - t0) / r_api
-    out += ["### `PoseEstimator` end to end (validation, resampling of a 2000-point cloud, K = 50, H = 20)", "",
-            "| call | median ms | p90 ms | objects/s |", "|---|---|---|---|",
-            f"| estimate (1 object) | {statistics.median(api_times):.1f} | {p90(api_times):.1f} | "
-            f"{1e3 / statistics.median(api_times):.1f} |",
-            f"| estimate_batch ({batch} objects) | {1e3 * api_batch:.1f} | | {batch / api_batch:.1f} |", ""]
-
-    # 3. scaling (H = 20)
-    ks = (10, 50, 200) if quick else (10, 25, 50, 100, 200)
-    ns = (256, 1024, 4096) if quick else (256, 512, 1024, 2048, 4096)
-    bs = (1, 8, 64) if quick else (1, 2, 4, 8, 16, 32, 64)
-    sr = max(2, reps // 2)
-    out += ["### Scaling (H = 20; one object per call unless stated)", "",
-            "| varied | value | encoder ms | sampling ms | rank+agg ms | total ms per call | ms per object |",
-            "|---|---|---|---|---|---|---|"]
-    for name, values in (("K", ks), ("N points", ns), ("objects per call", bs)):
-        for v in values:
-            k, n, b = (v, n_points, 1) if name == "K" else (50, v, 1) if name == "N points" else (50, n_points, v)
-            res = run_stage(b, k, 20, n, sr if b < 32 else max(2, sr // 2))
-            med = [statistics.median(s[i] for s in res) for i in range(3)]
-            tot = statistics.median(sum(s) for s in res)
-            out.append(f"| {name} | {v} | {med[0]:.1f} | {med[1]:.1f} | {med[2]:.1f} | {tot:.1f} | {tot / b:.2f} |")
-    out.append("")
-
-    # 4. achieved GFLOP/s against a large matmul
-    from torch.utils.flop_counter import FlopCounterMode
-
-    p = clouds(batch, n_points, device)
-    with FlopCounterMode(display=False) as fc:
-        staged(p, 50, 20, torch.Generator().manual_seed(0))
-    flops = fc.get_total_flops()
-    res = run_stage(batch, 50, 20, n_points, max(2, reps // 2))
-    t_pipe = statistics.median(sum(s) for s in res) / 1e3
-    size = 1024 if quick else 2048
-    a = torch.randn(size, size, device=device)
-    bmat = torch.randn(size, size, device=device)
-    mm = []
-    for i in range(4 if quick else 10):
-        sync(device)
-        t0 = time.perf_counter()
-        a @ bmat
-        sync(device)
-        if i:
-            mm.append(time.perf_counter() - t0)
-    mm_gflops = 2 * size ** 3 / statistics.median(mm) / 1e9
-    pipe_gflops = flops / t_pipe / 1e9
-    out += ["### Achieved GFLOP/s (K = 50, H = 20, " + str(batch) + " objects per call)", "",
-            "| | GFLOP per object | GFLOP/s | share of matmul |", "|---|---|---|---|",
-            f"| pipeline (matmul/conv FLOPs) | {flops / batch / 1e9:.3f} | {pipe_gflops:.1f} | "
-            f"{100 * pipe_gflops / mm_gflops:.0f}% |",
-            f"| {size}×{size} matmul, fp32 | | {mm_gflops:.1f} | 100% |", ""]
-
+        out += [f"(No tracking rows: {seq} is not a sequence folder; pass --seq.)", ""]
+    peaks.append(matmul_gflops(device, 1024 if args.quick else 2048, 4 if args.quick else 10))
+    out += flops_section(pipe, runners, per_object, n_points, peaks)
+    out += [f"Load average (1/5/15 min) at the end: {load()}.", ""]
     text = "\n".join(out)
     print(text)
     if args.output:

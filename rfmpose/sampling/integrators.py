@@ -3,7 +3,9 @@
 Interface: ``integrator(velocity_fn, x0, t0=0.0, t1=1.0, steps=H, return_path=False)`` where
 ``velocity_fn(x, t)`` takes ``x`` of shape ``(..., D)`` and a float tensor ``t`` of shape
 ``x.shape[:-1]`` and returns ``(..., D)``. With ``return_path`` the states at every grid time
-``t_h = t0 + h·(t1 − t0)/H`` come back as ``(H + 1, ..., D)``.
+``t_h = t0 + h·(t1 − t0)/H`` come back as ``(H + 1, ..., D)``. The built-in schemes pass ``t`` as
+a broadcast view of one number (every stride 0: all states of a step are at one time), which
+lets a velocity field embed the time once per step (:func:`rfmpose.models.networks.single_time`).
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ class Integrator:
 
 
 def _time(x: Tensor, t: float) -> Tensor:
-    return torch.full(x.shape[:-1], t, dtype=x.dtype, device=x.device)
+    return torch.full((), t, dtype=x.dtype, device=x.device).expand(x.shape[:-1])
 
 
 @register("integrator", "euler")

@@ -1,0 +1,146 @@
+"""An export folder: the graph files and :data:`SETTINGS_FILE`, written all at once or not at all.
+
+The JSON says everything a runtime needs around the graphs (docs/deployment.md has a standalone
+numpy + onnxruntime loop that reads nothing else): the pose vector and how it decodes, the
+points per cloud, the prior, the time grid and the integrator's step, K, H and ρ, what the critic reads,
+each graph's file and its input and output shapes (dynamic axes by name), and the model spec.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from rfmpose.errors import UserError
+
+#: The JSON of an export folder.
+SETTINGS_FILE = "rfmpose_export.json"
+
+#: ``format_version`` of :data:`SETTINGS_FILE`.
+FORMAT_VERSION = 1
+
+#: Graph file suffix per format.
+SUFFIXES = {"onnx": ".onnx", "torchscript": ".pt"}
+
+#: One step of each built-in integrator from ``x`` at ``t_h``, with ``dt = 1 / steps``.
+STEPS = {"euler": "x <- x + dt * v(x, t_h)",
+         "midpoint": "x <- x + dt * v(x + dt/2 * v(x, t_h), t_h + dt/2)",
+         "heun": "v0 = v(x, t_h); x <- x + dt/2 * (v0 + v(x + dt * v0, t_h + dt))"}
+
+
+def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str, Any],
+                    sampling: dict[str, Any]) -> dict[str, Any]:
+    """The content of :data:`SETTINGS_FILE`.
+
+    Args:
+        model: The :class:`~rfmpose.models.pose_model.PoseModel`.
+        fmt: ``onnx`` or ``torchscript``.
+        shapes: ``{graph: {"inputs", "outputs"}}`` (:meth:`rfmpose.export.graphs.Graph.shapes`).
+        info: What the checkpoint says of the model (``stage``, ``num_points``, ``path``).
+        sampling: ``num_candidates``, ``steps``, ``keep_ratio``.
+    """
+    from rfmpose import __version__
+
+    pose = model.pose
+    critic = None
+    if model.critic is not None:
+        critic = {"num_points": int(model.critic.num_points),
+                  "time": "t0 + (steps - 1) * (1 - t0) / steps: the start of the last step",
+                  "local_points": "R^T (p - t) / (mean distance of the cloud's points to their mean), "
+                                  "p = points[:, floor(i * N / num_points)]"}
+    return {
+        "format": f"rfmpose-{fmt}", "format_version": FORMAT_VERSION, "rfmpose_version": __version__,
+        "source": info.get("path"), "stage": info.get("stage"),
+        "num_points": int(info["num_points"]),
+        "graphs": {name: {"file": name + SUFFIXES[fmt], **shape} for name, shape in shapes.items()},
+        "pose": {"spec": model.spec["pose"], "dim": int(pose.dim), "rot_dim": int(pose.rot_dim),
+                 "translation_scale": float(pose.translation_scale),
+                 "translation": "t = x[rot_dim:] * translation_scale + mean(points)"},
+        "sampling": {"num_candidates": int(sampling["num_candidates"]), "steps": int(sampling["steps"]),
+                     "keep_ratio": float(sampling["keep_ratio"]), "integrator": model.spec["integrator"],
+                     "prior": "x_0 ~ N(0, I), shape (batch, num_candidates, dim)",
+                     "time_grid": "t_h = h / steps for h = 0 .. steps - 1, passed as t of shape (1, 1)",
+                     "step": STEPS.get(_integrator_name(model.spec["integrator"]),
+                                       "see the integrator's step in rfmpose.sampling.integrators")},
+        "critic": critic,
+        "model": model.spec,
+    }
+
+
+def _integrator_name(spec: Any) -> str:
+    return str(spec.get("name") if isinstance(spec, dict) else spec)
+
+
+def read_settings(folder: str | Path, fmt: str) -> dict[str, Any]:
+    """The checked :data:`SETTINGS_FILE` of an export folder of format ``fmt``.
+
+    Raises:
+        UserError: No folder, no or unreadable JSON, another format or version, a missing graph.
+    """
+    folder = Path(folder)
+    path = folder / SETTINGS_FILE
+    if not folder.is_dir():
+        raise UserError(f"export {folder} is not a folder; expected the output of `rfmpose export CKPT`")
+    try:
+        settings = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path} cannot be read ({type(exc).__name__}); expected the settings file of "
+                        "`rfmpose export CKPT`") from None
+    if not isinstance(settings, dict) or settings.get("format") != f"rfmpose-{fmt}":
+        raise UserError(f"{path} is not an rfmpose {fmt} export (format 'rfmpose-{fmt}' expected)")
+    if settings.get("format_version") != FORMAT_VERSION:
+        raise UserError(f"{path}: format_version {settings.get('format_version')!r}; this rfmpose reads "
+                        f"{FORMAT_VERSION}: export the checkpoint again")
+    for name, graph in settings.get("graphs", {}).items():
+        if not (folder / graph["file"]).is_file():
+            raise UserError(f"{path}: the {name} graph {folder / graph['file']} is missing")
+    return settings
+
+
+def check_output(folder: Path) -> None:
+    """Refuse an output that is a file, or a non-empty folder that is not an earlier export.
+
+    Raises:
+        UserError: Naming the path and what was expected.
+    """
+    if folder.exists() and not folder.is_dir():
+        raise UserError(f"--output {folder} is a file; expected a folder (new, or an earlier export)")
+    if folder.is_dir() and any(folder.iterdir()) and not (folder / SETTINGS_FILE).is_file():
+        raise UserError(f"--output {folder} is a folder with other files in it; expected a new folder or "
+                        "an earlier export (which is replaced)")
+    parent = folder.parent if folder.parent != Path("") else Path(".")
+    existing = parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not os.access(existing, os.W_OK):
+        raise UserError(f"--output {folder}: cannot create it under {existing} (not a writable folder)")
+
+
+def write_folder(folder: Path, files: dict[str, bytes], settings: dict[str, Any]) -> None:
+    """Write ``files`` and the settings JSON as ``folder``, replacing an earlier export whole.
+
+    Everything is written into a hidden sibling first and renamed into place, so an interrupted
+    export leaves the old folder (or none), never half of one.
+    """
+    check_output(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        for name, data in files.items():
+            (staging / name).write_bytes(data)
+        (staging / SETTINGS_FILE).write_text(json.dumps(settings, indent=2) + "\n", encoding="utf-8")
+        os.chmod(staging, 0o755)
+        if folder.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=folder.parent))
+            os.replace(folder, old / folder.name)
+            os.replace(staging, folder)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(staging, folder)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)

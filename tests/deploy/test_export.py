@@ -1,0 +1,151 @@
+"""``rfmpose export``: the folder it writes, what the graphs compute, and its refusals; the
+standalone onnxruntime loop of docs/deployment.md."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from deploy_helpers import clouds
+
+from rfmpose.cli import main
+from rfmpose.export.folder import SETTINGS_FILE, read_settings
+from rfmpose.export.onnx import OnnxNetworks
+from rfmpose.export.torchscript import TorchScriptNetworks
+from rfmpose.inference.loading import load_pose_model
+
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "deployment.md"
+
+
+def _estimate(model, networks, points, **kw):
+    return model.estimate({"points": points}, 10, 4, generator=torch.Generator().manual_seed(2), networks=networks,
+                          return_candidates=True, **kw)
+
+
+@pytest.mark.parametrize("which", ["fm", "ppo"])
+def test_onnx_export_runs_like_the_model(tmp_path, fm_ckpt, ppo_ckpt, which, capsys):
+    ckpt = fm_ckpt if which == "fm" else ppo_ckpt
+    out = tmp_path / "deploy"
+    assert main(["export", str(ckpt), "--format", "onnx", "--output", str(out), "--steps", "7"]) == 0
+    assert f"-> {out}/" in capsys.readouterr().out
+    settings = read_settings(out, "onnx")
+    graphs = {"encoder", "velocity"} | ({"critic"} if which == "ppo" else set())
+    assert set(settings["graphs"]) == graphs
+    assert sorted(p.name for p in out.iterdir()) == sorted([SETTINGS_FILE] + [f"{g}.onnx" for g in graphs])
+    assert settings["sampling"]["steps"] == 7 and settings["pose"]["dim"] == 9
+    assert settings["sampling"]["step"] == "x <- x + dt * v(x, t_h)"
+    assert settings["graphs"]["velocity"]["inputs"]["x"] == ["batch", "candidates", 9]
+    assert settings["graphs"]["encoder"]["outputs"]["size"] == ["batch", 3]
+    model = load_pose_model(ckpt)[0]
+    points = clouds(5, 200)  # another batch size and point count than the export traced
+    ref, got = _estimate(model, None, points), _estimate(model, OnnxNetworks.from_folder(out), points)
+    for key, value in ref.items():
+        assert torch.allclose(got[key].float(), value.float(), atol=1e-4), key
+    if which == "ppo":
+        assert settings["critic"]["num_points"] == 16 and "candidates_v_rot" in got
+
+
+def test_torchscript_export_runs_like_the_model(tmp_path, ppo_ckpt):
+    out = tmp_path / "ts"
+    assert main(["export", str(ppo_ckpt), "--format", "torchscript", "--output", str(out)]) == 0
+    settings = read_settings(out, "torchscript")
+    files = {name: (out / g["file"]).read_bytes() for name, g in settings["graphs"].items()}
+    nets = TorchScriptNetworks(files, list(settings["graphs"]["encoder"]["outputs"]))
+    model = load_pose_model(ppo_ckpt)[0]
+    points = clouds(4, 128)
+    ref, got = _estimate(model, None, points), _estimate(model, nets, points)
+    for key, value in ref.items():
+        assert torch.allclose(got[key].float(), value.float(), atol=1e-5), key
+
+
+def test_a_second_export_replaces_the_first_whole(tmp_path, fm_ckpt, ppo_ckpt):
+    out = tmp_path / "deploy"
+    assert main(["export", str(ppo_ckpt), "--output", str(out)]) == 0
+    assert (out / "critic.onnx").is_file()
+    assert main(["export", str(fm_ckpt), "--output", str(out)]) == 0
+    assert not (out / "critic.onnx").exists()  # nothing of the first export is left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["deploy"]  # no staging folders
+
+
+def test_a_failing_check_writes_nothing(tmp_path, fm_ckpt, monkeypatch, capsys):
+    from rfmpose.export import onnx as onnx_export
+
+    out = tmp_path / "deploy"
+    assert main(["export", str(fm_ckpt), "--output", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    monkeypatch.setattr(onnx_export.OnnxNetworks, "velocity", lambda self, x, t, cond: torch.zeros_like(x))
+    assert main(["export", str(fm_ckpt), "--output", str(out), "--steps", "3"]) == 2
+    assert "do not reproduce the model" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["deploy"]
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "does not exist"),
+    ("file_output", "is a file; expected a folder"),
+    ("foreign_folder", "is a folder with other files in it"),
+    ("bad_steps", "--steps"),
+])
+def test_refusals_exit_2_and_write_nothing(tmp_path, fm_ckpt, case, message, capsys):
+    ckpt, out = str(fm_ckpt), tmp_path / "out"
+    extra = []
+    if case == "missing":
+        ckpt = str(tmp_path / "nope.ckpt")
+    elif case == "file_output":
+        out.write_text("keep me")
+    elif case == "foreign_folder":
+        out.mkdir()
+        (out / "notes.txt").write_text("keep me")
+    else:
+        extra = ["--steps", "0"]
+    listing = sorted(p.name for p in tmp_path.rglob("*"))
+    assert main(["export", ckpt, "--output", str(out), *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rfmpose export: error: ") and message in err and len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.rglob("*")) == listing
+
+
+def test_a_folder_that_is_no_export_is_refused(tmp_path):
+    from rfmpose.errors import UserError
+
+    (tmp_path / SETTINGS_FILE).write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(UserError, match="is not an rfmpose onnx export"):
+        OnnxNetworks.from_folder(tmp_path)
+    with pytest.raises(UserError, match="is not a folder"):
+        OnnxNetworks.from_folder(tmp_path / "none")
+
+
+def _docs_snippet() -> str:
+    text = DOCS.read_text(encoding="utf-8")
+    section = text.split("## ONNX Runtime without rfmpose", 1)[1]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def test_the_standalone_onnxruntime_snippet_gives_the_torch_poses(tmp_path, fm_ckpt, monkeypatch):
+    from rfmpose import PoseEstimator
+
+    out = tmp_path / "default_model-onnx"
+    assert main(["export", str(fm_ckpt), "--output", str(out), "--num-candidates", "10", "--steps", "6"]) == 0
+    monkeypatch.chdir(tmp_path)
+    code = _docs_snippet()
+    imports = set(re.findall(r"^(?:import|from) (\w+)", code, re.M))
+    assert imports == {"json", "pathlib", "numpy", "onnxruntime"}, imports
+    namespace: dict = {}
+    exec(compile(code, str(DOCS), "exec"), namespace)
+    # the loop runs no cloud filter (docs/deployment.md says so): compare with none
+    est = PoseEstimator.from_checkpoint(fm_ckpt, num_candidates=10, steps=6, ranker="none", aggregator="mean",
+                                        cloud_filter="none")
+    points = clouds(1, est.num_points, seed=4)
+    prior = est.model.prior(points, 10, torch.Generator().manual_seed(9))
+    ref = est.model.estimate({"points": points}, 10, 6, ranker="none", aggregator="mean",
+                             generator=torch.Generator().manual_seed(9))
+    R, t, size = namespace["estimate"](points[0].numpy(), x=prior.numpy())
+    assert np.allclose(R, ref["R"][0].numpy(), atol=1e-4)
+    assert np.allclose(t, ref["t"][0].numpy(), atol=1e-4)
+    assert np.allclose(size, ref["size"][0].numpy(), atol=1e-5)
+    R2, _, _ = namespace["estimate"](np.concatenate([points[0].numpy()] * 2))  # resampled, own prior
+    assert np.allclose(R2 @ R2.T, np.eye(3), atol=1e-5)
