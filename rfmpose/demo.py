@@ -4,7 +4,10 @@ Trains RFM-Pose on the default synthetic world (generated on first use) and eval
 
 1. ``rfmpose fit stage=fm``: flow-matching pretraining;
 2. ``rfmpose fit stage=ppo init_from=<1>``: PPO refinement with the two-headed critic;
-3. ``rfmpose eval`` of the centroid baseline and of both checkpoints on the test split.
+3. ``rfmpose eval`` of the centroid baseline and of both checkpoints on the test split (the
+   stage-2 one with its candidates saved, for ``rfmpose view``),
+
+and ends with the one command that opens the viewer on the stage-2 evaluation.
 
 Extra arguments are Hydra overrides passed to every step (e.g. ``debug=fast`` for a
 seconds-long smoke run); ``ppo.*`` overrides go to the PPO step only. Everything goes into one folder, ``outputs/demo/<timestamp>``.
@@ -44,11 +47,15 @@ def run(overrides: list[str], root: str | None = None) -> dict[str, str]:
     rows = {}
     for name, ckpt in (("baseline", "baseline:centroid"), ("fm", fm_ckpt), ("ppo", ppo_ckpt)):
         out = os.path.join(root, f"eval_{name}")
-        _step(f"3/3 evaluation ({name})", ["eval", f"ckpt={ckpt}", f"run_dir={out}", *overrides])
+        keep = ["eval.save_candidates=true"] if name == "ppo" else []
+        _step(f"3/3 evaluation ({name})", ["eval", f"ckpt={ckpt}", f"run_dir={out}", *overrides, *keep])
         rows[name] = os.path.join(out, "metrics.json")
     _summary(rows)
+    view_dir = os.path.join(root, "eval_ppo")
     print(f"\nEverything is in {root}")
-    return {"fm_ckpt": fm_ckpt, "ppo_ckpt": ppo_ckpt, **{f"metrics_{k}": v for k, v in rows.items()}}
+    print(f"See the estimates, their candidates and the failures in your browser:\n  rfmpose view {view_dir}")
+    return {"fm_ckpt": fm_ckpt, "ppo_ckpt": ppo_ckpt, "view": view_dir,
+            **{f"metrics_{k}": v for k, v in rows.items()}}
 
 
 def _summary(metrics_files: dict[str, str]) -> None:

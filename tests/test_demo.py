@@ -17,3 +17,6 @@ def test_demo_trains_both_stages_and_evaluates(tiny_world, tmp_path, capsys):
         metrics = json.loads(open(paths[key]).read())
         assert metrics["num_instances"] > 0
     assert "RFM-Pose RL + value (stage 2)" in out and "baseline: centroid" in out
+    # It ends with the command that opens the viewer on the stage-2 evaluation, candidates saved.
+    assert out.rstrip().endswith(f"rfmpose view {paths['view']}")
+    assert os.path.isfile(os.path.join(paths["view"], "candidates.npz"))

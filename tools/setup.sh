@@ -29,4 +29,13 @@ fi
 
 echo "[setup] installing rfmpose[$EXTRAS]"
 "$PYTHON" -m pip install -q --disable-pip-version-check -e ".[$EXTRAS]"
+
+# The viewer's tests load its page in a real headless browser (tests/viewer/test_browser.py).
+if [[ ",$EXTRAS," == *",dev,"* ]] && ! command -v chromium >/dev/null 2>&1; then
+  echo "[setup] installing chromium (the headless browser of the viewer's tests)"
+  SUDO=""
+  [ "$(id -u)" = 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null
+fi
 echo "[setup] done: $("$PYTHON" -c 'import rfmpose, torch; print("rfmpose", rfmpose.__version__, "torch", torch.__version__)')"
