@@ -15,8 +15,10 @@ nav:
   - Training: training.md
   - Evaluation: evaluation.md
   - Tracking: tracking.md
+  - Viewer: viewer.md
   - Reliability: reliability.md
   - Python API and predict: api.md
+  - Deployment: deployment.md
   - Results: results.md
   - Writing a plugin: plugins.md
   - Configuration: configuration.md

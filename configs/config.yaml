@@ -8,6 +8,7 @@ defaults:
   - integrator: euler
   - ranker: auto
   - aggregator: markley
+  - cloud_filter: trim
   - trainer: cpu
   - stage: fm
   - debug: null
@@ -23,7 +24,7 @@ run_dir: null
 output_root: outputs
 # A checkpoint to evaluate, track or predict with; baseline:centroid names the trivial baseline.
 ckpt: null
-# An FM checkpoint that initialises the PPO stage.
+# A stage-1 checkpoint that initialises the PPO stage (stage=ppo) or continued stage-1 training (stage=fm).
 init_from: null
 
 # Inference settings shared by validation, eval, predict and track.
@@ -31,6 +32,11 @@ sampling:
   num_candidates: 50   # K
   steps: 20            # H
   keep_ratio: 0.6      # ρ of the ranker
+
+# How eval, predict and track run the networks (docs/deployment.md): torch (the reference) |
+# fused (exact, faster) | compiled (fused through torch.compile) | onnx (onnxruntime, CPU).
+backend: torch
+precision: fp32        # fp32 | bf16 | fp16: the torch backends' networks under autocast (GPUs)
 
 # rfmpose track: sequence folder and tracking settings.
 track:
@@ -63,3 +69,4 @@ eval:
   map: true          # NOCS-style mAP
   strict: false      # < instead of <= (Omni6DPose's convention)
   size: model        # model | train_mean (each category's mean training size: the size baseline)
+  save_candidates: false  # also write candidates.npz: the K candidates of each instance (rfmpose view)

@@ -204,15 +204,23 @@ class PoseEstimator:
         max_batch: Objects per forward pass of :meth:`estimate_batch` (larger inputs are split).
         ranker: Ranker spec (default ``auto``: by the critic's values when the model has one).
         aggregator: Aggregator spec (default ``markley``).
+        cloud_filter: Cloud filter spec (``docs/data.md``), the command line's default
+            ``trim``: it replaces the model's own (the one it was trained with) everywhere the
+            model runs; None keeps the model's.
         stage: ``"fm"`` or ``"ppo"``.
         source: Where the model came from (a path), for messages.
         evaluation: Allow rankers that read ground truth (``rfmpose eval`` ablations only).
+        backend: How the networks run: ``torch`` (the reference), ``fused``, ``compiled`` or
+            ``onnx`` (:mod:`rfmpose.inference.backends`, docs/deployment.md).
+        precision: ``fp32``, or ``bf16``/``fp16`` networks (torch backends, for GPUs).
     """
 
     def __init__(self, model: Any, device: Any = "cpu", num_candidates: int = 50, steps: int = 20,
                  keep_ratio: float = 0.6, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
                  max_batch: int = 64, ranker: Any = "auto", aggregator: Any = "markley",
-                 stage: str = "fm", source: str = "", evaluation: bool = False) -> None:
+                 cloud_filter: Any = "trim", stage: str = "fm", source: str = "", evaluation: bool = False,
+                 backend: str = "torch", precision: str = "fp32") -> None:
+        from rfmpose.inference.backends import make_networks
         from rfmpose.inference.pipeline import build_component, build_ranker
 
         for name, value in (("num_candidates", num_candidates), ("steps", steps), ("num_points", num_points),
@@ -226,15 +234,21 @@ class PoseEstimator:
         self.seed, self.max_batch = int(seed), int(max_batch)
         self.ranker = build_ranker("auto" if ranker is None else ranker, purpose=None if evaluation else "prediction")
         self.aggregator = build_component("aggregator", "markley" if aggregator is None else aggregator)
+        if cloud_filter is not None:
+            self.model.cloud_filter = build_component("cloud_filter", cloud_filter)
         self.stage, self.source = stage, source
         self.name = f"{stage}: {Path(source).stem}" if source else "model"
+        self.backend, self.precision = str(backend), str(precision)
+        self.networks = make_networks(self.model, self.backend, self.precision, num_points=self.num_points)
 
     # -- construction ------------------------------------------------------------------------
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: Any = "cpu", num_candidates: int = 50,
                         steps: int = 20, keep_ratio: float = 0.6, num_points: int | None = None,
                         seed: int = 0, max_batch: int = 64, ranker: Any = "auto",
-                        aggregator: Any = "markley", evaluation: bool = False) -> "PoseEstimator":
+                        aggregator: Any = "markley", cloud_filter: Any = "trim",
+                        evaluation: bool = False, backend: str = "torch",
+                        precision: str = "fp32") -> "PoseEstimator":
         """An estimator from a checkpoint of ``rfmpose fit`` (stage ``fm`` or ``ppo``).
 
         Args:
@@ -248,7 +262,11 @@ class PoseEstimator:
             max_batch: Objects per forward pass.
             ranker: Ranker spec (``auto``: the critic's values for a stage-2 model).
             aggregator: Aggregator spec (``markley``: Markley's quaternion mean).
+            cloud_filter: Cloud filter spec (``trim``: drop far points; ``none``; None: the
+                one the checkpoint was trained with, ``none`` for checkpoints older than it).
             evaluation: Allow rankers that read ground truth.
+            backend: ``torch``, ``fused``, ``compiled`` or ``onnx`` (docs/deployment.md).
+            precision: ``fp32``, ``bf16`` or ``fp16`` (torch backends).
 
         Raises:
             UserError: The bundled model is not installed, or the checkpoint is missing,
@@ -270,8 +288,8 @@ class PoseEstimator:
         model, info = load_pose_model(path, device=dev)
         return cls(model, device=dev, num_candidates=num_candidates, steps=steps, keep_ratio=keep_ratio,
                    num_points=n or info["num_points"] or DEFAULT_NUM_POINTS, seed=seed, max_batch=max_batch,
-                   ranker=ranker, aggregator=aggregator, stage=info["stage"], source=info["path"],
-                   evaluation=evaluation)
+                   ranker=ranker, aggregator=aggregator, cloud_filter=cloud_filter, stage=info["stage"],
+                   source=info["path"], evaluation=evaluation, backend=backend, precision=precision)
 
     # -- estimation ----------------------------------------------------------------------------
     def estimate(self, points: Any, category: str, return_candidates: bool = False) -> dict[str, Any]:
@@ -285,7 +303,9 @@ class PoseEstimator:
                 ``candidates_v_trans (K,)``, the critic's values).
 
         Returns:
-            ``{"category", "R" (3, 3), "t" (3,)}`` (+ ``"size"`` if predicted, + candidates).
+            ``{"category", "R" (3, 3), "t" (3,), "inlier_fraction"}`` (+ ``"size"`` if predicted,
+            + candidates). ``inlier_fraction`` is the share of the (resampled) points the cloud
+            filter kept: far below 1, the mask covers much more than the object.
 
         Raises:
             InputError: A bad cloud or category.
@@ -330,8 +350,9 @@ class PoseEstimator:
             self._check_finite(arrays, start, clouds)
             for j in range(batch["points"].shape[0]):
                 i = start + j
-                item: dict[str, Any] = {"index": i, "category": names[i],
-                                        "R": arrays["R"][j], "t": arrays["t"][j]}
+                item: dict[str, Any] = {"index": i, "category": names[i], "R": arrays["R"][j],
+                                        "t": arrays["t"][j],
+                                        "inlier_fraction": float(arrays["inlier_fraction"][j])}
                 if "size" in arrays:
                     item["size"] = arrays["size"][j]
                 if return_candidates:
@@ -365,7 +386,8 @@ class PoseEstimator:
         moved = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         return self.model.estimate(moved, self.num_candidates, self.steps, ranker=self.ranker,
                                    aggregator=self.aggregator, keep_ratio=self.keep_ratio,
-                                   return_candidates=return_candidates, generator=generator)
+                                   return_candidates=return_candidates, generator=generator,
+                                   networks=self.networks)
 
     def _forward(self, batch: dict[str, Any], return_candidates: bool, generator: Any) -> dict[str, Any]:
         return self.estimate_samples(batch, return_candidates, generator)
@@ -373,4 +395,4 @@ class PoseEstimator:
     def __repr__(self) -> str:
         return (f"PoseEstimator(stage={self.stage!r}, source={self.source!r}, device={str(self.device)!r}, "
                 f"K={self.num_candidates}, H={self.steps}, keep_ratio={self.keep_ratio}, "
-                f"num_points={self.num_points})")
+                f"num_points={self.num_points}, backend={self.backend!r})")

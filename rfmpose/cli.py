@@ -61,6 +61,16 @@ TASKS: dict[str, Task] = {
         "write them as JSON.",
         "rfmpose.tasks.predict",
     ),
+    "view": Task(
+        "look at estimates, candidates and tracks in the browser (rfmpose view RUN)",
+        "A local web viewer (viser) of a run folder of `rfmpose eval` (with "
+        "eval.save_candidates=true), `rfmpose track`, or the JSON of `rfmpose predict "
+        "--candidates`; or, with --ckpt and an input (--input, or --depth/--mask/--intrinsics), "
+        "of an estimate it runs itself. Prints the URL; --screenshot OUT.png renders one view "
+        "headless (Chromium) and exits. Needs the viewer extra: pip install 'rfmpose[viewer]'.",
+        "rfmpose.viewer.command",
+        hydra=False,
+    ),
     "data": Task(
         "make or inspect data sets (data synth: generate the synthetic world; data info)",
         "`rfmpose data synth [data.root=DIR data.world.train_scenes=N ...]` renders the "
@@ -73,6 +83,14 @@ TASKS: dict[str, Task] = {
         "List every registered component: kind, name, aliases and origin (built-in or the "
         "plugin's distribution and version). --check imports each plugin and reports failures.",
         "rfmpose.tasks.plugins",
+        hydra=False,
+    ),
+    "export": Task(
+        "export a checkpoint's networks for deployment (ONNX or TorchScript graphs + JSON)",
+        "Write the encoder, the velocity field and the critic of CKPT (default: the bundled model) as "
+        "graphs with dynamic batch and candidate axes, and the JSON of the settings that run them "
+        "(docs/deployment.md). The graphs are checked against the torch model before anything is written.",
+        "rfmpose.tasks.export",
         hydra=False,
     ),
 }
@@ -106,6 +124,14 @@ def _task_parser(name: str) -> argparse.ArgumentParser:
         parser.add_argument("action", choices=DATA_ACTIONS, help="synth: generate; info: count")
     if name == "track":
         parser.add_argument("--seq", help="sequence folder (REAL275 test scene or synthetic)")
+    if name == "view":
+        _view_arguments(parser)
+        return parser
+    if name == "export":
+        from rfmpose.tasks.export import add_arguments
+
+        add_arguments(parser)
+        return parser
     if name == "plugins":
         parser.add_argument("--check", action="store_true", help="import every plugin")
         parser.add_argument("--kind", help="only this component kind")
@@ -120,10 +146,41 @@ def _task_parser(name: str) -> argparse.ArgumentParser:
         parser.add_argument("--output", help="output JSON file")
         parser.add_argument("--instance", help="instance id in --mask when it holds several instances")
         parser.add_argument("--device", help="torch device of the model (default: cpu)")
+        parser.add_argument("--candidates", action="store_true",
+                            help="also write OUT.candidates.npz (the K candidates, for rfmpose view)")
     parser.add_argument("--cfg", action="store_true", help="print the composed config and exit")
     parser.add_argument("--verbose", action="store_true", help="full stack traces on errors")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help=OVERRIDES_HELP)
     return parser
+
+
+def _view_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``rfmpose view``."""
+    parser.add_argument("path", nargs="?", metavar="PATH",
+                        help="run folder of eval/track, or the .json of predict --candidates")
+    estimate = parser.add_argument_group("estimate (instead of PATH)")
+    estimate.add_argument("--ckpt", help="checkpoint to estimate with (default: the bundled model)")
+    for flag, text in (("--input", ".npz/.npy/.ply clouds, as rfmpose predict"),
+                       ("--category", "category of the clouds"), ("--depth", "depth image (uint16 mm PNG)"),
+                       ("--mask", "instance mask PNG"), ("--intrinsics", "fx,fy,cx,cy or a .txt/.json file"),
+                       ("--instance", "instance id in --mask"),
+                       ("--ranker", "ranker of the estimate (default: auto), e.g. box_fit")):
+        estimate.add_argument(flag, help=text)
+    parser.add_argument("--host", default="127.0.0.1", help="address to serve on (default: 127.0.0.1)")
+    parser.add_argument("--port", type=int,
+                        help="port (default: 8080, with --screenshot any free one; 0: any free port)")
+    parser.add_argument("--screenshot", metavar="OUT.png", help="render one view headless to this PNG and exit")
+    parser.add_argument("--size", default="1600x1000", metavar="WxH", help="screenshot size (default: 1600x1000)")
+    parser.add_argument("--object", type=int, metavar="N",
+                        help="object to show first: its line in predictions.jsonl / index in predict's output")
+    parser.add_argument("--frame", type=int, metavar="N", help="frame to show first")
+    parser.add_argument("--look", choices=("frame", "object"), default="frame",
+                        help="camera: the whole frame (default) or close to the selected object")
+    parser.add_argument("--points", type=int, metavar="N",
+                        help="most depth points sent to the browser (default: 60000; fewer for a slow one)")
+    parser.add_argument("--max-rot-err", type=float, default=10.0, help="failure threshold, degrees (default: 10)")
+    parser.add_argument("--max-trans-err", type=float, default=5.0, help="failure threshold, cm (default: 5)")
+    parser.add_argument("--verbose", action="store_true", help="full stack traces on errors")
 
 
 def config_dir() -> str:
@@ -395,6 +452,8 @@ def _run(name: str, opts: argparse.Namespace) -> int:
             for key in ("instance", "device")
             if (value := getattr(opts, key)) is not None
         ]
+        if opts.candidates:
+            overrides.append("++predict.candidates=true")
     cfg = compose_config(name, overrides, check=opts.overrides)
     if opts.cfg:
         from omegaconf import OmegaConf

@@ -31,7 +31,7 @@ _EXPECTED = "a .ckpt file written by `rfmpose fit` (or ckpt=baseline:NAME, e.g. 
 
 
 def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
-    """K, H and the inference options (ranker, aggregator, keep ratio) of a composed config.
+    """K, H and the inference options (ranker, aggregator, cloud filter, keep ratio) of a composed config.
 
     Raises:
         UserError: ``sampling.num_candidates`` or ``sampling.steps`` not an integer >= 1, or
@@ -42,6 +42,9 @@ def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
         "keep_ratio": sampling.get("keep_ratio"),
         "ranker": _plain(cfg.get("ranker")) if cfg is not None else None,
         "aggregator": _plain(cfg.get("aggregator")) if cfg is not None else None,
+        "cloud_filter": _plain(cfg.get("cloud_filter")) if cfg is not None else None,
+        "backend": cfg.get("backend") if cfg is not None else None,
+        "precision": cfg.get("precision") if cfg is not None else None,
     }
     k = int_setting("sampling.num_candidates", sampling.get("num_candidates", 50))
     h = int_setting("sampling.steps", sampling.get("steps", 20))
@@ -251,7 +254,8 @@ def load_estimator(ckpt: str | Path | None, device: str = "cpu", cfg: Any = None
         device: Device of the model.
         cfg: The composed config: ``cfg.sampling.num_candidates`` / ``.steps`` / ``.keep_ratio``
             set K, H and ρ; ``cfg.ranker`` and ``cfg.aggregator`` the ranker and aggregator
-            (ground-truth rankers are allowed: this is for ``rfmpose eval``).
+            (ground-truth rankers are allowed: this is for ``rfmpose eval``); ``cfg.backend`` and
+            ``cfg.precision`` how the networks run (:mod:`rfmpose.inference.backends`).
 
     Returns:
         An object with ``estimate_samples(batch) -> {"R", "t"[, "size"]}`` and a ``name``: a

@@ -76,6 +76,35 @@ def _geometric_scores(ranker: Any, rotations: Tensor, translations: Tensor, batc
     return ranker.geometric_scores(rotations, translations, points, size.to(rotations))
 
 
+def rank_candidates(rotations: Tensor, translations: Tensor, ranker: Any, keep_ratio: float,
+                    rot_scores: Tensor | None = None, trans_scores: Tensor | None = None,
+                    batch: Mapping[str, Any] | None = None,
+                    size: Tensor | None = None) -> tuple[Tensor | None, Tensor | None, Tensor, Tensor]:
+    """The scores a ranker reads and the keep-weights it returns, for candidates ``(B, K, 3, 3)``
+    and ``(B, K, 3)``; arguments as in :func:`rank_and_aggregate`.
+
+    Returns:
+        ``(rot_scores, trans_scores, rot_keep, trans_keep)``: the scores ``(B, K)`` the ranker
+        ranked by (higher is better; None for a ranker that reads none: ``none``, ``random``,
+        ``auto`` without a critic) and its 0/1 keep-weights ``(B, K)``.
+
+    Raises:
+        UserError: As :func:`rank_and_aggregate`.
+    """
+    b, k = rotations.shape[:2]
+    if getattr(ranker, "needs_ground_truth", False):
+        rot_scores, trans_scores = _oracle_scores(rotations, translations, batch)
+    elif getattr(ranker, "needs_geometry", False):
+        rot_scores, trans_scores = _geometric_scores(ranker, rotations, translations, batch, size)
+    elif getattr(ranker, "needs_scores", False) and (rot_scores is None or trans_scores is None):
+        raise UserError("this ranker needs critic values, which a stage=fm model does not have; "
+                        "use ranker=none or random, or a stage=ppo checkpoint")
+    rot_w, trans_w = ranker(rot_scores, trans_scores, keep_ratio, num_candidates=k, batch_size=b)
+    if not any(getattr(ranker, flag, False) for flag in ("uses_scores", "needs_scores", "needs_geometry")):
+        rot_scores = trans_scores = None  # ranked without them (`none`, `random`): not what it kept by
+    return rot_scores, trans_scores, rot_w.to(rotations.device), trans_w.to(rotations.device)
+
+
 def rank_and_aggregate(rotations: Tensor, translations: Tensor, ranker: Any, aggregator: Any, keep_ratio: float,
                        rot_scores: Tensor | None = None, trans_scores: Tensor | None = None,
                        batch: Mapping[str, Any] | None = None, size: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -98,13 +127,6 @@ def rank_and_aggregate(rotations: Tensor, translations: Tensor, ranker: Any, agg
         UserError: If the ranker needs scores the model does not have, or ground truth the
             batch does not hold.
     """
-    b, k = rotations.shape[:2]
-    if getattr(ranker, "needs_ground_truth", False):
-        rot_scores, trans_scores = _oracle_scores(rotations, translations, batch)
-    elif getattr(ranker, "needs_geometry", False):
-        rot_scores, trans_scores = _geometric_scores(ranker, rotations, translations, batch, size)
-    elif getattr(ranker, "needs_scores", False) and (rot_scores is None or trans_scores is None):
-        raise UserError("this ranker needs critic values, which a stage=fm model does not have; "
-                        "use ranker=none or random, or a stage=ppo checkpoint")
-    rot_w, trans_w = ranker(rot_scores, trans_scores, keep_ratio, num_candidates=k, batch_size=b)
-    return aggregator(rotations, translations, rot_w.to(rotations.device), trans_w.to(rotations.device))
+    _, _, rot_w, trans_w = rank_candidates(rotations, translations, ranker, keep_ratio, rot_scores, trans_scores,
+                                           batch, size)
+    return aggregator(rotations, translations, rot_w, trans_w)

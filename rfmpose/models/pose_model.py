@@ -19,9 +19,10 @@ import torch
 from torch import Tensor, nn
 
 from rfmpose.config import to_plain
-from rfmpose.inference.pipeline import build_component, build_ranker, rank_and_aggregate
+from rfmpose.inference.pipeline import build_component, build_ranker, rank_candidates
 from rfmpose.models import encoders as _encoders  # noqa: F401  (registers the encoders)
 from rfmpose.models.critic import Critic
+from rfmpose.models.networks import TorchNetworks
 from rfmpose.models.velocity import VelocityNet
 from rfmpose.registry import build
 
@@ -43,15 +44,19 @@ class PoseModel(nn.Module):
             ``num_points``), or None for a model without one (stage 1).
         size_encoder: Give the size head a frozen copy of the encoder, so that fine-tuning the
             encoder (stage 2 with ``ppo.train_encoder``) leaves the sizes unchanged.
+        cloud_filter: Cloud filter spec (kind ``cloud_filter``) run on the points before
+            everything else, in training (:meth:`observe`) and in :meth:`estimate`.
     """
 
     def __init__(self, encoder: Spec = "pointnet", pose: Spec = "rot6d", velocity: Mapping[str, Any] | None = None,
                  size_head: Spec | None = None, integrator: Spec = "euler", critic: Mapping[str, Any] | None = None,
-                 size_encoder: bool = False) -> None:
+                 size_encoder: bool = False, cloud_filter: Spec = "none") -> None:
         super().__init__()
         self.spec: dict[str, Any] = to_plain(dict(
             encoder=encoder, pose=pose, velocity=dict(velocity or {}), size_head=size_head,
-            integrator=integrator, critic=None if critic is None else dict(critic), size_encoder=bool(size_encoder)))
+            integrator=integrator, critic=None if critic is None else dict(critic), size_encoder=bool(size_encoder),
+            cloud_filter=cloud_filter))
+        self.cloud_filter = build("cloud_filter", self.spec["cloud_filter"])
         self.pose = build("pose", self.spec["pose"])
         self.encoder = build("encoder", self.spec["encoder"])
         feature_dim = self.encoder.feature_dim
@@ -79,6 +84,12 @@ class PoseModel(nn.Module):
         return next(self.parameters()).device
 
     # -- the networks ---------------------------------------------------------------------------
+    def observe(self, points: Tensor, cloud_filter: Any = None) -> tuple[Tensor, Tensor]:
+        """Clouds ``(B, N, 3)`` through the cloud filter (``cloud_filter``, a spec or instance,
+        else the model's own), and the fraction of points it kept ``(B,)``."""
+        flt = self.cloud_filter if cloud_filter is None else build_component("cloud_filter", cloud_filter)
+        return flt(points)
+
     def encode_pose(self, rotation: Tensor, translation: Tensor, points: Tensor) -> Tensor:
         """Pose vectors ``(B, [K,] D)`` of poses relative to the clouds' ``(B, N, 3)`` centroids."""
         centroid = points.mean(1)
@@ -92,10 +103,11 @@ class PoseModel(nn.Module):
             return None
         return self.size(self.size_encoder(points) if self.size_encoder is not None else feature)
 
-    def critic_context(self, feature: Tensor, points: Tensor) -> dict[str, Tensor]:
-        """What the critic needs of a batch of objects: its condition ``cond`` and, when it reads
-        points, the selected ``points``, the clouds' ``centroid`` and mean radius ``scale``."""
-        ctx = {"cond": self.critic.condition(feature)}
+    def critic_context(self, feature: Tensor, points: Tensor, cond: Tensor | None = None) -> dict[str, Tensor]:
+        """What the critic needs of a batch of objects: its condition ``cond`` (computed from
+        ``feature`` unless given) and, when it reads points, the selected ``points``, the clouds'
+        ``centroid`` and mean radius ``scale``."""
+        ctx = {"cond": self.critic.condition(feature) if cond is None else cond}
         if self.critic.num_points:
             centroid = points.mean(1)
             ctx["points"] = self.critic.select_points(points)
@@ -103,10 +115,11 @@ class PoseModel(nn.Module):
             ctx["scale"] = (points - centroid[:, None]).norm(dim=-1).mean(1).clamp_min(1e-6)
         return ctx
 
-    def critic_values(self, x: Tensor, t: Tensor | float, ctx: Mapping[str, Tensor], obj: Tensor | None = None) -> Tensor:
+    def critic_values(self, x: Tensor, t: Tensor | float, ctx: Mapping[str, Tensor], obj: Tensor | None = None,
+                      critic: Any = None) -> Tensor:
         """Values ``(..., 2)`` = ``[V_rot, V_trans]`` of states ``x`` at times ``t``: ``(B, K, D)``
         of the ``B`` objects of ``ctx`` (:meth:`critic_context`), or ``(M, D)`` with ``obj (M,)``
-        their object indices."""
+        their object indices; ``critic`` is the network's runner (default: :attr:`critic`)."""
         if obj is None:
             if x.dim() != 3:
                 raise ValueError(f"critic_values: states of shape {tuple(x.shape)} need obj, their object indices")
@@ -119,7 +132,8 @@ class PoseModel(nn.Module):
             # the cloud in the frame of each state's pose, the view a box-fit check takes
             R, trans = self.pose.decode(flat, ctx["centroid"][obj])
             local = torch.einsum("mji,mnj->mni", R, ctx["points"][obj] - trans[:, None]) / ctx["scale"][obj, None, None]
-        return self.critic(flat, t, ctx["cond"][obj], local).view(*x.shape[:-1], 2)
+        network = self.critic if critic is None else critic
+        return network(flat, t, ctx["cond"][obj], local).view(*x.shape[:-1], 2)
 
     # -- sampling and estimation ----------------------------------------------------------------
     def prior(self, points: Tensor, num_candidates: int, generator: Any = None) -> Tensor:
@@ -137,7 +151,7 @@ class PoseModel(nn.Module):
     @torch.no_grad()
     def sample(self, points: Tensor, num_candidates: int = 50, steps: int = 20, x_init: Tensor | None = None,
                t0: float = 0.0, generator: torch.Generator | None = None, return_path: bool = False,
-               score: bool = False) -> dict[str, Tensor]:
+               score: bool = False, networks: Any = None) -> dict[str, Tensor]:
         """K pose candidates per object, integrated from the prior (or from a given pose).
 
         Args:
@@ -152,6 +166,8 @@ class PoseModel(nn.Module):
             return_path: Also return the states at every grid time, ``"path" (steps + 1, B, K, D)``.
             score: Also return the critic's values ``"v_rot"``, ``"v_trans"`` ``(B, K)`` at the
                 state of the last step's start, ``s_{H−1}`` (needs a critic).
+            networks: The runner of the networks (:mod:`rfmpose.models.networks`; a backend of
+                :mod:`rfmpose.inference.backends`); None: this model's modules in torch.
 
         Returns:
             ``{"R": (B, K, 3, 3), "t": (B, K, 3), "x": (B, K, D), "feature": (B, F)}``, + ``"size"
@@ -163,33 +179,35 @@ class PoseModel(nn.Module):
             raise ValueError(f"t0 must be in [0, 1), got {t0}")
         if score and self.critic is None:
             raise ValueError("score=True needs a model with a critic (a stage=ppo checkpoint)")
-        feature = self.encoder(points)
-        cond = self.velocity.condition(feature)
+        nets = TorchNetworks(self) if networks is None else networks
+        encoded = nets.encode(points)
+        feature, cond = encoded["feature"], encoded["cond"]
         steps = int(steps)
         eps = self.prior(points, num_candidates, generator)
         if x_init is not None:
             x_init = x_init.to(points)
             eps = t0 * (x_init[:, None, :] if x_init.dim() == 2 else x_init) + (1.0 - t0) * eps
-        path = self.integrator(lambda x, t: self.velocity.velocity(x, t, cond), eps, t0=t0, t1=1.0, steps=steps,
+        path = self.integrator(lambda x, t: nets.velocity(x, t, cond), eps, t0=t0, t1=1.0, steps=steps,
                                return_path=return_path or score)
         x = path[-1] if return_path or score else path
         rotation, translation = self.pose.decode(x, points.mean(1)[:, None, :])
         out = {"R": rotation, "t": translation, "x": x, "feature": feature}
-        size = self.predict_size(points, feature)
-        if size is not None:
-            out["size"] = size
+        if "size" in encoded:
+            out["size"] = encoded["size"]
         if return_path:
             out["path"] = path
         if score:
             t_last = t0 + (steps - 1) * ((1.0 - t0) / steps)
-            values = self.critic_values(path[-2], t_last, self.critic_context(feature, points))
+            ctx = self.critic_context(feature, points, encoded["critic_cond"])
+            values = self.critic_values(path[-2], t_last, ctx, critic=nets.critic)
             out["v_rot"], out["v_trans"] = values[..., 0], values[..., 1]
         return out
 
     @torch.no_grad()
     def estimate(self, batch: Mapping[str, Any], num_candidates: int = 50, steps: int = 20, ranker: Any = "auto",
                  aggregator: Any = "markley", keep_ratio: float = 0.6, x_init: Tensor | None = None, t0: float = 0.0,
-                 generator: torch.Generator | None = None, return_candidates: bool = False) -> dict[str, Tensor]:
+                 generator: torch.Generator | None = None, return_candidates: bool = False,
+                 cloud_filter: Any = None, networks: Any = None) -> dict[str, Tensor]:
         """Poses of a batch of object samples: K candidates, ranked, aggregated.
 
         Args:
@@ -203,23 +221,34 @@ class PoseModel(nn.Module):
             x_init: Start poses of a warm-started flow (see :meth:`sample`).
             t0: Start time of a warm-started flow.
             generator: Torch generator of the prior draws, or one per object.
-            return_candidates: Also return ``candidates_R (B, K, 3, 3)``, ``candidates_t (B, K, 3)``
-                and, with a critic, ``candidates_v_rot``, ``candidates_v_trans (B, K)``.
+            return_candidates: Also return ``candidates_R (B, K, 3, 3)``, ``candidates_t (B, K, 3)``,
+                the ranker's 0/1 keep-weights ``candidates_keep_rot``, ``candidates_keep_trans (B, K)``,
+                the scores it ranked by (``candidates_score_rot``, ``candidates_score_trans``, when
+                it read any) and, with a critic, ``candidates_v_rot``, ``candidates_v_trans (B, K)``.
+            cloud_filter: Cloud filter spec or instance (None: the model's own).
+            networks: The runner of the networks (see :meth:`sample`).
 
         Returns:
-            ``{"R": (B, 3, 3), "t": (B, 3)}`` (+ ``"size" (B, 3)`` with a size head, + candidates).
+            ``{"R": (B, 3, 3), "t": (B, 3), "inlier_fraction": (B,)}`` (the fraction of points
+            the cloud filter kept; + ``"size" (B, 3)`` with a size head, + candidates).
         """
-        points = torch.as_tensor(batch["points"]).to(self.device)
+        points, inliers = self.observe(torch.as_tensor(batch["points"]).to(self.device), cloud_filter)
+        batch = {**batch, "points": points}
         rank, agg = build_ranker(ranker), build_component("aggregator", aggregator)
         wants = getattr(rank, "uses_scores", False) or (getattr(rank, "needs_scores", False)
                                                          and not getattr(rank, "needs_ground_truth", False))
         score = self.critic is not None and (wants or return_candidates)
-        c = self.sample(points, num_candidates, steps, x_init=x_init, t0=t0, generator=generator, score=score)
-        rotation, translation = rank_and_aggregate(c["R"], c["t"], rank, agg, float(keep_ratio), c.get("v_rot"),
-                                                   c.get("v_trans"), batch, size=c.get("size"))
-        out = {"R": rotation, "t": translation}
+        c = self.sample(points, num_candidates, steps, x_init=x_init, t0=t0, generator=generator, score=score,
+                        networks=networks)
+        rot_s, trans_s, rot_w, trans_w = rank_candidates(c["R"], c["t"], rank, float(keep_ratio), c.get("v_rot"),
+                                                         c.get("v_trans"), batch, size=c.get("size"))
+        rotation, translation = agg(c["R"], c["t"], rot_w, trans_w)
+        out = {"R": rotation, "t": translation, "inlier_fraction": inliers}
         if "size" in c:
             out["size"] = c["size"]
         if return_candidates:
             out.update({f"candidates_{key}": c[key] for key in ("R", "t", "v_rot", "v_trans") if key in c})
+            out.update(candidates_keep_rot=rot_w, candidates_keep_trans=trans_w)
+            if rot_s is not None and trans_s is not None:
+                out.update(candidates_score_rot=rot_s, candidates_score_trans=trans_s)
         return out

@@ -6,7 +6,9 @@ Writes into ``cfg.run_dir`` (atomically: temp file, then ``os.replace``):
   the NOCS-style mAP at those columns (plus IoU25/50/75 when sizes are predicted), per
   category, with the whole AP grid; the resolved config;
 - ``predictions.jsonl``: one line per instance with frame and instance ids, category, score,
-  predicted and ground-truth R and t, handle visibility, sizes if any and the two errors.
+  predicted and ground-truth R and t, handle visibility, sizes if any and the two errors;
+- ``candidates.npz`` (with ``eval.save_candidates=true``): each instance's K candidates, their
+  scores, what the ranker kept and the cloud, for ``rfmpose view`` (:mod:`rfmpose.viewer.candidates`).
 
 Then prints the tables of :func:`rfmpose.metrics.report.eval_tables` and both paths.
 
@@ -20,6 +22,7 @@ Settings, read from ``cfg.eval`` with these defaults::
       strict: false      # < instead of <= at the accuracy thresholds (Omni6DPose)
       size: model        # model | train_mean: the model's sizes, or each category's mean
                          # training size (the baseline of a size head)
+      save_candidates: false  # also write candidates.npz (for `rfmpose view`)
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from rfmpose.categories import CATEGORIES
@@ -47,6 +51,7 @@ DEFAULTS: dict[str, Any] = {
     "map": True,
     "strict": False,
     "size": "model",
+    "save_candidates": False,
 }
 
 SIZE_SOURCES = ("model", "train_mean")
@@ -86,6 +91,7 @@ def evaluate(
     max_batches: int | None = None,
     compute_map: bool = True,
     strict: bool = False,
+    candidates: Any = None,
 ) -> EvalResult:
     """Run ``estimator.estimate_samples`` over batches of object samples and score the poses.
 
@@ -96,6 +102,8 @@ def evaluate(
         compute_map: Also compute the NOCS-style mAP (every frame's instances are gathered
             first, so frames may span batches).
         strict: ``<`` instead of ``≤`` at the accuracy thresholds.
+        candidates: A :class:`~rfmpose.viewer.candidates.CandidateRecorder` that records every
+            batch's candidates (the estimator is then asked for them), or None.
 
     Raises:
         UserError: If the split is empty.
@@ -107,7 +115,12 @@ def evaluate(
         for b, batch in enumerate(batches):
             if max_batches is not None and b >= max_batches:
                 break
-            records.extend(_score_batch(estimator.estimate_samples(batch), batch, acc, cols))
+            if candidates is None:
+                out = estimator.estimate_samples(batch)
+            else:
+                out = estimator.estimate_samples(batch, return_candidates=True)
+                candidates.add(out, batch["points"])
+            records.extend(_score_batch(out, batch, acc, cols))
     if not records:
         raise UserError("the evaluation split yielded no instances; check data= and eval.split")
 
@@ -117,6 +130,8 @@ def evaluate(
                   "trans_err": "cm"},
         "accuracy": {"thresholds": [list(t) for t in acc.thresholds], "strict": strict,
                      **acc.summary()},
+        "median": {"rot_err": float(np.median([r["rot_err_deg"] for r in records])),
+                   "trans_err": float(np.median([r["trans_err_cm"] for r in records]))},
     }
     sized = (all(v is not None for v in cols["size_pred"])
              and all(v is not None for v in cols["size_gt"]))
@@ -231,9 +246,9 @@ class TrainMeanSize:
         self.estimator, self.sizes = estimator, sizes
         self.name = f"{getattr(estimator, 'name', None) or 'model'} + train-mean size"
 
-    def estimate_samples(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+    def estimate_samples(self, batch: Mapping[str, Any], **kwargs: Any) -> dict[str, Any]:
         """The wrapped estimate with ``size`` replaced by the category means."""
-        out = dict(self.estimator.estimate_samples(batch))
+        out = dict(self.estimator.estimate_samples(batch, **kwargs))
         cat = torch.as_tensor(batch["category"]).long().cpu()
         size = self.sizes[cat]
         if torch.isnan(size).any():
@@ -328,6 +343,7 @@ def run(cfg: Any) -> int:
     run_dir = Path(str(cfg.run_dir))
     opts = _settings(cfg)
     estimator = load_estimator(str(ckpt), device=str(opts["device"]), cfg=cfg)
+    candidates = _candidate_recorder(estimator, str(ckpt)) if opts["save_candidates"] else None
     if opts["size"] == "train_mean":
         estimator = TrainMeanSize(estimator, train_mean_sizes(cfg))
     loader = _dataloader(cfg, opts["split"])
@@ -341,6 +357,7 @@ def run(cfg: Any) -> int:
         max_batches=int(max_batches) if max_batches is not None else None,
         compute_map=bool(opts["map"]),
         strict=bool(opts["strict"]),
+        candidates=candidates,
     )
     method = getattr(estimator, "name", None) or str(ckpt)
     metrics = {"method": method, "ckpt": str(ckpt), "split": opts["split"], **result.metrics,
@@ -353,6 +370,21 @@ def run(cfg: Any) -> int:
     )
     write_json(metrics_path, metrics)
     print(eval_tables(metrics, method))
+    med = metrics["median"]
+    print(f"\nMedian errors: rotation {med['rot_err']:.2f}°, translation {med['trans_err']:.2f} cm")
     print(f"\nmetrics: {metrics_path}")
     print(f"predictions: {preds_path}")
+    if candidates is not None:
+        print(f"candidates: {candidates.save(run_dir / 'candidates.npz')} (see them: rfmpose view {run_dir})")
     return 0
+
+
+def _candidate_recorder(estimator: Any, ckpt: str) -> Any:
+    """The recorder of ``eval.save_candidates=true``; refuses an estimator without candidates."""
+    from rfmpose.viewer.candidates import CandidateRecorder
+
+    model = getattr(estimator, "estimator", estimator)  # TrainMeanSize wraps one
+    if not hasattr(model, "ranker") or not hasattr(model, "keep_ratio"):
+        raise UserError(f"eval.save_candidates=true: ckpt={ckpt} has no candidates to save (a baseline); "
+                        "use a checkpoint of `rfmpose fit`")
+    return CandidateRecorder("eval", model.ranker, model.keep_ratio)

@@ -13,7 +13,9 @@ Inputs (``cfg.predict.*``, set by the CLI flags):
 
 Output (``--output F.json``, written atomically): a list with one entry per object in input
 order, ``{"index", "category", "R" (3×3), "t" (3)}`` plus ``"size"`` when the model predicts
-one. Every bad input raises :class:`rfmpose.errors.UserError` before the output is touched; an
+one. With ``--candidates``, also ``OUT.candidates.npz`` next to it: every object's K candidates,
+their scores and what the ranker kept (:mod:`rfmpose.viewer.candidates`), for ``rfmpose view OUT.json``.
+Every bad input raises :class:`rfmpose.errors.UserError` before the output is touched; an
 output that is one of the input files, or read-only, is refused before any work.
 """
 
@@ -32,6 +34,8 @@ from rfmpose.config import to_plain as _plain
 from rfmpose.errors import UserError
 
 POINT_SUFFIXES = (".npz", ".npy", ".ply")
+#: Below this share of points kept by the cloud filter, predict notes the object on stderr.
+LOW_INLIER_FRACTION = 0.9
 
 
 def _get(cfg: Any, key: str, default: Any = None) -> Any:
@@ -327,6 +331,8 @@ def records(poses: list[dict[str, Any]]) -> list[dict[str, Any]]:
         rec = {"index": int(p["index"]), "category": p["category"], "R": _as_list(p["R"]), "t": _as_list(p["t"])}
         if "size" in p:
             rec["size"] = _as_list(p["size"])
+        if "inlier_fraction" in p:
+            rec["inlier_fraction"] = round(float(p["inlier_fraction"]), 4)
         out.append(rec)
     return out
 
@@ -395,12 +401,39 @@ def run(cfg: Any) -> int:
     estimator = PoseEstimator.from_checkpoint(
         ckpt, device=str(_get(cfg, "device", "cpu")), num_candidates=num_candidates, steps=steps,
         keep_ratio=keep_ratio, seed=seed, ranker=_plain(cfg.get("ranker")),
-        aggregator=_plain(cfg.get("aggregator")),
+        aggregator=_plain(cfg.get("aggregator")), cloud_filter=_plain(cfg.get("cloud_filter")),
+        backend=str(cfg.get("backend") or "torch"), precision=str(cfg.get("precision") or "fp32"),
     )
-    poses = estimator.estimate_batch(clouds, categories)
+    with_candidates = bool(_get(cfg, "candidates", False))
+    poses = estimator.estimate_batch(clouds, categories, return_candidates=with_candidates)
     try:
         write_json(output, records(poses))
+        saved = save_candidates(cfg, estimator, clouds, poses, output) if with_candidates else None
     except OSError as exc:
         raise UserError(f"--output {output}: cannot write ({exc.strerror or exc})") from None
     print(f"rfmpose predict: {len(poses)} pose(s) -> {output}")
+    for p in poses:
+        if p.get("inlier_fraction", 1.0) < LOW_INLIER_FRACTION:
+            print(f"note: object {p['index']}: the cloud filter kept {100 * p['inlier_fraction']:.0f} % of its points "
+                  "(the rest lie far from the object: check its mask; inlier_fraction in the output)", file=sys.stderr)
+    if saved is not None:
+        print(f"candidates: {saved} (see them: rfmpose view {output})")
     return 0
+
+
+def save_candidates(cfg: Any, estimator: Any, clouds: list[np.ndarray], poses: list[dict[str, Any]],
+                    output: Path) -> Path:
+    """Write ``OUT.candidates.npz`` of ``--candidates`` (with the depth image's cloud for a
+    ``--depth`` input); returns its path."""
+    from rfmpose.viewer.candidates import CandidateRecorder, candidates_path_of_output
+
+    recorder = CandidateRecorder("predict", estimator.ranker, estimator.keep_ratio)
+    for pose, cloud in zip(poses, clouds):
+        recorder.add_one(pose, cloud)
+    if _get(cfg, "depth") is not None:
+        from rfmpose.data.camera import backproject
+        from rfmpose.data.readers import read_depth
+
+        depth = read_depth(Path(str(_get(cfg, "depth"))).expanduser(), strict=True)
+        recorder.frame_points = backproject(depth, depth > 0, parse_intrinsics(str(_get(cfg, "intrinsics"))))
+    return recorder.save(candidates_path_of_output(output))

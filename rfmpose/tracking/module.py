@@ -130,15 +130,19 @@ class TrackingModule(L.LightningModule):
         ranker: Ranker spec or instance (default ``auto``: critic values if the model has a
             critic, keep all otherwise).
         aggregator: Aggregator spec or instance (default ``markley``).
+        networks: The runner of the model's networks (an inference backend's,
+            :mod:`rfmpose.inference.backends`); None: the model's modules in torch.
     """
 
-    def __init__(self, model: Any, settings: TrackSettings, ranker: Any = "auto", aggregator: Any = None) -> None:
+    def __init__(self, model: Any, settings: TrackSettings, ranker: Any = "auto", aggregator: Any = None,
+                 networks: Any = None) -> None:
         super().__init__()
         self.model = model
         self.settings = settings
         self.ranker = build_ranker(ranker, purpose="tracking")
         self.aggregator = build_component("aggregator", "markley" if aggregator is None else aggregator)
         self.generator = torch.Generator().manual_seed(int(settings.seed) + 1)
+        self.networks = networks
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
@@ -146,7 +150,8 @@ class TrackingModule(L.LightningModule):
 
     def _estimate(self, batch: Mapping[str, Any], num_candidates: int, steps: int, **start: Any) -> tuple:
         out = self.model.estimate(batch, int(num_candidates), int(steps), ranker=self.ranker, aggregator=self.aggregator,
-                                  keep_ratio=float(self.settings.keep_ratio), generator=self.generator, **start)
+                                  keep_ratio=float(self.settings.keep_ratio), generator=self.generator,
+                                  networks=self.networks, **start)
         return out["R"], out["t"], out.get("size")
 
     @torch.no_grad()
@@ -157,9 +162,12 @@ class TrackingModule(L.LightningModule):
         Returns:
             ``(R (B, 3, 3), t (B, 3), size (B, 3) or None without a size head)``.
         """
-        s, points = self.settings, batch["points"]
+        s = self.settings
+        # filtered first, so that the seed is encoded about the centroid the flow decodes with
+        points = self.model.observe(batch["points"].to(self.device))[0]
         x_init = self.model.encode_pose(seed_R.to(points), seed_t.to(points), points)
-        return self._estimate(batch, s.num_candidates, s.steps, x_init=x_init, t0=float(s.start_time))
+        return self._estimate({**batch, "points": points}, s.num_candidates, s.steps, x_init=x_init,
+                              t0=float(s.start_time), cloud_filter="none")
 
     @torch.no_grad()
     def detect(self, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor | None]:

@@ -39,7 +39,8 @@ def settings_from_config(cfg: Any) -> TrackSettings:
 
 def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, settings: TrackSettings,
                    ranker: Any = "auto", aggregator: Any = None, device: str = "cpu",
-                   info: dict[str, Any] | None = None, callbacks: Sequence[L.Callback] = ()) -> TrackingCallback:
+                   info: dict[str, Any] | None = None, callbacks: Sequence[L.Callback] = (),
+                   networks: Any = None) -> TrackingCallback:
     """Track every instance of ``frames`` with ``model`` (a :class:`~rfmpose.models.pose_model.PoseModel`).
 
     Args:
@@ -52,6 +53,8 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
         device: ``cpu`` or ``cuda``.
         info: Extra entries of ``summary.json``.
         callbacks: More Lightning callbacks (run after the tracking callback).
+        networks: The runner of the model's networks (``PoseEstimator.networks``, a backend's);
+            None: the model's modules in torch.
 
     Returns:
         The :class:`TrackingCallback` (``records``, ``summary``, ``states``).
@@ -60,7 +63,7 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
         KeyboardInterrupt: On Ctrl-C (after ``track.jsonl`` got every finished frame; no
             ``summary.json``), with the SIGINT handler restored.
     """
-    module = TrackingModule(model, settings, ranker=ranker, aggregator=aggregator)
+    module = TrackingModule(model, settings, ranker=ranker, aggregator=aggregator, networks=networks)
     module.eval()
     callback = TrackingCallback(run_dir, settings, info=info)
     loader = DataLoader(FrameDataset(frames), batch_size=None, shuffle=False, num_workers=0)

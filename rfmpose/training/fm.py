@@ -29,6 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from rfmpose.config import to_plain
+from rfmpose.errors import UserError
 from rfmpose.inference.pipeline import build_component, build_ranker
 from rfmpose.models.pose_model import PoseModel
 from rfmpose.training.settings import LossSettings, OptimSettings, ValidationSettings, as_dict, settings
@@ -108,7 +109,7 @@ class FlowMatchingModule(L.LightningModule):
 
     Args:
         model: Keyword arguments of :class:`~rfmpose.models.pose_model.PoseModel` (its spec:
-            ``encoder``, ``pose``, ``velocity``, ``size_head``, ``integrator``).
+            ``encoder``, ``pose``, ``velocity``, ``size_head``, ``integrator``, ``cloud_filter``).
         loss: :class:`~rfmpose.training.settings.LossSettings` or a mapping of them.
         optim: :class:`~rfmpose.training.settings.OptimSettings` or a mapping of them.
         validation: :class:`~rfmpose.training.settings.ValidationSettings` or a mapping.
@@ -142,10 +143,32 @@ class FlowMatchingModule(L.LightningModule):
         c = to_plain(cfg)
         model = c.get("model") or {}
         spec = dict(encoder=c["encoder"], pose=c["pose"], velocity=model.get("velocity"),
-                    size_head=model.get("size_head"), integrator=c.get("integrator", "euler"))
+                    size_head=model.get("size_head"), integrator=c.get("integrator", "euler"),
+                    cloud_filter=c.get("cloud_filter", "none"))
         validation = validation_settings(c, (c.get("val") or {}).get("aggregator", "mean"))
-        return cls(spec, loss=c.get("loss"), optim=c.get("optim"), validation=validation,
-                   num_points=(c.get("data") or {}).get("num_points"))
+        module = cls(spec, loss=c.get("loss"), optim=c.get("optim"), validation=validation,
+                     num_points=(c.get("data") or {}).get("num_points"))
+        if c.get("init_from"):
+            module.start_from(str(c["init_from"]))
+        return module
+
+    def start_from(self, path: str) -> None:
+        """Start training from the networks of the stage-1 checkpoint ``path`` (``init_from=``):
+        its inference weights go into both the trained and the moving-average networks.
+
+        Raises:
+            UserError: The file is not a stage-1 checkpoint, or its networks have other shapes.
+        """
+        from rfmpose.inference.loading import load_pose_model
+
+        source, _ = load_pose_model(path, expect_stage="fm", option="init_from")
+        try:
+            for net in (self.net, self.ema_net):
+                net.copy_networks(source)
+        except RuntimeError as exc:
+            first = str(exc).strip().splitlines()[1:2] or [str(exc)]
+            raise UserError(f"init_from={path}: its networks do not fit this run's (encoder, pose, velocity "
+                            f"and size head must match): {first[0].strip()}") from None
 
     @property
     def inference_net(self) -> PoseModel:
@@ -157,7 +180,7 @@ class FlowMatchingModule(L.LightningModule):
         """``{"cfm": ..., ["size": ...,] "total": cfm + size_weight · size}`` of a batch for
         ``net`` (default: the trained weights), with ``repeats`` (t, x0) draws per object."""
         net, s = net or self.net, self.loss_settings
-        points = batch["points"]
+        points = net.observe(batch["points"])[0]
         x1 = net.encode_pose(batch["R"], batch["t"], points)
         feature = net.encoder(points)
         cond = net.velocity.condition(feature)

@@ -27,7 +27,7 @@ def test_two_line_api_fm(fm_ckpt):
     est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
     pts = cloud(300, centre=(0.1, -0.05, 0.8))
     pose = est.estimate(pts, "mug")
-    assert set(pose) == {"category", "R", "t"}  # no size: the model does not predict one
+    assert set(pose) == {"category", "R", "t", "inlier_fraction"}  # no size: the model does not predict one
     assert pose["category"] == "mug"
     assert_rotation(pose["R"])
     assert pose["t"].shape == (3,) and np.isfinite(pose["t"]).all()

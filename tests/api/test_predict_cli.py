@@ -33,7 +33,7 @@ def test_npz_matches_the_api(tmp_path, fm_ckpt, capsys):
     recs = read(out)
     assert [r["index"] for r in recs] == [0, 1, 2]
     assert [r["category"] for r in recs] == ["mug", "bottle", "laptop"]
-    assert all(set(r) == {"index", "category", "R", "t"} for r in recs)
+    assert all(set(r) == {"index", "category", "R", "t", "inlier_fraction"} for r in recs)
     api = PoseEstimator.from_checkpoint(fm_ckpt, num_candidates=8, steps=4).estimate_batch(list(clouds), list(cats))
     for r, a in zip(recs, api):
         assert_rotation(r["R"])

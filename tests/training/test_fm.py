@@ -289,3 +289,23 @@ def test_gradients_are_clipped_in_the_module(fake_dm):
                         enable_checkpointing=False, accelerator="cpu", devices=1)
     trainer.fit(m, datamodule=fake_dm)
     assert len(norms) == 2 and all(n == pytest.approx(1e-3, rel=1e-3) for n in norms)
+
+
+def test_init_from_starts_both_networks_from_a_stage1_checkpoint_and_refuses_another_shape():
+    import torch
+
+    from rfmpose.api import DEFAULT_MODEL
+    from rfmpose.cli import compose_config
+    from rfmpose.errors import UserError
+    from rfmpose.inference.loading import load_pose_model
+    from rfmpose.training.fm import FlowMatchingModule
+
+    module = FlowMatchingModule.from_config(compose_config("fit", ["stage=fm", f"init_from={DEFAULT_MODEL}"]))
+    source, _ = load_pose_model(DEFAULT_MODEL)
+    for net in (module.net, module.ema_net):
+        assert all(torch.equal(a, b) for a, b in zip(net.velocity.state_dict().values(),
+                                                     source.velocity.state_dict().values()))
+    with pytest.raises(UserError, match="do not fit this run's") as info:
+        FlowMatchingModule.from_config(compose_config("fit", ["stage=fm", f"init_from={DEFAULT_MODEL}",
+                                                              "model.velocity.hidden_dim=128"]))
+    assert "\n" not in str(info.value)

@@ -125,7 +125,7 @@ class PPOModule(L.LightningModule):
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
         """One PPO update (:meth:`ppo_update`) and its statistics in the logs."""
         distributed.disable_ddp_gradient_sync(self._trainer)
-        stats = self.ppo_update(batch)
+        stats = self.ppo_update({**batch, "points": self.net.observe(batch["points"])[0]})
         b = batch["points"].shape[0]
         for key, value in stats.items():
             self.log(f"train/{key}", value, batch_size=b, prog_bar=key in ("reward_rot", "approx_kl"))
