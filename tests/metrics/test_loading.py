@@ -12,6 +12,7 @@ from rfmpose import PoseEstimator
 from rfmpose.errors import UserError
 from rfmpose.inference.estimators import CentroidEstimator
 from rfmpose.inference.loading import load_estimator
+from rfmpose.models.pose_model import PoseModel
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -222,7 +223,7 @@ def test_real_flow_matching_checkpoint(tmp_path):
     assert torch.allclose(out["R"] @ out["R"].transpose(1, 2), eye, atol=1e-4)
 
 
-class _MustNotRun(torch.nn.Module):
+class _MustNotRun(PoseModel):
     """A model whose estimates fail the test: settings must be refused before any work."""
 
     def estimate(self, *args, **kwargs):
