@@ -61,7 +61,10 @@ class _ObjectDataModule(L.LightningDataModule):
             if spec is not None:
                 from rfmpose.data.noise import build_mask_noise
 
-                build_mask_noise(spec)  # an unknown name or option fails here, not mid-run
+                try:  # an unknown name or a bad option fails here, not mid-run
+                    build_mask_noise(spec)
+                except (ValueError, TypeError) as exc:
+                    raise UserError(f"data mask noise {spec}: {exc}") from None
         self.train_set = self.val_set = self.test_set = None
 
     def _frame_split(self, path: Path, kind: str | None, train: bool, cache_dir: Path,

@@ -8,8 +8,9 @@ noise") says what each effect does and what its default is modelled on.
 
 * ``none``: the exact mask and depth (what the rendered frame holds).
 * ``detector``: the model trained with by default. Lengths are fractions of the object's size
-  in pixels, ``L = √(mask area)``; ``strength`` scales every magnitude and probability
-  (0: the exact mask). Mask effects: boundary offset (dilation when positive, the usual
+  in pixels, ``L = √(mask area)``; pixel counts are window pixels; ``strength`` scales the
+  boundary effects, the quantisation step and every probability (0: the exact mask), not
+  the fragment sizes or the cut fraction. Mask effects: boundary offset (dilation when positive, the usual
   case: masks bleed onto the table and what is behind), a shift, a jagged boundary, a
   closing that fills concavities (a mug's handle hole), false-positive fragments next to
   the object, and cuts (a part of the object missed). Sensor effects: flying pixels at depth
@@ -72,7 +73,8 @@ class DetectorNoise:
     """Mask errors of an instance segmenter and the artefacts of a depth sensor.
 
     Args:
-        strength: Scales every magnitude and probability below (0: exact masks and depth).
+        strength: Scales the boundary effects, the quantisation step and every probability
+            below (0: exact masks and depth); fragment sizes and the cut fraction stay.
         prob: Probability that an object is corrupted at all (else it keeps its exact mask and
             depth): training on a mix keeps the accuracy on clean inputs.
         dilation: Mean boundary offset, a fraction of ``L`` (> 0 grows the mask).
@@ -81,7 +83,8 @@ class DetectorNoise:
         jag: Amplitude of the boundary's random waviness (fraction of ``L``).
         jag_scale: Correlation length of that waviness (fraction of ``L``).
         closing: Radius of a morphological closing (fraction of ``L``): fills holes and gaps.
-        fragment_prob: Probability of a false-positive fragment beside the object (up to two).
+        fragment_prob: Probability ``p`` of a false-positive fragment beside the object; a second
+            one is drawn independently with probability ``p²``.
         fragment_size: Its radius, a fraction of ``L`` (each fragment draws 0.5–1 of it).
         cut_prob: Probability that a part of the object is missed (cut off along a line).
         cut_max: Largest missed fraction of the mask.

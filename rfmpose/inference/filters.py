@@ -54,6 +54,11 @@ class RadialTrim:
     """
 
     def __init__(self, quantile: float = 0.8, factor: float = 1.5, margin_m: float = 0.03) -> None:
+        from rfmpose.errors import UserError
+
+        if not (0.0 < float(quantile) <= 1.0 and float(factor) > 0 and float(margin_m) >= 0):
+            raise UserError(f"cloud_filter trim: quantile={quantile}, factor={factor}, margin_m={margin_m}; "
+                            "expected 0 < quantile <= 1, factor > 0 and margin_m >= 0")
         self.quantile, self.factor, self.margin_m = float(quantile), float(factor), float(margin_m)
 
     @torch.no_grad()

@@ -162,6 +162,10 @@ class FlowMatchingModule(L.LightningModule):
         from rfmpose.inference.loading import load_pose_model
 
         source, _ = load_pose_model(path, expect_stage="fm", option="init_from")
+        if (source.size is None) != (self.net.size is None):
+            has = "has no size head" if source.size is None else "has a size head"
+            raise UserError(f"init_from={path} {has} and this run's model {'has' if self.net.size is not None else 'has not'} "
+                            "one (model.size_head); they must match")
         try:
             for net in (self.net, self.ema_net):
                 net.copy_networks(source)

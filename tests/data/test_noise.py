@@ -200,3 +200,11 @@ def test_eval_under_noise_is_reproducible_and_worse_for_the_centroid_baseline(ti
     noisy = run("noisy", "data.mask_noise.strength=1.5")
     assert run("noisy_again", "data.mask_noise.strength=1.5") == noisy
     assert noisy["trans_err"] > clean["trans_err"] + 0.5  # the bleed drags the centroid (cm)
+
+
+def test_a_bad_noise_option_value_is_a_user_error(tiny_world):
+    from rfmpose.data.datamodules import SynthDataModule
+    from rfmpose.errors import UserError
+
+    with pytest.raises(UserError, match="prob"):
+        SynthDataModule(root=str(tiny_world), train_mask_noise={"name": "detector", "prob": 1.5})

@@ -83,3 +83,10 @@ def test_degenerate_inputs_stay_one_line_errors(bundled):
     scattered = rng.uniform([-3.0, -2.0, 0.5], [3.0, 2.0, 4.5], (500, 3))  # a mask over the whole room
     with pytest.raises(InputError, match="spans"):
         bundled["trim"].estimate(scattered, "mug")
+
+
+def test_bad_trim_options_are_user_errors():
+    from rfmpose.errors import UserError
+
+    with pytest.raises(UserError, match="quantile"):
+        RadialTrim(quantile=80)

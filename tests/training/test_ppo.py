@@ -821,3 +821,13 @@ def test_resuming_an_old_run_refuses_the_settings_it_was_not_trained_with(tmp_pa
     module = PPOModule(spec, ppo={"critic_hidden_dim": 16, "critic_points": 64 if missing == "critic_points" else 8})
     with pytest.raises(UserError, match=message):
         module.on_load_checkpoint(ckpt)
+
+
+def test_stage2_takes_the_cloud_filter_of_its_config_not_only_its_checkpoints():
+    from rfmpose.api import DEFAULT_MODEL
+    from rfmpose.cli import compose_config
+    from rfmpose.training.ppo import PPOModule
+
+    for name in ("none", "trim"):
+        cfg = compose_config("fit", ["stage=ppo", f"init_from={DEFAULT_MODEL}", f"cloud_filter={name}"])
+        assert PPOModule.from_config(cfg).net.spec["cloud_filter"]["name"] == name

@@ -91,8 +91,10 @@ class PPOModule(L.LightningModule):
 
     # -- construction ----------------------------------------------------------------------------
     @classmethod
-    def from_fm_checkpoint(cls, path: str, validation: Any = None, **ppo: Any) -> "PPOModule":
-        """A module whose policy starts as the stage-1 checkpoint's (EMA) networks.
+    def from_fm_checkpoint(cls, path: str, validation: Any = None, cloud_filter: Any = None,
+                           **ppo: Any) -> "PPOModule":
+        """A module whose policy starts as the stage-1 checkpoint's (EMA) networks, with
+        ``cloud_filter`` (a spec; None: the checkpoint's own) in front of them.
 
         Raises:
             UserError: The file is not a readable stage-1 checkpoint.
@@ -100,7 +102,8 @@ class PPOModule(L.LightningModule):
         from rfmpose.inference.loading import load_pose_model
 
         fm, meta = load_pose_model(path, expect_stage="fm", option="init_from")
-        module = cls(fm.spec, ppo=ppo, validation=validation, num_points=meta.get("num_points"))
+        spec = fm.spec if cloud_filter is None else {**fm.spec, "cloud_filter": cloud_filter}
+        module = cls(spec, ppo=ppo, validation=validation, num_points=meta.get("num_points"))
         module.net.copy_networks(fm)
         return module
 
@@ -111,7 +114,8 @@ class PPOModule(L.LightningModule):
         if not c.get("init_from"):
             raise UserError("stage=ppo needs init_from=PATH, a stage=fm checkpoint (e.g. RUN/checkpoints/last.ckpt)")
         validation = validation_settings(c, c.get("aggregator", "markley"))
-        return cls.from_fm_checkpoint(str(c["init_from"]), validation=validation, **(c.get("ppo") or {}))
+        return cls.from_fm_checkpoint(str(c["init_from"]), validation=validation, cloud_filter=c.get("cloud_filter"),
+                                      **(c.get("ppo") or {}))
 
     def configure_optimizers(self):
         """Separate optimisers for the actor (velocity field, and encoder with ``train_encoder``;
