@@ -195,12 +195,9 @@ def build_omni_cropset(split_dir: str | Path, obj_meta: str | Path | list | None
     keys = (*FIELD_KEYS, "frame_id", "model", "symmetry")
     fields: dict[str, list] = {k: [] for k in keys}
     clouds, totals = [], {"few_points": 0, "invalid": 0, "other_class": 0}
-    it = frames
-    if progress:
-        from tqdm import tqdm
+    from rfmpose.progress import progress_bar
 
-        it = tqdm(frames, desc=f"cropping {split_dir.name}", unit="frame", leave=False, disable=None)
-    for prefix in it:
+    for prefix in progress_bar(frames, f"cropping {split_dir.name}", "frame", enabled=progress):
         crops, counts = crop_omni_frame(prefix, om, min_points)
         for k in totals:
             totals[k] += counts[k]
