@@ -277,14 +277,21 @@ def _crop_frames(frames: list[Path], name: str, kind: str, min_points: int, cach
     for prefix in progress_bar(frames, f"cropping {name}", "frame", enabled=progress):
         crops, sk = crop_frame(prefix, kind, min_points, Path(detections) if detections else None, mug_meta)
         skipped += sk
-        for c in crops:
-            pts = c["points"]
-            if len(pts) > cache_points:
-                pts = pts[np.sort(rng.choice(len(pts), cache_points, replace=False))]
-            clouds.append(pts)
-            for k in fields:
-                fields[k].append(c[k])
+        add_crops(crops, clouds, fields, cache_points, rng)
     return clouds, fields, skipped
+
+
+def add_crops(crops: list[dict[str, Any]], clouds: list[np.ndarray], fields: dict[str, list], cache_points: int,
+              rng: np.random.Generator) -> None:
+    """Append crops to ``clouds`` (each a uniform subset of at most ``cache_points`` points, in
+    their original order) and their ``fields``."""
+    for c in crops:
+        pts = c["points"]
+        if len(pts) > cache_points:
+            pts = pts[np.sort(rng.choice(len(pts), cache_points, replace=False))]
+        clouds.append(pts)
+        for k in fields:
+            fields[k].append(c[k])
 
 
 def _stack_crops(clouds: list[np.ndarray], fields: dict[str, list], skipped: int, frames: int) -> CropSet:

@@ -26,7 +26,7 @@ import numpy as np
 from rfmpose.categories import CATEGORIES
 from rfmpose.data.camera import Intrinsics
 from rfmpose.data.crops import (
-    FIELD_KEYS, MIN_POINTS, CropSet, cached_cropset, files_fingerprint, save_cropset, settings_hash,
+    FIELD_KEYS, MIN_POINTS, CropSet, add_crops, cached_cropset, files_fingerprint, save_cropset, settings_hash,
 )
 from rfmpose.errors import UserError
 
@@ -201,13 +201,7 @@ def build_omni_cropset(split_dir: str | Path, obj_meta: str | Path | list | None
         crops, counts = crop_omni_frame(prefix, om, min_points)
         for k in totals:
             totals[k] += counts[k]
-        for c in crops:
-            pts = c["points"]
-            if len(pts) > cache_points:
-                pts = pts[np.sort(rng.choice(len(pts), cache_points, replace=False))]
-            clouds.append(pts)
-            for k in keys:
-                fields[k].append(c[k])
+        add_crops(crops, clouds, fields, cache_points, rng)
     offsets = np.zeros(len(clouds) + 1, np.int64)
     offsets[1:] = np.cumsum([len(c) for c in clouds])
     cs = CropSet(np.concatenate(clouds) if clouds else np.zeros((0, 3), np.float32), offsets,
