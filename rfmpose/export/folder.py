@@ -32,6 +32,22 @@ STEPS = {"euler": "x <- x + dt * v(x, t_h)",
          "heun": "v0 = v(x, t_h); x <- x + dt/2 * (v0 + v(x + dt * v0, t_h + dt))"}
 
 
+def filter_settings(model: Any) -> dict[str, Any]:
+    """What the model's cloud filter does to each cloud before the encoder graph runs."""
+    from rfmpose.inference.filters import KeepAll, RadialTrim
+
+    flt = model.cloud_filter
+    spec = model.spec.get("cloud_filter", "none")
+    if isinstance(flt, KeepAll):
+        return {"spec": spec, "run": "nothing: every point goes to the encoder"}
+    if isinstance(flt, RadialTrim):
+        return {"spec": spec, "quantile": flt.quantile, "factor": flt.factor, "margin_m": flt.margin_m,
+                "run": "before the encoder, per cloud p (N, 3): d_i = |p_i - median(p)| (per-axis median); "
+                       "keep p_i where d_i <= factor * quantile(d, quantile) + margin_m; replace the "
+                       "dropped points by the kept ones repeated in order, so N stays the same"}
+    return {"spec": spec, "run": f"{type(flt).__qualname__}: see that cloud filter's documentation"}
+
+
 def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str, Any],
                     sampling: dict[str, Any]) -> dict[str, Any]:
     """The content of :data:`SETTINGS_FILE`.
@@ -67,6 +83,7 @@ def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str
                      "step": STEPS.get(_integrator_name(model.spec["integrator"]),
                                        "see the integrator's step in rfmpose.sampling.integrators")},
         "critic": critic,
+        "cloud_filter": filter_settings(model),
         "model": model.spec,
     }
 

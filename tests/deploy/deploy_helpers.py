@@ -6,7 +6,8 @@ import lightning
 import torch
 
 TINY = {"encoder": {"name": "pointnet", "widths": [16, 32, 64]},
-        "velocity": {"time_embed_dim": 16, "pose_embed_dim": 32, "hidden_dim": 32}}
+        "velocity": {"time_embed_dim": 16, "pose_embed_dim": 32, "hidden_dim": 32},
+        "cloud_filter": "trim"}  # what a default-trained model carries
 
 
 def save(module, path, stage):

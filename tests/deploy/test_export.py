@@ -136,10 +136,13 @@ def test_the_standalone_onnxruntime_snippet_gives_the_torch_poses(tmp_path, fm_c
     assert imports == {"json", "pathlib", "numpy", "onnxruntime"}, imports
     namespace: dict = {}
     exec(compile(code, str(DOCS), "exec"), namespace)
-    # the loop runs no cloud filter (docs/deployment.md says so): compare with none
+    # the loop runs the filter of the JSON, the checkpoint's own: trim
+    assert read_settings(out, "onnx")["cloud_filter"]["spec"] == "trim"
     est = PoseEstimator.from_checkpoint(fm_ckpt, num_candidates=10, steps=6, ranker="none", aggregator="mean",
-                                        cloud_filter="none")
+                                        cloud_filter=None)
     points = clouds(1, est.num_points, seed=4)
+    points[0, :20] += torch.tensor([0.0, 0.0, 2.0])  # mask bleed onto a wall 2 m behind: trimmed
+    assert est.model.observe(points)[1].item() < 1.0
     prior = est.model.prior(points, 10, torch.Generator().manual_seed(9))
     ref = est.model.estimate({"points": points}, 10, 6, ranker="none", aggregator="mean",
                              generator=torch.Generator().manual_seed(9))
