@@ -8,6 +8,10 @@ encoder, so the critic sees exactly the features it was trained on.
 
     python tools/ablations.py --fm RUN_FM/checkpoints/last.ckpt --ppo RUN_PPO/checkpoints/last.ckpt \
         --output docs/results_ablations.md [data overrides, e.g. data=synth]
+    python tools/ablations.py --fm RUN_FM/checkpoints/last.ckpt --seeds 0,1,2   # stage 1 only
+
+The first table is stage 1's ranking × aggregation (mean, Markley, mode of the kept candidates)
+over ``--seeds``; the clouds go through the model's cloud filter first, as in ``rfmpose eval``.
 
 Prints the tables (Markdown) and writes them to ``--output`` with the command and the machine.
 """
@@ -59,7 +63,10 @@ def accuracy(rows):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--fm", required=True, help="stage=fm checkpoint")
-    parser.add_argument("--ppo", required=True, help="stage=ppo checkpoint")
+    parser.add_argument("--ppo", default=None, help="stage=ppo checkpoint (without it: the stage-1 "
+                        "ranking × aggregation table only)")
+    parser.add_argument("--seeds", default=None, help="evaluation seeds of the ranking × aggregation table "
+                        "(default: --seed)")
     parser.add_argument("--steps", default="5,10,20", help="H values")
     parser.add_argument("--max-batches", type=int, default=None)
     parser.add_argument("--output", default=None, help="Markdown file to write")
@@ -77,6 +84,11 @@ def main(argv=None) -> int:
             break
         batches.append(batch)
     fm, _ = load_pose_model(args.fm, expect_stage="fm", option="--fm")
+    batches = [dict(b, points=fm.observe(b["points"])[0]) for b in batches]  # the model's cloud filter
+    seeds = [int(x) for x in (args.seeds or str(args.seed)).split(",") if x]
+    tables = [aggregation_table(fm, batches, seeds)]
+    if args.ppo is None:
+        return _finish(args, argv, batches, tables, t_start)
     ppo, _ = load_pose_model(args.ppo, expect_stage="ppo", option="--ppo")
     steps_list = [int(s) for s in args.steps.split(",")]
     markley = build("aggregator", "markley")
@@ -107,7 +119,6 @@ def main(argv=None) -> int:
     h_main = max(steps_list)
     baseline = build("estimator", "centroid")
     base = accuracy([(*(lambda o: (o["R"], o["t"]))(baseline.estimate_samples(b)), b) for b in batches])
-    tables = []
     t1 = [
         ("baseline: centroid", base),
         ("Flow + mean", variant("Flow", h_main, "none", 1.0)),
@@ -165,6 +176,36 @@ def main(argv=None) -> int:
     tables.append(f"### 5. Candidate rotation errors (K = {K_MAX}, H = {h_main}, % of all candidates)\n"
                   "| model | < 5° | 5–30° | ≥ 30° | median of those < 30° (°) |\n|:--|--:|--:|--:|--:|\n" + "\n".join(basin_lines))
 
+    return _finish(args, argv, batches, tables, t_start)
+
+
+def aggregation_table(model, batches, seeds: list[int]) -> str:
+    """Stage-1 ranking × aggregation on the same K_MAX candidates per seed (H = 20, ρ = 60 %):
+    5°2cm and 10°5cm, mean ± half the range over the seeds."""
+    per_seed = []
+    for seed in seeds:
+        per_seed.append([(model.sample(b["points"], K_MAX, 20, generator=torch.Generator().manual_seed(seed + i)), b)
+                         for i, b in enumerate(batches)])
+    lines = []
+    for ranker, rho in (("none", 1.0), ("box_fit", 0.6)):
+        cells = []
+        for agg in ("mean", "markley", "mode"):
+            aggregator = build("aggregator", agg)
+            accs = [accuracy([(*rank_and_aggregate(c["R"], c["t"], build("ranker", ranker), aggregator, rho,
+                                                   batch=b, size=c.get("size")), b) for c, b in cands])
+                     for cands in per_seed]
+            cell = []
+            for key in ("5deg2cm", "10deg5cm"):
+                v = torch.tensor([100 * a[key] for a in accs])
+                cell.append(f"{float(v.mean()):.1f}" + (f" ± {float(v.max() - v.min()) / 2:.1f}" if len(v) > 1 else ""))
+            cells.append(" · ".join(cell))
+        lines.append(f"| `{ranker}` | " + " | ".join(cells) + " |")
+    return (f"### Stage-1 ranking × aggregation (K = {K_MAX}, H = 20, 5°2cm · 10°5cm %, evaluation seeds "
+            f"{', '.join(map(str, seeds))}: mean ± half the range)\n"
+            "| ranker | `aggregator=mean` | `markley` | `mode` |\n|:--|:--|:--|:--|\n" + "\n".join(lines))
+
+
+def _finish(args, argv, batches, tables, t_start) -> int:
     n = sum(b["points"].shape[0] for b in batches)
     from rfmpose.machine import describe
 

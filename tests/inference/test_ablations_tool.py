@@ -1,0 +1,35 @@
+"""tools/ablations.py without a stage-2 checkpoint: the stage-1 ranking × aggregation table
+over evaluation seeds, on the tiny world."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+MODEL = ROOT / "rfmpose" / "assets" / "default_model.ckpt"
+
+
+@pytest.fixture(scope="module")
+def ablations():
+    spec = importlib.util.spec_from_file_location("ablations", ROOT / "tools" / "ablations.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_stage_one_aggregation_table(ablations, tiny_world, tmp_path, capsys):
+    out = tmp_path / "abl.md"
+    assert ablations.main(["--fm", str(MODEL), "--seeds", "0,1", "--max-batches", "1", "--output", str(out),
+                           "data=synth_tiny"]) == 0
+    text = out.read_text()
+    assert "Stage-1 ranking × aggregation" in text and "seeds 0, 1" in text
+    rows = [line for line in text.splitlines() if line.startswith("| `")]
+    assert [r.split(" | ")[0] for r in rows] == ["| `none`", "| `box_fit`"]
+    for r in rows:
+        cells = r.strip(" |").split(" | ")[1:]
+        assert len(cells) == 3 and all(c.count("±") == 2 for c in cells), r
+    assert "Effect of RL refinement" not in text  # no --ppo: stage 1 only
+    capsys.readouterr()
