@@ -96,7 +96,7 @@ def test_verbose_shows_the_traceback():
     ("optim.ema_warmup=maybe", "optim.ema_warmup is true or false (default true); got str 'maybe'"),
     ("loss.repeats=[1,2]", "loss.repeats is an integer (default 20); got list [1, 2]"),
     ("optim.nonexistent=1", "Could not override 'optim.nonexistent'. To append to your config use +optim.nonexistent=1"),
-    ("encoder=nope", "Could not find 'encoder/nope'; available: pointnet, pointnet2"),
+    ("encoder=nope", "Could not find 'encoder/nope'; available: dgcnn, pcn, pointnet, pointnet2"),
 ])
 def test_config_overrides_of_the_wrong_type_or_key_are_one_line_errors(override, message, capsys):
     assert main(["fit", "--cfg", "stage=fm", override]) == 2

@@ -283,3 +283,123 @@ class PointNet(nn.Module):
             if i < len(self.layers) - 1:
                 h = torch.relu_(h)
         return h.amax(dim=1)
+
+
+def _mlp(dims: Sequence[int], norm_last: bool = True) -> nn.Sequential:
+    """Per-point ``Linear → LayerNorm → ReLU`` stack on channels-last tensors."""
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+        layers.append(nn.Linear(a, b))
+        if norm_last or i < len(dims) - 2:
+            layers += [nn.LayerNorm(b), nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers)
+
+
+@register("encoder", "pcn", aliases=("pointnet_deep",))
+class PCNEncoder(nn.Module):
+    """Deeper PointNet with normalisation: the two-stage encoder of PCN (Yuan et al., 2018).
+
+    A per-point MLP and a max-pool give a first global feature, which is concatenated to every
+    point's feature before a second per-point MLP and max-pool, so each point's last layers
+    see the whole shape. Hidden layers are ``Linear → LayerNorm → ReLU`` (LayerNorm, not batch
+    norm: a point's feature does not depend on the other clouds of the batch, and the EMA
+    weights need no running statistics).
+
+    Args:
+        first: Widths of the first per-point MLP (3 → ...).
+        second: Widths of the second per-point MLP (2 × first[-1] → ...); the last is
+            ``feature_dim``.
+        input_scale: Centred coordinates are multiplied by this (as ``pointnet``).
+    """
+
+    def __init__(self, first: Sequence[int] = (64, 128), second: Sequence[int] = (256, 1024),
+                 input_scale: float = 10.0) -> None:
+        super().__init__()
+        first, second = [int(w) for w in first], [int(w) for w in second]
+        if not first or not second:
+            raise ValueError("pcn needs at least one width in first and in second")
+        self.first = _mlp([3, *first], norm_last=False)
+        self.second = _mlp([2 * first[-1], *second], norm_last=False)
+        self.input_scale = float(input_scale)
+        self.feature_dim = second[-1]
+
+    def forward(self, points: Tensor) -> Tensor:
+        """Global features ``(B, feature_dim)`` of clouds ``(B, N, 3)``."""
+        _check_points(points)
+        h = self.first((points - points.mean(1, keepdim=True)) * self.input_scale)
+        g = h.amax(dim=1, keepdim=True).expand_as(h)
+        return self.second(torch.cat([h, g], dim=-1)).amax(dim=1)
+
+
+def knn(features: Tensor, k: int) -> Tensor:
+    """Indices ``(B, N, k)`` of the k nearest points of each point (itself first)."""
+    with torch.no_grad():
+        return torch.cdist(features, features).topk(k, dim=-1, largest=False).indices
+
+
+class EdgeConv(nn.Module):
+    """One EdgeConv layer of DGCNN: ``max_j MLP([x_i, x_j − x_i])`` over the k neighbours j of i.
+
+    The first layer is linear in ``[x_i, x_j − x_i]``, so it is applied once per point and
+    gathered: ``W·[x_i, x_j − x_i] = (W_a − W_b)·x_i + W_b·x_j``.
+    """
+
+    def __init__(self, in_features: int, widths: Sequence[int]) -> None:
+        super().__init__()
+        widths = [int(w) for w in widths]
+        self.centre = nn.Linear(in_features, widths[0])
+        self.neighbour = nn.Linear(in_features, widths[0], bias=False)
+        self.norm = nn.LayerNorm(widths[0])
+        self.rest = _mlp(widths)
+        self.out_features = widths[-1]
+
+    def forward(self, x: Tensor, idx: Tensor) -> Tensor:
+        """``x (B, N, C)``, neighbours ``idx (B, N, k)`` → ``(B, N, out_features)``."""
+        neighbour = self.neighbour(x)
+        h = (self.centre(x) - neighbour)[:, :, None] + gather_points(neighbour, idx)  # (B, N, k, W)
+        h = torch.relu(self.norm(h))
+        h = self.rest(h) if len(self.rest) else h
+        return h.max(dim=2).values
+
+
+@register("encoder", "dgcnn")
+class DGCNNEncoder(nn.Module):
+    """DGCNN-style encoder (Wang et al., 2019): EdgeConv layers, then a per-point MLP and max-pool.
+
+    The first EdgeConv groups by 3-D distance (local surface shape: a lens rim, a handle); the
+    next ones by distance in feature space (the "dynamic graph"). The outputs of all EdgeConv
+    layers are concatenated before the last MLP.
+
+    Args:
+        k: Neighbours per point.
+        edge_widths: Widths of each EdgeConv layer's MLP.
+        widths: Widths of the final per-point MLP; the last is ``feature_dim``.
+        input_scale: Centred coordinates are multiplied by this (as ``pointnet``).
+    """
+
+    def __init__(self, k: int = 16, edge_widths: Sequence[Sequence[int]] = ((64, 64), (64,)),
+                 widths: Sequence[int] = (1024,), input_scale: float = 10.0) -> None:
+        super().__init__()
+        if k < 1:
+            raise ValueError(f"dgcnn k must be >= 1, got {k}")
+        self.k = int(k)
+        layers, channels = [], 3
+        for w in edge_widths:
+            layers.append(EdgeConv(channels, w))
+            channels = layers[-1].out_features
+        self.edges = nn.ModuleList(layers)
+        cat = sum(layer.out_features for layer in layers)
+        self.head = _mlp([cat, *[int(w) for w in widths]], norm_last=False)
+        self.input_scale = float(input_scale)
+        self.feature_dim = int(widths[-1])
+
+    def forward(self, points: Tensor) -> Tensor:
+        """Global features ``(B, feature_dim)`` of clouds ``(B, N, 3)``."""
+        _check_points(points)
+        x = (points - points.mean(1, keepdim=True)) * self.input_scale
+        k = min(self.k, x.shape[1])
+        outs = []
+        for layer in self.edges:
+            x = layer(x, knn(x, k))
+            outs.append(x)
+        return self.head(torch.cat(outs, dim=-1)).amax(dim=1)

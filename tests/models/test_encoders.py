@@ -10,7 +10,7 @@ import torch
 
 from rfmpose import registry
 from rfmpose.models import encoders as enc
-from rfmpose.models.encoders import PointNet, PointNet2MSG
+from rfmpose.models.encoders import DGCNNEncoder, EdgeConv, PCNEncoder, PointNet, PointNet2MSG
 
 # A small PointNet++ of the same structure, to keep the tests fast.
 SMALL = dict(
@@ -26,7 +26,7 @@ def _cloud(b=3, n=128, seed=0):
     return (torch.rand(b, n, 3, generator=g) - 0.5) * 0.2 + torch.tensor([0.1, -0.05, 0.7])
 
 
-@pytest.mark.parametrize("name", ["pointnet", "pointnet2"])
+@pytest.mark.parametrize("name", ["pointnet", "pointnet2", "pcn", "dgcnn"])
 def test_registered_default_shapes(name):
     model = registry.build("encoder", name).eval()
     assert model.feature_dim == 1024
@@ -42,7 +42,15 @@ def test_pointnet2_light_parameter_count():
     assert 1.0e6 < count < 1.05e6
 
 
-@pytest.mark.parametrize("make", [lambda: PointNet(), lambda: PointNet2MSG(**SMALL)])
+SMALL_MAKERS = [
+    lambda: PointNet(),
+    lambda: PointNet2MSG(**SMALL),
+    lambda: PCNEncoder(first=(16, 32), second=(32, 64)),
+    lambda: DGCNNEncoder(k=8, edge_widths=((16, 16), (16,)), widths=(64,)),
+]
+
+
+@pytest.mark.parametrize("make", SMALL_MAKERS)
 def test_permutation_and_translation_invariance(make):
     torch.manual_seed(0)
     model = make().eval()
@@ -60,7 +68,7 @@ def test_permutation_and_translation_invariance(make):
     assert not torch.allclose(a, d, atol=1e-3)
 
 
-@pytest.mark.parametrize("make", [lambda: PointNet(), lambda: PointNet2MSG(**SMALL)])
+@pytest.mark.parametrize("make", SMALL_MAKERS)
 def test_gradient_reaches_every_parameter(make):
     torch.manual_seed(0)
     model = make()
@@ -164,3 +172,25 @@ def test_pointnet2_accepts_clouds_smaller_than_its_centre_count():
     with torch.no_grad():
         out = model(_cloud(2, 256))
     assert out.shape == (2, 1024) and torch.isfinite(out).all()
+
+
+def test_edge_conv_matches_textbook_computation():
+    """The per-point first layer equals the MLP applied to every [x_i, x_j - x_i] pair."""
+    torch.manual_seed(0)
+    layer = EdgeConv(3, (8, 16)).eval()
+    x = _cloud(2, 40)
+    idx = enc.knn(x, 5)
+    with torch.no_grad():
+        fast = layer(x, idx)
+        xi = x[:, :, None].expand(-1, -1, 5, -1)
+        xj = enc.gather_points(x, idx)
+        w = torch.cat([layer.centre.weight, layer.neighbour.weight], dim=1)  # acts on [x_i, x_j - x_i]
+        pre = torch.cat([xi, xj - xi], dim=-1) @ w.t() + layer.centre.bias
+        slow = layer.rest(torch.relu(layer.norm(pre))).max(dim=2).values
+    assert torch.allclose(fast, slow, atol=1e-5)
+
+
+def test_knn_includes_the_point_itself_first():
+    x = _cloud(1, 30)
+    idx = enc.knn(x, 4)
+    assert torch.equal(idx[0, :, 0], torch.arange(30))
