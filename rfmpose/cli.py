@@ -12,7 +12,7 @@ import argparse
 import os
 import sys
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 #: Environment variable holding the run folder, so DDP children re-launched from ``sys.argv``
 #: write into the parent's folder instead of making a new one.
@@ -367,6 +367,21 @@ def _hydra_errors() -> tuple[type[BaseException], ...]:
     return (HydraException, OmegaConfBaseException)
 
 
+def _run_with_threads(module: Any, cfg: Any) -> int:
+    """``module.run(cfg)`` with ``torch_threads`` intra-op threads (when set), restored afterwards
+    so that in-process runs (tests, notebooks) do not leak the setting."""
+    if cfg.get("torch_threads") is None:
+        return int(module.run(cfg) or 0)
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(cfg.torch_threads))
+    try:
+        return int(module.run(cfg) or 0)
+    finally:
+        torch.set_num_threads(before)
+
+
 def _one_line(exc: BaseException) -> str:
     """The message of ``exc`` on one line, keeping Hydra's list of available options."""
     lines = [line.strip() for line in (str(exc).strip() or type(exc).__name__).splitlines()]
@@ -470,7 +485,7 @@ def _run(name: str, opts: argparse.Namespace) -> int:
         make_run_dir(cfg)
     if name in ("fit", "track"):
         save_config(cfg)  # at the start: these runs are long and write as they go
-    code = int(module.run(cfg) or 0)
+    code = _run_with_threads(module, cfg)
     if name == "eval" and code == 0:
         save_config(cfg)  # with its outputs, so a refused eval leaves a run folder as it was
     return code

@@ -176,3 +176,18 @@ def test_bad_torch_threads_is_a_one_line_error(tmp_path, capsys, value):
     assert main(["eval", "ckpt=baseline:centroid", f"torch_threads={value}", f"run_dir={tmp_path / 'run'}"]) == 2
     _one_line_error(capsys, "eval", f"torch_threads={value!r}" if value == "abc" else "torch_threads=")
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("task", ["eval", "track", "fit"])
+def test_torch_threads_applies_to_every_task_and_is_restored(task, tmp_path, monkeypatch):
+    import importlib
+
+    import torch
+
+    seen = []
+    module = importlib.import_module(f"rfmpose.tasks.{task}")
+    monkeypatch.setattr(module, "run", lambda cfg: seen.append(torch.get_num_threads()) or 0)
+    monkeypatch.setattr(module, "check", lambda cfg: None, raising=False)
+    before = torch.get_num_threads()
+    assert main([task, "torch_threads=1", f"run_dir={tmp_path / 'run'}"]) == 0
+    assert seen == [1] and torch.get_num_threads() == before

@@ -224,10 +224,6 @@ def run(cfg: Any) -> int:
     run_dir = Path(str(cfg.run_dir))
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
-    if cfg.get("torch_threads"):
-        import torch
-
-        torch.set_num_threads(int(cfg.torch_threads))
     datamodule, module = _build(cfg, stage)
     trainer, checkpoint = _trainer(cfg, run_dir, bool(resume))
     try:

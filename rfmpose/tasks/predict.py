@@ -385,10 +385,6 @@ def run(cfg: Any) -> int:
     output = check_output(cfg)
     clouds, categories = load_inputs(cfg)
     clouds, categories = validate_inputs(clouds, categories)
-    if cfg.get("torch_threads"):
-        import torch
-
-        torch.set_num_threads(int(cfg.torch_threads))
     sampling = cfg.get("sampling") or {}
     ckpt = _get(cfg, "ckpt", cfg.get("ckpt"))
     try:
