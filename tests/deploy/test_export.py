@@ -152,3 +152,21 @@ def test_the_standalone_onnxruntime_snippet_gives_the_torch_poses(tmp_path, fm_c
     assert np.allclose(size, ref["size"][0].numpy(), atol=1e-5)
     R2, _, _ = namespace["estimate"](np.concatenate([points[0].numpy()] * 2))  # resampled, own prior
     assert np.allclose(R2 @ R2.T, np.eye(3), atol=1e-5)
+
+
+@pytest.mark.parametrize("encoder", [{"name": "pcn", "first": [8, 16], "second": [16, 32]},
+                                     {"name": "dgcnn", "k": 4, "edge_widths": [[8, 8], [8]], "widths": [32]}])
+def test_every_encoder_exports_to_onnx(tmp_path, encoder):
+    """The export checks the graphs' poses against torch and refuses to write otherwise."""
+    from deploy_helpers import TINY, save
+
+    from rfmpose.training.fm import FlowMatchingModule
+
+    torch.manual_seed(0)
+    fm = FlowMatchingModule(dict(TINY, encoder=encoder), loss={"repeats": 2}, optim={"ema_decay": 0.9})
+    with torch.no_grad():
+        for p in fm.ema_net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)  # non-zero heads: the poses depend on the graphs
+    ckpt = save(fm, tmp_path / "fm.ckpt", "fm")
+    assert main(["export", str(ckpt), "--output", str(tmp_path / "out")]) == 0
+    assert read_settings(tmp_path / "out", "onnx")["model"]["encoder"]["name"] == encoder["name"]
