@@ -4,11 +4,14 @@ import os
 import subprocess
 import sys
 import zipfile
+from pathlib import Path
 
 import pytest
 from omegaconf import OmegaConf
 
 from rfmpose.cli import compose_config, config_dir
+
+ASSETS = Path(__file__).resolve().parents[1] / "rfmpose" / "assets"
 
 GROUPS = sorted(
     d for d in os.listdir(config_dir()) if os.path.isdir(os.path.join(config_dir(), d)) and not d.startswith("_")
@@ -135,3 +138,14 @@ def test_wheel_ships_the_config_tree(tmp_path):
     run = subprocess.run([sys.executable, "-c", code, str(tmp_path / "site")], capture_output=True, text=True, cwd=tmp_path)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == "ppo"
+
+
+def test_bundled_preset_is_the_recipe_of_the_bundled_model():
+    from rfmpose.inference.loading import load_pose_model
+
+    cfg = compose_config("fit", ["experiment=bundled"])
+    assert (cfg.preset.name, cfg.preset.stage, cfg.data.name) == ("bundled", "fm", "synth")
+    assert (cfg.optim.schedule, cfg.trainer.max_epochs) == ("cosine", 40)
+    assert cfg.data.train_mask_noise.strength > 0 and cfg.cloud_filter.name == "trim"
+    model, _ = load_pose_model(ASSETS / "default_model.ckpt")
+    assert model.spec["encoder"] == OmegaConf.to_container(cfg.encoder, resolve=True)
