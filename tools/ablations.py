@@ -187,11 +187,11 @@ def aggregation_table(model, batches, seeds: list[int]) -> str:
         per_seed.append([(model.sample(b["points"], K_MAX, 20, generator=torch.Generator().manual_seed(seed + i)), b)
                          for i, b in enumerate(batches)])
     lines = []
-    for ranker, rho in (("none", 1.0), ("box_fit", 0.6)):
-        cells = []
+    for ranker_name, rho in (("none", 1.0), ("box_fit", 0.6)):
+        ranker, cells = build("ranker", ranker_name), []
         for agg in ("mean", "markley", "mode"):
             aggregator = build("aggregator", agg)
-            accs = [accuracy([(*rank_and_aggregate(c["R"], c["t"], build("ranker", ranker), aggregator, rho,
+            accs = [accuracy([(*rank_and_aggregate(c["R"], c["t"], ranker, aggregator, rho,
                                                    batch=b, size=c.get("size")), b) for c, b in cands])
                      for cands in per_seed]
             cell = []
@@ -199,7 +199,7 @@ def aggregation_table(model, batches, seeds: list[int]) -> str:
                 v = torch.tensor([100 * a[key] for a in accs])
                 cell.append(f"{float(v.mean()):.1f}" + (f" ± {float(v.max() - v.min()) / 2:.1f}" if len(v) > 1 else ""))
             cells.append(" · ".join(cell))
-        lines.append(f"| `{ranker}` | " + " | ".join(cells) + " |")
+        lines.append(f"| `{ranker_name}` | " + " | ".join(cells) + " |")
     return (f"### Stage-1 ranking × aggregation (K = {K_MAX}, H = 20, 5°2cm · 10°5cm %, evaluation seeds "
             f"{', '.join(map(str, seeds))}: mean ± half the range)\n"
             "| ranker | `aggregator=mean` | `markley` | `mode` |\n|:--|:--|:--|:--|\n" + "\n".join(lines))

@@ -358,8 +358,7 @@ class EdgeConv(nn.Module):
         neighbour = self.neighbour(x)
         h = (self.centre(x) - neighbour)[:, :, None] + gather_points(neighbour, idx)  # (B, N, k, W)
         h = torch.relu(self.norm(h))
-        h = self.rest(h) if len(self.rest) else h
-        return h.max(dim=2).values
+        return self.rest(h).max(dim=2).values
 
 
 @register("encoder", "dgcnn")
