@@ -166,6 +166,11 @@ class FlowMatchingModule(L.LightningModule):
             has = "has no size head" if source.size is None else "has a size head"
             raise UserError(f"init_from={path} {has} and this run's model {'has' if self.net.size is not None else 'has not'} "
                             "one (model.size_head); they must match")
+        theirs, ours = source.spec["encoder"], self.net.spec["encoder"]
+        if theirs != ours:
+            name = theirs.get("name") if isinstance(theirs, dict) else theirs
+            raise UserError(f"init_from={path}: its encoder is {theirs}, this run's {ours}; they must match "
+                            f"(add encoder={name} and its options, or experiment=bundled for the bundled model)")
         try:
             for net in (self.net, self.ema_net):
                 net.copy_networks(source)

@@ -300,12 +300,17 @@ def test_init_from_starts_both_networks_from_a_stage1_checkpoint_and_refuses_ano
     from rfmpose.inference.loading import load_pose_model
     from rfmpose.training.fm import FlowMatchingModule
 
-    module = FlowMatchingModule.from_config(compose_config("fit", ["stage=fm", f"init_from={DEFAULT_MODEL}"]))
+    # the bundled model's own recipe (its pcn encoder), as a user continuing it would compose it
+    module = FlowMatchingModule.from_config(compose_config("fit", ["stage=fm", "experiment=bundled",
+                                                                   f"init_from={DEFAULT_MODEL}"]))
     source, _ = load_pose_model(DEFAULT_MODEL)
     for net in (module.net, module.ema_net):
         assert all(torch.equal(a, b) for a, b in zip(net.velocity.state_dict().values(),
                                                      source.velocity.state_dict().values()))
     with pytest.raises(UserError, match="do not fit this run's") as info:
-        FlowMatchingModule.from_config(compose_config("fit", ["stage=fm", f"init_from={DEFAULT_MODEL}",
+        FlowMatchingModule.from_config(compose_config("fit", ["stage=fm", "experiment=bundled", f"init_from={DEFAULT_MODEL}",
                                                               "model.velocity.hidden_dim=128"]))
+    assert "\n" not in str(info.value)
+    with pytest.raises(UserError, match="its encoder is .*'pcn'.*add encoder=pcn") as info:
+        FlowMatchingModule.from_config(compose_config("fit", ["stage=fm", "encoder=pointnet", f"init_from={DEFAULT_MODEL}"]))
     assert "\n" not in str(info.value)
