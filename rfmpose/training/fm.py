@@ -32,6 +32,7 @@ from rfmpose.config import to_plain
 from rfmpose.errors import UserError
 from rfmpose.inference.pipeline import build_component, build_ranker
 from rfmpose.models.pose_model import PoseModel
+from rfmpose.registry import split_spec
 from rfmpose.training.settings import LossSettings, OptimSettings, ValidationSettings, as_dict, settings
 from rfmpose.training.validation import checkpoint_entry, log_accuracy, log_size_error, validation_settings
 
@@ -166,11 +167,10 @@ class FlowMatchingModule(L.LightningModule):
             has = "has no size head" if source.size is None else "has a size head"
             raise UserError(f"init_from={path} {has} and this run's model {'has' if self.net.size is not None else 'has not'} "
                             "one (model.size_head); they must match")
-        theirs, ours = source.spec["encoder"], self.net.spec["encoder"]
-        if theirs != ours:
-            name = theirs.get("name") if isinstance(theirs, dict) else theirs
+        theirs, ours = (split_spec(net.spec["encoder"])[0] for net in (source, self.net))
+        if theirs != ours:  # options of the same encoder (chunk_size, widths) are checked by the shapes below
             raise UserError(f"init_from={path}: its encoder is {theirs}, this run's {ours}; they must match "
-                            f"(add encoder={name} and its options, or experiment=bundled for the bundled model)")
+                            f"(add encoder={theirs} and its options, or experiment=bundled for the bundled model)")
         try:
             for net in (self.net, self.ema_net):
                 net.copy_networks(source)

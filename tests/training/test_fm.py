@@ -311,6 +311,6 @@ def test_init_from_starts_both_networks_from_a_stage1_checkpoint_and_refuses_ano
         FlowMatchingModule.from_config(compose_config("fit", ["stage=fm", "experiment=bundled", f"init_from={DEFAULT_MODEL}",
                                                               "model.velocity.hidden_dim=128"]))
     assert "\n" not in str(info.value)
-    with pytest.raises(UserError, match="its encoder is .*'pcn'.*add encoder=pcn") as info:
+    with pytest.raises(UserError, match="its encoder is pcn, this run's pointnet.*add encoder=pcn") as info:
         FlowMatchingModule.from_config(compose_config("fit", ["stage=fm", "encoder=pointnet", f"init_from={DEFAULT_MODEL}"]))
     assert "\n" not in str(info.value)
