@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
+from pathlib import Path
 
 import pytest
 from hypothesis import settings
@@ -35,3 +37,19 @@ def tiny_world(data_home):
     """Root of the tiny synthetic world (train/test/seq splits), generated once per session
     where ``data=synth_tiny`` (and so ``debug=fast``) looks for it."""
     return make_tiny_world(data_home / "synth" / "tiny", seed=0)
+
+
+@pytest.fixture(scope="session")
+def tool():
+    """``tool("noise_sweep")``: the script ``tools/noise_sweep.py`` imported as a module (once)."""
+    root = Path(__file__).resolve().parents[1] / "tools"
+    loaded = {}
+
+    def load(name):
+        if name not in loaded:
+            spec = importlib.util.spec_from_file_location(f"rfmpose_tool_{name}", root / f"{name}.py")
+            loaded[name] = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(loaded[name])
+        return loaded[name]
+
+    return load

@@ -3,21 +3,16 @@ per category and setting with --per-category."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "noise_sweep.py"
 MODEL = Path(__file__).resolve().parents[2] / "rfmpose" / "assets" / "default_model.ckpt"
 
 
 @pytest.fixture(scope="module")
-def sweep():
-    spec = importlib.util.spec_from_file_location("noise_sweep", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def sweep(tool):
+    return tool("noise_sweep")
 
 
 def test_clean_noisy_and_per_category_rows(sweep, tiny_world, tmp_path, capsys):

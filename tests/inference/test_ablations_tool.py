@@ -3,7 +3,6 @@ over evaluation seeds, on the tiny world."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -13,11 +12,8 @@ MODEL = ROOT / "rfmpose" / "assets" / "default_model.ckpt"
 
 
 @pytest.fixture(scope="module")
-def ablations():
-    spec = importlib.util.spec_from_file_location("ablations", ROOT / "tools" / "ablations.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def ablations(tool):
+    return tool("ablations")
 
 
 def test_stage_one_aggregation_table(ablations, tiny_world, tmp_path, capsys):

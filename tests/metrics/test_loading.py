@@ -158,14 +158,10 @@ def test_a_checkpoint_holding_objects_is_refused_not_unpickled(tmp_path):
     assert torch.equal(read_checkpoint(plain)["state_dict"]["w"], torch.zeros(2))
 
 
-def test_convert_checkpoint_tool_makes_a_refused_file_loadable(tmp_path):
-    import importlib.util
-
+def test_convert_checkpoint_tool_makes_a_refused_file_loadable(tmp_path, tool):
     from rfmpose.inference.loading import read_checkpoint
 
-    spec = importlib.util.spec_from_file_location("convert_checkpoint", ROOT / "tools" / "convert_checkpoint.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = tool("convert_checkpoint")
     from omegaconf import OmegaConf
 
     old, new = tmp_path / "old.ckpt", tmp_path / "new.ckpt"

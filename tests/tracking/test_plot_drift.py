@@ -2,21 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "plot_drift.py"
-
 
 @pytest.fixture(scope="module")
-def drift():
-    spec = importlib.util.spec_from_file_location("plot_drift", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def drift(tool):
+    return tool("plot_drift")
 
 
 def _line(frame, inst, cat, rot=None, trans=None, status="track"):

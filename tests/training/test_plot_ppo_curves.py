@@ -1,19 +1,8 @@
 """tools/plot_ppo_curves.py: reward and validation curves from a PPO run's CSV."""
 
 import csv
-import importlib.util
-from pathlib import Path
 
 import pytest
-
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "plot_ppo_curves.py"
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("plot_ppo_curves", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _write_csv(run, rows):
@@ -25,8 +14,8 @@ def _write_csv(run, rows):
         w.writerows(rows)
 
 
-def test_curves_are_read_against_updates_and_plotted(tmp_path):
-    tool = _tool()
+def test_curves_are_read_against_updates_and_plotted(tmp_path, tool):
+    tool = tool("plot_ppo_curves")
     rows = [{"step": 25 * u, "train/update": u, "train/reward_rot": 0.2 + 0.01 * u,
              "train/reward_trans": 0.9} for u in range(1, 9)]
     rows += [{"step": 100, "val/update": 4, "val/5deg2cm": 0.5, "val/10deg5cm": 0.7},
@@ -40,8 +29,8 @@ def test_curves_are_read_against_updates_and_plotted(tmp_path):
     assert out.stat().st_size > 5000
 
 
-def test_a_folder_without_ppo_curves_is_refused(tmp_path):
-    tool = _tool()
+def test_a_folder_without_ppo_curves_is_refused(tmp_path, tool):
+    tool = tool("plot_ppo_curves")
     with pytest.raises(SystemExit, match="not found"):
         tool.read_curves(tmp_path)
     _write_csv(tmp_path / "fm", [{"step": 1, "train/loss": 3.0}])

@@ -380,7 +380,7 @@ def _fast_cfg(tmp_path, name, *overrides):
     return cfg
 
 
-def test_fit_stage_ppo_debug_fast_from_an_fm_checkpoint(tmp_path, capsys):
+def test_fit_stage_ppo_debug_fast_from_an_fm_checkpoint(tmp_path, capsys, tool):
     from rfmpose.inference.loading import load_estimator
     from rfmpose.tasks import fit
 
@@ -415,14 +415,7 @@ def test_fit_stage_ppo_debug_fast_from_an_fm_checkpoint(tmp_path, capsys):
     for key in ("train/reward_rot", "train/reward_trans", "train/value_loss", "train/explained_var_rot"):
         assert key in csv
     # what tools/plot_ppo_curves.py plots: rewards and validation against PPO updates
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location(
-        "plot_ppo_curves", Path(__file__).resolve().parents[2] / "tools" / "plot_ppo_curves.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
-    curves = tool.read_curves(tmp_path / "ppo")
+    curves = tool("plot_ppo_curves").read_curves(tmp_path / "ppo")
     assert curves["train/reward_rot"][0][-1] == float(loaded.updates)
     assert curves["val/5deg2cm"][0] == [float(loaded.updates)]
 
