@@ -61,3 +61,15 @@ def test_connected_core_keeps_a_compact_cloud_and_drops_a_far_cluster(probe):
     wall = torch.rand(1, 20, 3, generator=g) * 0.05 + torch.tensor([0, 0, 2.5])
     out, kept = connected(torch.cat([obj, wall], 1))
     assert abs(kept.item() - 200 / 220) < 1e-6 and (out[0, :, 2] < 1.0).all()
+
+
+def test_refiner_probe_trains_and_scores_every_pass(tiny_world, tiny_fm, probe):
+    """A few refiner steps on the tiny world, then the per-category table of the flow's estimate
+    and of each refinement pass, clean and under the detector model."""
+    results = probe("refiner").main(["--ckpt", str(tiny_fm), "--root", str(tiny_world), "--steps", "3",
+                                     "--passes", "2"])
+    assert set(results) == {"auto+markley@0", "auto+markley@1"}  # no size head: no box_fit row
+    for table in results.values():
+        assert set(table) == {0, 1, 2}
+        assert all(len(row) == 2 * 6 + 2 for row in table.values())
+        assert table[1] != table[0]  # the refiner moved the estimates
