@@ -7,7 +7,7 @@ defaults:
   - pose: rot6d
   - integrator: euler
   - ranker: auto
-  - aggregator: markley
+  - aggregator: mode
   - cloud_filter: trim
   - trainer: cpu
   - stage: fm

@@ -22,6 +22,7 @@ import numpy as np
 from rfmpose.config import fraction_setting, int_setting
 from rfmpose.categories import CATEGORIES, category_index
 from rfmpose.errors import UserError
+from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
 
 #: The bundled default model (trained by the maintainers, shipped with the package).
 DEFAULT_MODEL = Path(__file__).resolve().parent / "assets" / "default_model.ckpt"
@@ -202,8 +203,9 @@ class PoseEstimator:
         num_points: Points each cloud is resampled to.
         seed: Seed of the point resampling and of the prior draws.
         max_batch: Objects per forward pass of :meth:`estimate_batch` (larger inputs are split).
-        ranker: Ranker spec (default ``auto``: by the critic's values when the model has one).
-        aggregator: Aggregator spec (default ``markley``).
+        ranker: Ranker spec (default ``auto``: by the critic's values when the model has one,
+            else by the box fit of its size head).
+        aggregator: Aggregator spec (default ``mode``: the mean of the densest mode).
         cloud_filter: Cloud filter spec (``docs/data.md``), the command line's default
             ``trim``: it replaces the model's own (the one it was trained with) everywhere the
             model runs; None keeps the model's.
@@ -217,7 +219,7 @@ class PoseEstimator:
 
     def __init__(self, model: Any, device: Any = "cpu", num_candidates: int = 50, steps: int = 20,
                  keep_ratio: float = 0.6, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
-                 max_batch: int = 64, ranker: Any = "auto", aggregator: Any = "markley",
+                 max_batch: int = 64, ranker: Any = DEFAULT_RANKER, aggregator: Any = DEFAULT_AGGREGATOR,
                  cloud_filter: Any = "trim", stage: str = "fm", source: str = "", evaluation: bool = False,
                  backend: str = "torch", precision: str = "fp32") -> None:
         from rfmpose.inference.backends import make_networks
@@ -232,8 +234,9 @@ class PoseEstimator:
         self.num_candidates, self.steps = int(num_candidates), int(steps)
         self.keep_ratio, self.num_points = float(keep_ratio), int(num_points)
         self.seed, self.max_batch = int(seed), int(max_batch)
-        self.ranker = build_ranker("auto" if ranker is None else ranker, purpose=None if evaluation else "prediction")
-        self.aggregator = build_component("aggregator", "markley" if aggregator is None else aggregator)
+        self.ranker = build_ranker(DEFAULT_RANKER if ranker is None else ranker,
+                                   purpose=None if evaluation else "prediction")
+        self.aggregator = build_component("aggregator", DEFAULT_AGGREGATOR if aggregator is None else aggregator)
         if cloud_filter is not None:
             self.model.cloud_filter = build_component("cloud_filter", cloud_filter)
         self.stage, self.source = stage, source
@@ -245,8 +248,8 @@ class PoseEstimator:
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: Any = "cpu", num_candidates: int = 50,
                         steps: int = 20, keep_ratio: float = 0.6, num_points: int | None = None,
-                        seed: int = 0, max_batch: int = 64, ranker: Any = "auto",
-                        aggregator: Any = "markley", cloud_filter: Any = "trim",
+                        seed: int = 0, max_batch: int = 64, ranker: Any = DEFAULT_RANKER,
+                        aggregator: Any = DEFAULT_AGGREGATOR, cloud_filter: Any = "trim",
                         evaluation: bool = False, backend: str = "torch",
                         precision: str = "fp32") -> "PoseEstimator":
         """An estimator from a checkpoint of ``rfmpose fit`` (stage ``fm`` or ``ppo``).
@@ -260,8 +263,10 @@ class PoseEstimator:
             num_points: Points per resampled cloud (None: the checkpoint's, else 512).
             seed: Seed of resampling and sampling.
             max_batch: Objects per forward pass.
-            ranker: Ranker spec (``auto``: the critic's values for a stage-2 model).
-            aggregator: Aggregator spec (``markley``: Markley's quaternion mean).
+            ranker: Ranker spec (``auto``: the critic's values for a stage-2 model, the box fit
+                for a model with a size head, else all candidates).
+            aggregator: Aggregator spec (``mode``: the mean of the densest mode; ``markley``:
+                Markley's quaternion mean of all kept).
             cloud_filter: Cloud filter spec (``trim``: drop far points; ``none``; None: the
                 one the checkpoint was trained with, ``none`` for checkpoints older than it).
             evaluation: Allow rankers that read ground truth.

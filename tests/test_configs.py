@@ -113,6 +113,21 @@ def test_fm_config_defaults_are_the_modules():
     assert (module.loss_settings, module.optim_settings) == (LossSettings(), OptimSettings())
 
 
+def test_inference_config_defaults_are_the_apis():
+    """`rfmpose eval/predict/track` and `PoseEstimator` rank and aggregate alike by default."""
+    import inspect
+
+    from rfmpose import PoseEstimator
+    from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
+    from rfmpose.models.pose_model import PoseModel
+
+    cfg = compose_config("eval", [])
+    assert (cfg.ranker.name, cfg.aggregator.name) == (DEFAULT_RANKER, DEFAULT_AGGREGATOR)
+    for fn in (PoseEstimator.__init__, PoseEstimator.from_checkpoint, PoseModel.estimate):
+        params = inspect.signature(fn).parameters
+        assert (params["ranker"].default, params["aggregator"].default) == (DEFAULT_RANKER, DEFAULT_AGGREGATOR)
+
+
 @pytest.mark.e2e
 def test_wheel_ships_the_config_tree(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

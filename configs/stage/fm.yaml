@@ -22,6 +22,7 @@ model:
     hidden_dim: 256
     prior_size: 0.15        # metres, the output before training
 val:
+  ranker: none              # all K validation candidates: the curve measures the flow itself
   aggregator: mean          # chordal mean of the K validation candidates
 trainer:
   max_epochs: 25            # ~2,100 steps on the default synthetic world (~28 min on 2 CPU cores)

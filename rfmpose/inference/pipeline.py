@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from rfmpose.errors import UserError
+from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER  # noqa: F401  (re-exported)
 
 
 def build_component(kind: str, spec: Any) -> Any:
@@ -96,11 +97,15 @@ def rank_candidates(rotations: Tensor, translations: Tensor, ranker: Any, keep_r
         rot_scores, trans_scores = _oracle_scores(rotations, translations, batch)
     elif getattr(ranker, "needs_geometry", False):
         rot_scores, trans_scores = _geometric_scores(ranker, rotations, translations, batch, size)
+    elif (getattr(ranker, "uses_geometry", False) and (rot_scores is None or trans_scores is None)
+          and size is not None and batch is not None and "points" in batch):
+        rot_scores, trans_scores = _geometric_scores(ranker, rotations, translations, batch, size)
     elif getattr(ranker, "needs_scores", False) and (rot_scores is None or trans_scores is None):
         raise UserError("this ranker needs critic values, which a stage=fm model does not have; "
                         "use ranker=none or random, or a stage=ppo checkpoint")
     rot_w, trans_w = ranker(rot_scores, trans_scores, keep_ratio, num_candidates=k, batch_size=b)
-    if not any(getattr(ranker, flag, False) for flag in ("uses_scores", "needs_scores", "needs_geometry")):
+    if not any(getattr(ranker, flag, False) for flag in ("uses_scores", "needs_scores", "needs_geometry",
+                                                         "uses_geometry")):
         rot_scores = trans_scores = None  # ranked without them (`none`, `random`): not what it kept by
     return rot_scores, trans_scores, rot_w.to(rotations.device), trans_w.to(rotations.device)
 

@@ -63,12 +63,15 @@ class Ranker:
         needs_ground_truth: Whether it reads ground truth (evaluation-only oracles).
         needs_geometry: Whether it scores candidates from the cloud and the predicted size
             (:meth:`BoxFitRanker.geometric_scores`) instead of the critic.
+        uses_geometry: Whether it scores from the cloud and the size when the model has a size
+            head and no critic values (``auto``).
     """
 
     needs_scores = False
     uses_scores = False
     needs_ground_truth = False
     needs_geometry = False
+    uses_geometry = False
 
     def __call__(
         self,
@@ -147,17 +150,29 @@ class KeepAllRanker(Ranker):
 
 @register("ranker", "auto")
 class AutoRanker(Ranker):
-    """Rank by the critic when the model has one (stage=ppo), keep all candidates otherwise.
+    """Rank by the best score the model has: its critic's values (stage=ppo), else the box fit
+    of its size head (``box_fit``), else keep all candidates.
 
-    The default of the configs, so that one command evaluates either stage sensibly.
+    The default of the configs, so that one command evaluates any model sensibly.
+
+    Args:
+        margin: The box fit's margin (:class:`BoxFitRanker`).
     """
 
     uses_scores = True
+    uses_geometry = True
+
+    def __init__(self, margin: float = 0.2) -> None:
+        self.box_fit = BoxFitRanker(margin)
+
+    def geometric_scores(self, rotations: Tensor, translations: Tensor, points: Tensor, size: Tensor) -> tuple[Tensor, Tensor]:
+        """The box-fit scores (:meth:`BoxFitRanker.geometric_scores`), read only without a critic."""
+        return self.box_fit.geometric_scores(rotations, translations, points, size)
 
     def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
-        """Value ranking with scores, all-ones masks without."""
+        """Top-ρ masks of the scores it was given (critic or box fit), all-ones masks without."""
         if rot_scores is not None and trans_scores is not None:
-            return ValueRanker()(rot_scores, trans_scores, keep_ratio)
+            return _top_ratio_masks(rot_scores, trans_scores, keep_ratio)
         return KeepAllRanker()(None, None, keep_ratio, num_candidates, batch_size)
 
 

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from rfmpose.config import to_plain
+from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
 from rfmpose.inference.pipeline import build_component, build_ranker, rank_candidates
 from rfmpose.models import encoders as _encoders  # noqa: F401  (registers the encoders)
 from rfmpose.models.critic import Critic
@@ -204,8 +205,8 @@ class PoseModel(nn.Module):
         return out
 
     @torch.no_grad()
-    def estimate(self, batch: Mapping[str, Any], num_candidates: int = 50, steps: int = 20, ranker: Any = "auto",
-                 aggregator: Any = "markley", keep_ratio: float = 0.6, x_init: Tensor | None = None, t0: float = 0.0,
+    def estimate(self, batch: Mapping[str, Any], num_candidates: int = 50, steps: int = 20, ranker: Any = DEFAULT_RANKER,
+                 aggregator: Any = DEFAULT_AGGREGATOR, keep_ratio: float = 0.6, x_init: Tensor | None = None, t0: float = 0.0,
                  generator: torch.Generator | None = None, return_candidates: bool = False,
                  cloud_filter: Any = None, networks: Any = None) -> dict[str, Tensor]:
         """Poses of a batch of object samples: K candidates, ranked, aggregated.
@@ -215,7 +216,8 @@ class PoseModel(nn.Module):
                 reads ``R``, ``t``, ``category``, ``handle_visible``).
             num_candidates: K.
             steps: H (from ``t0``).
-            ranker: Ranker spec or instance (``auto``: by the critic when the model has one).
+            ranker: Ranker spec or instance (``auto``: by the critic when the model has one,
+                else by the box fit of its size head).
             aggregator: Aggregator spec or instance.
             keep_ratio: ρ of the ranker.
             x_init: Start poses of a warm-started flow (see :meth:`sample`).

@@ -387,4 +387,4 @@ def _candidate_recorder(estimator: Any, ckpt: str) -> Any:
     if not hasattr(model, "ranker") or not hasattr(model, "keep_ratio"):
         raise UserError(f"eval.save_candidates=true: ckpt={ckpt} has no candidates to save (a baseline); "
                         "use a checkpoint of `rfmpose fit`")
-    return CandidateRecorder("eval", model.ranker, model.keep_ratio)
+    return CandidateRecorder("eval", model.ranker, model.keep_ratio, getattr(model, "model", None))

@@ -423,7 +423,7 @@ def save_candidates(cfg: Any, estimator: Any, clouds: list[np.ndarray], poses: l
     ``--depth`` input); returns its path."""
     from rfmpose.viewer.candidates import CandidateRecorder, candidates_path_of_output
 
-    recorder = CandidateRecorder("predict", estimator.ranker, estimator.keep_ratio)
+    recorder = CandidateRecorder("predict", estimator.ranker, estimator.keep_ratio, estimator.model)
     for pose, cloud in zip(poses, clouds):
         recorder.add_one(pose, cloud)
     if _get(cfg, "depth") is not None:

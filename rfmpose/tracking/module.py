@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
 from rfmpose.inference.pipeline import build_component, build_ranker
 
 #: Per-instance modes of a frame's plan.
@@ -128,19 +129,19 @@ class TrackingModule(L.LightningModule):
         model: The :class:`~rfmpose.models.pose_model.PoseModel`.
         settings: :class:`TrackSettings`.
         ranker: Ranker spec or instance (default ``auto``: critic values if the model has a
-            critic, keep all otherwise).
-        aggregator: Aggregator spec or instance (default ``markley``).
+            critic, else the box fit of its size head, else keep all).
+        aggregator: Aggregator spec or instance (default ``mode``).
         networks: The runner of the model's networks (an inference backend's,
             :mod:`rfmpose.inference.backends`); None: the model's modules in torch.
     """
 
-    def __init__(self, model: Any, settings: TrackSettings, ranker: Any = "auto", aggregator: Any = None,
+    def __init__(self, model: Any, settings: TrackSettings, ranker: Any = DEFAULT_RANKER, aggregator: Any = None,
                  networks: Any = None) -> None:
         super().__init__()
         self.model = model
         self.settings = settings
         self.ranker = build_ranker(ranker, purpose="tracking")
-        self.aggregator = build_component("aggregator", "markley" if aggregator is None else aggregator)
+        self.aggregator = build_component("aggregator", DEFAULT_AGGREGATOR if aggregator is None else aggregator)
         self.generator = torch.Generator().manual_seed(int(settings.seed) + 1)
         self.networks = networks
 

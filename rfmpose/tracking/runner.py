@@ -15,6 +15,7 @@ from typing import Any
 import lightning as L
 from torch.utils.data import DataLoader
 
+from rfmpose.inference import DEFAULT_RANKER
 from rfmpose.tracking.callback import TrackingCallback
 from rfmpose.tracking.module import FrameDataset, TrackingModule, TrackSettings
 
@@ -38,7 +39,7 @@ def settings_from_config(cfg: Any) -> TrackSettings:
 
 
 def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, settings: TrackSettings,
-                   ranker: Any = "auto", aggregator: Any = None, device: str = "cpu",
+                   ranker: Any = DEFAULT_RANKER, aggregator: Any = None, device: str = "cpu",
                    info: dict[str, Any] | None = None, callbacks: Sequence[L.Callback] = (),
                    networks: Any = None) -> TrackingCallback:
     """Track every instance of ``frames`` with ``model`` (a :class:`~rfmpose.models.pose_model.PoseModel`).
@@ -49,7 +50,7 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
         run_dir: Where ``track.jsonl`` and ``summary.json`` go.
         settings: Sampling and initialisation settings.
         ranker: Ranker spec (default ``auto``).
-        aggregator: Aggregator spec (default: ``markley``).
+        aggregator: Aggregator spec (default: ``mode``).
         device: ``cpu`` or ``cuda``.
         info: Extra entries of ``summary.json``.
         callbacks: More Lightning callbacks (run after the tracking callback).

@@ -146,7 +146,8 @@ class FlowMatchingModule(L.LightningModule):
         spec = dict(encoder=c["encoder"], pose=c["pose"], velocity=model.get("velocity"),
                     size_head=model.get("size_head"), integrator=c.get("integrator", "euler"),
                     cloud_filter=c.get("cloud_filter", "none"))
-        validation = validation_settings(c, (c.get("val") or {}).get("aggregator", "mean"))
+        val = c.get("val") or {}
+        validation = validation_settings(c, val.get("aggregator", "mean"), val.get("ranker"))
         module = cls(spec, loss=c.get("loss"), optim=c.get("optim"), validation=validation,
                      num_points=(c.get("data") or {}).get("num_points"))
         if c.get("init_from"):

@@ -19,6 +19,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Optional, TypeVar
 
+from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
+
 T = TypeVar("T")
 
 
@@ -185,8 +187,8 @@ class ValidationSettings:
     num_candidates: int = 50
     steps: int = 20
     keep_ratio: float = 0.6
-    ranker: Any = "auto"
-    aggregator: Any = "markley"
+    ranker: Any = DEFAULT_RANKER
+    aggregator: Any = DEFAULT_AGGREGATOR
 
 
 def settings(cls: type[T], values: Any, section: str) -> T:

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 import rfmpose
+from rfmpose.inference import DEFAULT_RANKER
 
 
 def log_size_error(module: Any, out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> None:
@@ -36,12 +37,13 @@ def log_accuracy(module: Any, accuracy: Any) -> None:
     accuracy.reset()
 
 
-def validation_settings(cfg: Mapping[str, Any], aggregator: Any) -> dict[str, Any]:
+def validation_settings(cfg: Mapping[str, Any], aggregator: Any, ranker: Any = None) -> dict[str, Any]:
     """The ``ValidationSettings`` of a plain composed config: K, H and ρ of ``sampling``, the
-    ``ranker`` group and the given aggregator."""
+    given ranker (None: the ``ranker`` group) and aggregator."""
     sampling = cfg.get("sampling") or {}
     settings = {key: sampling[key] for key in ("num_candidates", "steps", "keep_ratio") if key in sampling}
-    return {**settings, "ranker": cfg.get("ranker", "auto"), "aggregator": aggregator}
+    return {**settings, "ranker": cfg.get("ranker", DEFAULT_RANKER) if ranker is None else ranker,
+            "aggregator": aggregator}
 
 
 def checkpoint_entry(stage: str, module: Any) -> dict[str, Any]:

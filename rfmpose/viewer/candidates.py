@@ -45,8 +45,13 @@ def candidates_path_of_output(output: str | Path) -> Path:
     return output.with_name(output.stem + ".candidates.npz")
 
 
-def score_kind(ranker: Any) -> str | None:
-    """What a ranker ranks by: ``box_fit``, ``oracle``, ``value`` (the critic) or None."""
+def score_kind(ranker: Any, model: Any = None) -> str | None:
+    """What a ranker ranks by: ``box_fit``, ``oracle``, ``value`` (the critic) or None; for
+    ``auto``, what it ranks ``model``'s candidates by (its critic, else its size head's box)."""
+    if getattr(ranker, "uses_geometry", False) and model is not None:
+        if getattr(model, "critic", None) is not None:
+            return "value"
+        return "box_fit" if getattr(model, "size", None) is not None else None
     if getattr(ranker, "needs_geometry", False):
         return "box_fit"
     if getattr(ranker, "needs_ground_truth", False):
@@ -69,12 +74,14 @@ class CandidateRecorder:
         source: ``eval`` or ``predict``.
         ranker: The ranker the estimates used (for the file's ``info``).
         keep_ratio: ρ.
+        model: The :class:`~rfmpose.models.pose_model.PoseModel` the estimates came from (what
+            ``auto`` ranked by depends on it).
     """
 
-    def __init__(self, source: str, ranker: Any, keep_ratio: float) -> None:
+    def __init__(self, source: str, ranker: Any, keep_ratio: float, model: Any = None) -> None:
         self.source, self.keep_ratio = source, float(keep_ratio)
         self.info: dict[str, Any] = {"version": FORMAT_VERSION, "source": source,
-                                     "ranker": type(ranker).__name__, "score": score_kind(ranker),
+                                     "ranker": type(ranker).__name__, "score": score_kind(ranker, model),
                                      "keep_ratio": self.keep_ratio}
         self.parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAYS if k != "offsets"}
         self.counts: list[int] = []

@@ -87,8 +87,9 @@ def test_ppo_candidates_carry_critic_values(ppo_ckpt):
         for R in o["candidates_R"]:
             assert_rotation(R)
         assert_rotation(o["R"])
-    # keep_ratio=1/6 keeps only the best V_trans candidate: t is exactly that candidate's
-    top = PoseEstimator.from_checkpoint(ppo_ckpt, num_candidates=6, steps=3, keep_ratio=1 / 6)
+    # keep_ratio=1/6 keeps only the best V_trans candidate: t is exactly that candidate's (with
+    # markley; the default mode takes the translation of the rotation's mode)
+    top = PoseEstimator.from_checkpoint(ppo_ckpt, num_candidates=6, steps=3, keep_ratio=1 / 6, aggregator="markley")
     o = top.estimate(cloud(200), "camera", return_candidates=True)
     best = int(np.argmax(o["candidates_v_trans"]))
     assert np.allclose(o["t"], o["candidates_t"][best], atol=1e-6)

@@ -59,7 +59,9 @@ def test_npy_cloud(tmp_path, fm_ckpt):
     (rec,) = read(out)
     assert rec["index"] == 0 and rec["category"] == "camera"
     assert_rotation(rec["R"])
-    assert np.linalg.norm(np.asarray(rec["t"]) - pts.mean(0)) < 0.2
+    # an untrained model's candidates spread ~0.1 m per axis about the centroid; the estimate
+    # averages a mode of them: in the camera frame near the cloud, not at the origin (0.9 m off)
+    assert np.linalg.norm(np.asarray(rec["t"]) - pts.mean(0)) < 0.35
 
 
 def test_ply_cloud(tmp_path, fm_ckpt):
@@ -108,7 +110,7 @@ def test_depth_mask_intrinsics(tmp_path, fm_ckpt, capsys):
     (rec,) = read(out)
     centroid = _expected_centroid(depth, mask == 2, *intr)
     assert centroid[2] == pytest.approx(1.5)
-    assert np.linalg.norm(np.asarray(rec["t"]) - centroid) < 0.2
+    assert np.linalg.norm(np.asarray(rec["t"]) - centroid) < 0.35  # 1.5 m from the origin
     # the same from a JSON intrinsics file, and a binary mask needs no --instance
     (tmp_path / "K.json").write_text(json.dumps({"K": [[60, 0, 32], [0, 62, 24], [0, 0, 1]]}))
     assert predict(*base, "--intrinsics", tmp_path / "K.json", "--instance", "2") == 0

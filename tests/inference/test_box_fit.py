@@ -74,3 +74,28 @@ def test_estimates_of_a_model_with_a_size_head():
     without = PoseModel(**tiny, size_head=None).eval()
     with pytest.raises(UserError, match="size head"):
         without.estimate(batch, num_candidates=6, steps=2, ranker="box_fit")
+
+
+def test_auto_ranks_by_the_box_fit_of_a_model_with_a_size_head_and_keeps_all_without():
+    """``auto`` (the default) is ``box_fit`` for a stage-1 model with a size head and ``none``
+    for one without; with critic values it ranks by them (tests/training/test_ppo.py)."""
+    from rfmpose.models.pose_model import PoseModel
+    from rfmpose.testing.contracts import fake_object_batch
+
+    tiny = dict(encoder={"name": "pointnet", "widths": [16, 32]},
+                velocity={"time_embed_dim": 16, "pose_embed_dim": 32, "hidden_dim": 32})
+    batch = fake_object_batch(3, 64, seed=0)
+
+    def estimate(model, ranker):
+        return model.estimate(batch, num_candidates=8, steps=2, ranker=ranker, aggregator="markley",
+                              generator=torch.Generator().manual_seed(0), return_candidates=True)
+
+    torch.manual_seed(0)
+    with_size = PoseModel(**tiny, size_head={"name": "mlp", "hidden_dim": 16}).eval()
+    auto, box = estimate(with_size, "auto"), estimate(with_size, "box_fit")
+    assert torch.equal(auto["candidates_keep_rot"], box["candidates_keep_rot"])
+    assert auto["candidates_keep_rot"].sum(1).tolist() == [5.0] * 3  # ρ = 0.6 of 8, rounded
+    assert torch.allclose(auto["R"], box["R"]) and torch.equal(auto["candidates_score_rot"], box["candidates_score_rot"])
+    without = PoseModel(**tiny, size_head=None).eval()
+    auto, keep_all = estimate(without, "auto"), estimate(without, "none")
+    assert (auto["candidates_keep_rot"] == 1).all() and torch.allclose(auto["R"], keep_all["R"])

@@ -59,8 +59,9 @@ def test_a_predict_output_reads_with_its_candidates(predict_output):
     assert [o.category for o in objects] == ["mug", "bowl"]
     assert all(o.truth is None and o.rot_err is None and o.candidates.R.shape == (K, 3, 3) for o in objects)
     assert objects[0].cloud.shape == (300, 3)
-    assert view.score_kind is None  # the default ranker of a stage-1 model keeps every candidate
-    assert all(o.candidates.keep_rot.all() for o in objects)
+    # the default ranker of a stage-1 model with a size head keeps the ρ = 60 % best box fits
+    assert view.score_kind == "box_fit" and view.keep_ratio == pytest.approx(0.6)
+    assert all(int(o.candidates.keep_rot.sum()) == math.ceil(0.6 * K) for o in objects)
 
 
 def test_a_track_run_reads_frames_paths_and_running_accuracy(track_run):

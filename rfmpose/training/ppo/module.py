@@ -30,6 +30,7 @@ from torch import Tensor
 
 from rfmpose.config import to_plain
 from rfmpose.errors import UserError
+from rfmpose.inference import DEFAULT_AGGREGATOR
 from rfmpose.inference.pipeline import build_component, build_ranker
 from rfmpose.models.pose_model import PoseModel
 from rfmpose.training import distributed
@@ -113,7 +114,7 @@ class PPOModule(L.LightningModule):
         c = to_plain(cfg)
         if not c.get("init_from"):
             raise UserError("stage=ppo needs init_from=PATH, a stage=fm checkpoint (e.g. RUN/checkpoints/last.ckpt)")
-        validation = validation_settings(c, c.get("aggregator", "markley"))
+        validation = validation_settings(c, c.get("aggregator", DEFAULT_AGGREGATOR))
         return cls.from_fm_checkpoint(str(c["init_from"]), validation=validation, cloud_filter=c.get("cloud_filter"),
                                       **(c.get("ppo") or {}))
 
