@@ -1,8 +1,10 @@
 # @package _global_
-# The recipe of the bundled model (v3, rfmpose/assets/MODEL_CARD.md) on the default synthetic
+# The recipe of the bundled model (rfmpose/assets/MODEL_CARD.md) on the default synthetic
 # world: the PCN encoder, 40 epochs (3,360 steps) with a cosine learning-rate decay, the
-# detector-noise training and the trim filter of the defaults. About 90 minutes on 2 CPU cores.
+# detector-noise training and the trim filter of the defaults. About 90 minutes on 2 CPU cores
+# (v3); v4 continues it for 24 epochs from 3e-4 (docs/training.md).
 #   rfmpose fit stage=fm experiment=bundled
+#   rfmpose fit stage=fm experiment=bundled init_from=RUN/checkpoints/last.ckpt trainer.max_epochs=24 optim.lr=3e-4
 defaults:
   - override /encoder: pcn
 preset:
