@@ -13,7 +13,6 @@ import torch
 from torch import Tensor
 
 from rfmpose.errors import UserError
-from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER  # noqa: F401  (re-exported)
 
 
 def build_component(kind: str, spec: Any) -> Any:
@@ -95,10 +94,9 @@ def rank_candidates(rotations: Tensor, translations: Tensor, ranker: Any, keep_r
     b, k = rotations.shape[:2]
     if getattr(ranker, "needs_ground_truth", False):
         rot_scores, trans_scores = _oracle_scores(rotations, translations, batch)
-    elif getattr(ranker, "needs_geometry", False):
-        rot_scores, trans_scores = _geometric_scores(ranker, rotations, translations, batch, size)
-    elif (getattr(ranker, "uses_geometry", False) and (rot_scores is None or trans_scores is None)
-          and size is not None and batch is not None and "points" in batch):
+    elif getattr(ranker, "needs_geometry", False) or (
+            getattr(ranker, "uses_geometry", False) and (rot_scores is None or trans_scores is None)
+            and size is not None and batch is not None and "points" in batch):
         rot_scores, trans_scores = _geometric_scores(ranker, rotations, translations, batch, size)
     elif getattr(ranker, "needs_scores", False) and (rot_scores is None or trans_scores is None):
         raise UserError("this ranker needs critic values, which a stage=fm model does not have; "

@@ -14,6 +14,7 @@ shape). The returned weights are ``(B, K)`` floats in {0, 1} with exactly
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -168,6 +169,13 @@ class AutoRanker(Ranker):
     def geometric_scores(self, rotations: Tensor, translations: Tensor, points: Tensor, size: Tensor) -> tuple[Tensor, Tensor]:
         """The box-fit scores (:meth:`BoxFitRanker.geometric_scores`), read only without a critic."""
         return self.box_fit.geometric_scores(rotations, translations, points, size)
+
+    @staticmethod
+    def ranks_by(model: Any) -> str | None:
+        """What this ranker ranks ``model``'s candidates by: ``value``, ``box_fit`` or None (all kept)."""
+        if getattr(model, "critic", None) is not None:
+            return "value"
+        return "box_fit" if getattr(model, "size", None) is not None else None
 
     def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
         """Top-ρ masks of the scores it was given (critic or box fit), all-ones masks without."""

@@ -48,10 +48,8 @@ def candidates_path_of_output(output: str | Path) -> Path:
 def score_kind(ranker: Any, model: Any = None) -> str | None:
     """What a ranker ranks by: ``box_fit``, ``oracle``, ``value`` (the critic) or None; for
     ``auto``, what it ranks ``model``'s candidates by (its critic, else its size head's box)."""
-    if getattr(ranker, "uses_geometry", False) and model is not None:
-        if getattr(model, "critic", None) is not None:
-            return "value"
-        return "box_fit" if getattr(model, "size", None) is not None else None
+    if hasattr(ranker, "ranks_by") and model is not None:
+        return ranker.ranks_by(model)
     if getattr(ranker, "needs_geometry", False):
         return "box_fit"
     if getattr(ranker, "needs_ground_truth", False):

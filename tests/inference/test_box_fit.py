@@ -96,6 +96,8 @@ def test_auto_ranks_by_the_box_fit_of_a_model_with_a_size_head_and_keeps_all_wit
     assert torch.equal(auto["candidates_keep_rot"], box["candidates_keep_rot"])
     assert auto["candidates_keep_rot"].sum(1).tolist() == [5.0] * 3  # ρ = 0.6 of 8, rounded
     assert torch.allclose(auto["R"], box["R"]) and torch.equal(auto["candidates_score_rot"], box["candidates_score_rot"])
+    assert build("ranker", "auto").ranks_by(with_size) == "box_fit"
     without = PoseModel(**tiny, size_head=None).eval()
     auto, keep_all = estimate(without, "auto"), estimate(without, "none")
     assert (auto["candidates_keep_rot"] == 1).all() and torch.allclose(auto["R"], keep_all["R"])
+    assert build("ranker", "auto").ranks_by(without) is None
