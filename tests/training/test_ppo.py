@@ -352,10 +352,11 @@ def test_value_guided_estimate_and_candidates(tmp_path):
     for ranker in ("value", "none", "random", "oracle", "auto"):
         o = ppo.net.estimate(batch, num_candidates=6, steps=3, ranker=ranker)
         assert torch.allclose(torch.linalg.det(o["R"]), torch.ones(3), atol=1e-4)
-    # auto ranks by the critic when the model has one
-    auto = ppo.net.estimate(batch, 6, 3, ranker="auto", generator=gen())
-    value = ppo.net.estimate(batch, 6, 3, ranker="value", generator=gen())
-    every = ppo.net.estimate(batch, 6, 3, ranker="none", generator=gen())
+    # auto ranks by the critic when the model has one (Markley: the mean of what was kept shows
+    # the ranking; the default mode of 6 untrained candidates may pick the same subset either way)
+    auto = ppo.net.estimate(batch, 6, 3, ranker="auto", aggregator="markley", generator=gen())
+    value = ppo.net.estimate(batch, 6, 3, ranker="value", aggregator="markley", generator=gen())
+    every = ppo.net.estimate(batch, 6, 3, ranker="none", aggregator="markley", generator=gen())
     assert torch.equal(auto["R"], value["R"]) and not torch.allclose(auto["R"], every["R"], atol=1e-6)
 
 
