@@ -24,7 +24,8 @@ run_dir: null
 output_root: outputs
 # A checkpoint to evaluate, track or predict with; baseline:centroid names the trivial baseline.
 ckpt: null
-# A stage-1 checkpoint that initialises the PPO stage (stage=ppo) or continued stage-1 training (stage=fm).
+# A checkpoint that initialises the PPO stage (stage=ppo, a stage-1 one), scorer fitting (stage=scorer)
+# or continued stage-1 training (stage=fm).
 init_from: null
 
 # Inference settings shared by validation, eval, predict and track.

@@ -44,6 +44,7 @@ BUILTIN_MODULES: dict[str, tuple[str, ...]] = {
     "exploration": ("rfmpose.training.ppo.exploration",),
     "mask_noise": ("rfmpose.data.noise",),
     "cloud_filter": ("rfmpose.inference.filters",),
+    "scorer": ("rfmpose.models.scorer",),
 }
 
 #: Entry-point group of each kind.
@@ -59,6 +60,7 @@ ENTRY_POINT_GROUPS: dict[str, str] = {
     "exploration": "rfmpose.explorations",
     "mask_noise": "rfmpose.mask_noise",
     "cloud_filter": "rfmpose.cloud_filters",
+    "scorer": "rfmpose.scorers",
 }
 
 #: Entry-point group under which a plugin names its Hydra config package.

@@ -9,9 +9,12 @@ encoder, so the critic sees exactly the features it was trained on.
     python tools/ablations.py --fm RUN_FM/checkpoints/last.ckpt --ppo RUN_PPO/checkpoints/last.ckpt \
         --output docs/results_ablations.md [data overrides, e.g. data=synth]
     python tools/ablations.py --fm RUN_FM/checkpoints/last.ckpt --seeds 0,1,2   # stage 1 only
+    python tools/ablations.py --fm RUN_SCORER/checkpoints/last.ckpt --seeds 0,1,2 --ratios 0.1,0.2,0.3,0.6
 
 The first table is stage 1's ranking × aggregation (mean, Markley, mode of the kept candidates)
-over ``--seeds``; the clouds go through the model's cloud filter first, as in ``rfmpose eval``.
+over ``--seeds``; the second, the keep ratio ρ of each ranker the model allows (``box_fit``, the
+scorer of a ``stage=scorer`` model, the oracle as the ceiling) with ``mode``, on the same
+candidates. The clouds go through the model's cloud filter first, as in ``rfmpose eval``.
 
 Prints the tables (Markdown) and writes them to ``--output`` with the command and the machine.
 """
@@ -28,7 +31,7 @@ import torch
 from rfmpose.cli import compose_config
 from rfmpose.fileio import write_text
 from rfmpose.inference.loading import load_pose_model
-from rfmpose.inference.pipeline import rank_and_aggregate
+from rfmpose.inference.pipeline import learned_scores, rank_and_aggregate
 from rfmpose.metrics.errors import rotation_error_deg
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
 from rfmpose.metrics.report import format_table
@@ -62,12 +65,13 @@ def accuracy(rows):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--fm", required=True, help="stage=fm checkpoint")
+    parser.add_argument("--fm", required=True, help="stage=fm (or stage=scorer) checkpoint")
     parser.add_argument("--ppo", default=None, help="stage=ppo checkpoint (without it: the stage-1 "
                         "ranking × aggregation table only)")
     parser.add_argument("--seeds", default=None, help="evaluation seeds of the ranking × aggregation table "
                         "(default: --seed)")
     parser.add_argument("--steps", default="5,10,20", help="H values")
+    parser.add_argument("--ratios", default="0.2,0.4,0.6", help="ρ values of the keep-ratio table")
     parser.add_argument("--max-batches", type=int, default=None)
     parser.add_argument("--output", default=None, help="Markdown file to write")
     parser.add_argument("--seed", type=int, default=0)
@@ -83,10 +87,15 @@ def main(argv=None) -> int:
         if args.max_batches is not None and i >= args.max_batches:
             break
         batches.append(batch)
-    fm, _ = load_pose_model(args.fm, expect_stage="fm", option="--fm")
+    fm, info = load_pose_model(args.fm, option="--fm")
+    if info["stage"] == "ppo":
+        raise SystemExit(f"--fm {args.fm}: a stage=ppo checkpoint; pass it as --ppo with its stage-1 --fm")
     batches = [dict(b, points=fm.observe(b["points"])[0]) for b in batches]  # the model's cloud filter
     seeds = [int(x) for x in (args.seeds or str(args.seed)).split(",") if x]
-    tables = [aggregation_table(fm, batches, seeds)]
+    per_seed = [[(fm.sample(b["points"], K_MAX, 20, generator=torch.Generator().manual_seed(seed + i),
+                            score=fm.scorer is not None), b) for i, b in enumerate(batches)] for seed in seeds]
+    tables = [aggregation_table(per_seed, seeds),
+              ratio_table(fm, per_seed, seeds, [float(r) for r in args.ratios.split(",") if r])]
     if args.ppo is None:
         return _finish(args, argv, batches, tables, t_start)
     ppo, _ = load_pose_model(args.ppo, expect_stage="ppo", option="--ppo")
@@ -179,30 +188,43 @@ def main(argv=None) -> int:
     return _finish(args, argv, batches, tables, t_start)
 
 
-def aggregation_table(model, batches, seeds: list[int]) -> str:
+def _cell(per_seed, ranker, aggregator, rho) -> str:
+    """``5°2cm · 10°5cm`` of one ranking and aggregation over the seeds' candidates (mean ± half
+    the range)."""
+    accs = [accuracy([(*rank_and_aggregate(c["R"], c["t"], ranker, aggregator, rho, *learned_scores(ranker, c),
+                                           batch=b, size=c.get("size")), b) for c, b in cands])
+            for cands in per_seed]
+    cell = []
+    for key in ("5deg2cm", "10deg5cm"):
+        v = torch.tensor([100 * a[key] for a in accs])
+        cell.append(f"{float(v.mean()):.1f}" + (f" ± {float(v.max() - v.min()) / 2:.1f}" if len(v) > 1 else ""))
+    return " · ".join(cell)
+
+
+def aggregation_table(per_seed, seeds: list[int]) -> str:
     """Stage-1 ranking × aggregation on the same K_MAX candidates per seed (H = 20, ρ = 60 %):
     5°2cm and 10°5cm, mean ± half the range over the seeds."""
-    per_seed = []
-    for seed in seeds:
-        per_seed.append([(model.sample(b["points"], K_MAX, 20, generator=torch.Generator().manual_seed(seed + i)), b)
-                         for i, b in enumerate(batches)])
     lines = []
     for ranker_name, rho in (("none", 1.0), ("box_fit", 0.6)):
-        ranker, cells = build("ranker", ranker_name), []
-        for agg in ("mean", "markley", "mode"):
-            aggregator = build("aggregator", agg)
-            accs = [accuracy([(*rank_and_aggregate(c["R"], c["t"], ranker, aggregator, rho,
-                                                   batch=b, size=c.get("size")), b) for c, b in cands])
-                     for cands in per_seed]
-            cell = []
-            for key in ("5deg2cm", "10deg5cm"):
-                v = torch.tensor([100 * a[key] for a in accs])
-                cell.append(f"{float(v.mean()):.1f}" + (f" ± {float(v.max() - v.min()) / 2:.1f}" if len(v) > 1 else ""))
-            cells.append(" · ".join(cell))
+        ranker = build("ranker", ranker_name)
+        cells = [_cell(per_seed, ranker, build("aggregator", agg), rho) for agg in ("mean", "markley", "mode")]
         lines.append(f"| `{ranker_name}` | " + " | ".join(cells) + " |")
     return (f"### Stage-1 ranking × aggregation (K = {K_MAX}, H = 20, 5°2cm · 10°5cm %, evaluation seeds "
             f"{', '.join(map(str, seeds))}: mean ± half the range)\n"
             "| ranker | `aggregator=mean` | `markley` | `mode` |\n|:--|:--|:--|:--|\n" + "\n".join(lines))
+
+
+def ratio_table(model, per_seed, seeds: list[int], ratios: list[float]) -> str:
+    """Keep ratio ρ × ranker (``box_fit``, ``scorer`` with a scorer, ``oracle``) with ``mode`` on the
+    same candidates: 5°2cm and 10°5cm, mean ± half the range over the seeds."""
+    names = ["box_fit"] + (["scorer"] if model.scorer is not None else []) + ["oracle"]
+    mode = build("aggregator", "mode")
+    lines = [f"| `{name}` | " + " | ".join(_cell(per_seed, build("ranker", name), mode, rho) for rho in ratios) + " |"
+             for name in names]
+    return (f"### Keep ratio ρ × ranker (K = {K_MAX}, H = 20, `aggregator=mode`, 5°2cm · 10°5cm %, evaluation seeds "
+            f"{', '.join(map(str, seeds))}: mean ± half the range)\n"
+            "| ranker | " + " | ".join(f"ρ = {rho:g}" for rho in ratios) + " |\n|:--|" + ":--|" * len(ratios) + "\n"
+            + "\n".join(lines))
 
 
 def _finish(args, argv, batches, tables, t_start) -> int:

@@ -73,3 +73,17 @@ def test_refiner_probe_trains_and_scores_every_pass(tiny_world, tiny_fm, probe):
         assert set(table) == {0, 1, 2}
         assert all(len(row) == 2 * 6 + 2 for row in table.values())
         assert table[1] != table[0]  # the refiner moved the estimates
+
+
+@pytest.mark.parametrize("net", ["scorer", "critic"])
+def test_scorer_probe_trains_and_ranks(tiny_world, probe, net):
+    """A few steps of either network on the tiny world (the bundled model's candidates: it has
+    the size head the scorer reads), then the per-category table of every ranking."""
+    from rfmpose.api import DEFAULT_MODEL
+
+    results = probe("scorer").main(["--ckpt", str(DEFAULT_MODEL), "--root", str(tiny_world), "--steps", "2",
+                                    "--points", "16", "--train-candidates", "4", "--ratios", "0.2",
+                                    "--strengths", "0", "--net", net])
+    table = results["strength 0"]
+    assert set(table) == {"box_fit+mode", "scorer 0.2+mode", "scorer 0.2+markley", "box 0.6 → scorer 0.2+mode"}
+    assert all(len(row) == 2 * 6 + 2 for row in table.values())

@@ -68,6 +68,14 @@ def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str
                   "time": "t0 + (steps - 1) * (1 - t0) / steps: the start of the last step",
                   "local_points": "R^T (p - t) / (mean distance of the cloud's points to their mean), "
                                   "p = points[:, floor(i * N / num_points)]"}
+    scorer = None
+    if model.scorer is not None:
+        scorer = {"num_points": int(model.scorer.num_points),
+                  "candidates": "the final candidates (R, t) of the flow",
+                  "local": "R^T (p - t) in metres, p = points[:, floor(i * N / num_points)]",
+                  "half": "max(size / 2, 0.001), size from the encoder graph",
+                  "ranking": "keep the top ceil(keep_ratio * K) by scores[:, 0] (rotations) and scores[:, 1] "
+                             "(translations)"}
     return {
         "format": f"rfmpose-{fmt}", "format_version": FORMAT_VERSION, "rfmpose_version": __version__,
         "source": info.get("path"), "stage": info.get("stage"),
@@ -83,6 +91,7 @@ def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str
                      "step": STEPS.get(_integrator_name(model.spec["integrator"]),
                                        "see the integrator's step in rfmpose.sampling.integrators")},
         "critic": critic,
+        "scorer": scorer,
         "cloud_filter": filter_settings(model),
         "model": model.spec,
     }

@@ -1,6 +1,6 @@
 """The graphs a model is exported as: which modules, their example inputs and their dynamic axes.
 
-Three graphs, the networks of :mod:`rfmpose.models.networks` (the sampling loop around them is
+The graphs of the networks of :mod:`rfmpose.models.networks` (the sampling loop around them is
 not exported: it stays :meth:`PoseModel.sample <rfmpose.models.pose_model.PoseModel.sample>`, or
 the few lines of numpy in docs/deployment.md):
 
@@ -9,6 +9,8 @@ the few lines of numpy in docs/deployment.md):
   time for all), ``cond (batch, C)`` → ``v (batch, candidates, D)``;
 * ``critic`` (stage 2): ``x (states, D)``, ``t (states,)``, ``cond (states, H)`` (+ ``local_points
   (states, P, 3)``) → ``values (states, 2)``.
+* ``scorer`` (stage=scorer): ``local (candidates, P, 3)``, ``half (candidates, 3)`` → ``scores
+  (candidates, 2)`` (:mod:`rfmpose.models.scorer`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ class Graph:
     """One exported network.
 
     Attributes:
-        name: ``encoder``, ``velocity`` or ``critic``.
+        name: ``encoder``, ``velocity``, ``critic`` or ``scorer``.
         module: The module traced.
         inputs: Example inputs by name, in the order of ``forward``.
         outputs: Output names, in order.
@@ -80,4 +82,10 @@ def model_graphs(model: Any, num_points: int) -> list[Graph]:
             inputs["local_points"] = torch.randn(m, model.critic.num_points, 3, generator=gen)
         graphs.append(Graph("critic", CriticGraph(model.critic).eval(), inputs, ["values"],
                             {**{name: {0: "states"} for name in inputs}, "values": {0: "states"}}))
+    if model.scorer is not None:
+        m = batch * k
+        inputs = {"local": torch.randn(m, model.scorer.num_points, 3, generator=gen) * 0.05,
+                  "half": torch.full((m, 3), 0.05)}
+        graphs.append(Graph("scorer", model.scorer.eval(), inputs, ["scores"],
+                            {"local": {0: "candidates"}, "half": {0: "candidates"}, "scores": {0: "candidates"}}))
     return graphs

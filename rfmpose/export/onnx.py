@@ -90,7 +90,7 @@ class OnnxNetworks:
     the CPU.
 
     Args:
-        graphs: ``{"encoder", "velocity"[, "critic"]}``: ONNX model bytes or file paths.
+        graphs: ``{"encoder", "velocity"[, "critic"][, "scorer"]}``: ONNX model bytes or file paths.
         output_names: Names of the encoder's outputs, in order.
         threads: Intra-op threads of each session (default: torch's thread count).
     """
@@ -150,3 +150,10 @@ class OnnxNetworks:
         if local_points is not None:
             feed["local_points"] = self._array(local_points)
         return torch.from_numpy(self.sessions["critic"].run(None, feed)[0])
+
+    def scorer(self, local: Tensor, half: Tensor) -> Tensor:
+        """Scores ``(M, 2)``."""
+        if "scorer" not in self.sessions:
+            raise UserError("this ONNX export has no scorer graph; export the model again with this rfmpose")
+        feed = {"local": self._array(local), "half": self._array(half)}
+        return torch.from_numpy(self.sessions["scorer"].run(None, feed)[0])

@@ -63,3 +63,7 @@ class TorchScriptNetworks:
         """Values ``(M, 2)``."""
         args = (x, t, cond) if local_points is None else (x, t, cond, local_points)
         return self.graphs["critic"](*args)
+
+    def scorer(self, local: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+        """Scores ``(M, 2)``."""
+        return self.graphs["scorer"](local, half)

@@ -25,7 +25,7 @@ from rfmpose.errors import UserError
 BASELINE_PREFIX = "baseline:"
 
 #: The stages a checkpoint can come from.
-STAGES = ("fm", "ppo")
+STAGES = ("fm", "ppo", "scorer")
 
 _EXPECTED = "a .ckpt file written by `rfmpose fit` (or ckpt=baseline:NAME, e.g. baseline:centroid)"
 
@@ -188,9 +188,12 @@ def upgrade_ppo_state(state: Mapping[str, Any], for_inference: bool, size_encode
 
 def inference_state(ckpt: Mapping[str, Any], spec: Mapping[str, Any]) -> dict[str, Any]:
     """The :class:`~rfmpose.models.pose_model.PoseModel` state dict inference uses: stage 1's
-    moving average (``ema_net``, unless it was switched off), stage 2's policy and critic."""
+    moving average (``ema_net``, unless it was switched off), stage 2's policy and critic, the
+    ``scorer`` stage's whole model (``net``)."""
     state, hp = ckpt["state_dict"], ckpt.get("hyper_parameters") or {}
-    if ckpt["rfmpose"].get("stage") == "ppo":
+    if ckpt["rfmpose"].get("stage") == "scorer":
+        prefix = "net."
+    elif ckpt["rfmpose"].get("stage") == "ppo":
         state = upgrade_ppo_state(state, for_inference=True, size_encoder=bool(spec.get("size_encoder")))
         prefix = "net."
     else:
@@ -225,7 +228,7 @@ def load_pose_model(path: str | Path, device: Any = "cpu", expect_stage: str | N
     stage = ckpt["rfmpose"].get("stage")
     who = f"checkpoint {path}" if option == "checkpoint" else f"{option}={path}"
     if stage not in STAGES or (expect_stage and stage != expect_stage):
-        expected = f"stage={expect_stage}" if expect_stage else f"stage {' or '.join(STAGES)}"
+        expected = f"stage={expect_stage}" if expect_stage else f"stage {', '.join(STAGES[:-1])} or {STAGES[-1]}"
         raise UserError(f"{who}: expected a {expected} checkpoint, got stage {stage!r}")
     try:
         spec = model_spec(ckpt)

@@ -48,10 +48,18 @@ def build_ranker(spec: Any, purpose: str | None = None) -> Any:
 
 def _oracle_scores(rotations: Tensor, translations: Tensor, batch: Mapping[str, Any] | None) -> tuple[Tensor, Tensor]:
     """Negative true rotation and translation errors ``(B, K)`` of the candidates."""
-    from rfmpose.metrics.errors import pose_errors
-
     if batch is None or "R" not in batch or "t" not in batch or "category" not in batch:
         raise UserError("the oracle ranker needs ground-truth R, t and category in the batch")
+    rot_err, trans_err = candidate_errors(rotations, translations, batch)
+    return -rot_err, -trans_err
+
+
+def candidate_errors(rotations: Tensor, translations: Tensor, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor]:
+    """True rotation (degrees, symmetry-aware) and translation (cm) errors ``(B, K)`` of candidates
+    ``(B, K, 3, 3)``, ``(B, K, 3)`` against the batch's ``R``, ``t``, ``category`` (and
+    ``handle_visible``), as float32."""
+    from rfmpose.metrics.errors import pose_errors
+
     b, k = rotations.shape[:2]
 
     def rep(v: Any) -> Tensor:
@@ -61,7 +69,7 @@ def _oracle_scores(rotations: Tensor, translations: Tensor, batch: Mapping[str, 
     handle = batch.get("handle_visible", torch.ones(b, dtype=torch.bool))
     rot_err, trans_err = pose_errors(rotations, translations, rep(batch["R"]), rep(batch["t"]),
                                      rep(batch["category"]), rep(handle))
-    return -rot_err.float(), -trans_err.float()
+    return rot_err.float(), trans_err.float()
 
 
 def _geometric_scores(ranker: Any, rotations: Tensor, translations: Tensor, batch: Mapping[str, Any] | None,
@@ -74,6 +82,27 @@ def _geometric_scores(ranker: Any, rotations: Tensor, translations: Tensor, batc
         raise UserError("the box_fit ranker needs the observed points in the batch")
     points = torch.as_tensor(batch["points"]).to(rotations)
     return ranker.geometric_scores(rotations, translations, points, size.to(rotations))
+
+
+def learned_scores(ranker: Any, candidates: Mapping[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:
+    """The learned ``(rot, trans)`` scores ``(B, K)`` a ranker reads from a
+    :meth:`~rfmpose.models.pose_model.PoseModel.sample` output: the scorer's (``s_rot``,
+    ``s_trans``) for ``scores_from = "scorer"``, the critic's values (``v_rot``, ``v_trans``) for
+    ``"critic"``, the scorer's else the critic's for ``"best"`` (``auto``); None where absent.
+
+    Raises:
+        UserError: ``ranker=scorer`` and the candidates have no scorer scores.
+    """
+    source = getattr(ranker, "scores_from", "critic")
+    has_scorer = "s_rot" in candidates and "s_trans" in candidates
+    if source == "scorer" and not has_scorer:
+        raise UserError("ranker=scorer needs a model with a scorer; fit one with "
+                        "`rfmpose fit stage=scorer init_from=FM.ckpt` (docs/training.md)")
+    if source in ("scorer", "best") and has_scorer:
+        return candidates["s_rot"], candidates["s_trans"]
+    if source == "scorer":
+        return None, None
+    return candidates.get("v_rot"), candidates.get("v_trans")
 
 
 def rank_candidates(rotations: Tensor, translations: Tensor, ranker: Any, keep_ratio: float,

@@ -65,9 +65,13 @@ class Ranker:
         needs_geometry: Whether it scores candidates from the cloud and the predicted size
             (:meth:`BoxFitRanker.geometric_scores`) instead of the critic.
         uses_geometry: Whether it scores from the cloud and the size when the model has a size
-            head and no critic values (``auto``).
+            head and no learned scores (``auto``).
+        scores_from: Which learned scores it reads (:func:`rfmpose.inference.pipeline.learned_scores`):
+            ``critic`` (the critic's values), ``scorer`` (the scorer's scores) or ``best`` (the
+            scorer's when the model has one, else the critic's).
     """
 
+    scores_from = "critic"
     needs_scores = False
     uses_scores = False
     needs_ground_truth = False
@@ -97,6 +101,22 @@ class ValueRanker(Ranker):
         """Top-ρ masks of the two score tables."""
         if rot_scores is None or trans_scores is None:
             raise ValueError("the value ranker needs critic scores; this model has no critic")
+        return _top_ratio_masks(rot_scores, trans_scores, keep_ratio)
+
+
+@register("ranker", "scorer", aliases=("learned",))
+class ScorerRanker(Ranker):
+    """Keep the top ρ by the model's scorer (:mod:`rfmpose.models.scorer`): rotations by
+    ``s_rot``, translations by ``s_trans``. Needs a model fitted with ``stage=scorer``."""
+
+    scores_from = "scorer"
+    needs_scores = True
+    uses_scores = True
+
+    def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
+        """Top-ρ masks of the two score tables."""
+        if rot_scores is None or trans_scores is None:
+            raise ValueError("the scorer ranker needs scorer scores; this model has no scorer")
         return _top_ratio_masks(rot_scores, trans_scores, keep_ratio)
 
 
@@ -151,8 +171,8 @@ class KeepAllRanker(Ranker):
 
 @register("ranker", "auto")
 class AutoRanker(Ranker):
-    """Rank by the best score the model has: its critic's values (stage=ppo), else the box fit
-    of its size head (``box_fit``), else keep all candidates.
+    """Rank by the best score the model has: its scorer's (stage=scorer), else its critic's
+    values (stage=ppo), else the box fit of its size head (``box_fit``), else keep all candidates.
 
     The default of the configs, so that one command evaluates any model sensibly.
 
@@ -160,6 +180,7 @@ class AutoRanker(Ranker):
         margin: The box fit's margin (:class:`BoxFitRanker`).
     """
 
+    scores_from = "best"
     uses_scores = True
     uses_geometry = True
 
@@ -172,13 +193,16 @@ class AutoRanker(Ranker):
 
     @staticmethod
     def ranks_by(model: Any) -> str | None:
-        """What this ranker ranks ``model``'s candidates by: ``value``, ``box_fit`` or None (all kept)."""
+        """What this ranker ranks ``model``'s candidates by: ``scorer``, ``value``, ``box_fit`` or
+        None (all kept)."""
+        if getattr(model, "scorer", None) is not None:
+            return "scorer"
         if getattr(model, "critic", None) is not None:
             return "value"
         return "box_fit" if getattr(model, "size", None) is not None else None
 
     def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
-        """Top-ρ masks of the scores it was given (critic or box fit), all-ones masks without."""
+        """Top-ρ masks of the scores it was given (scorer, critic or box fit), all-ones masks without."""
         if rot_scores is not None and trans_scores is not None:
             return _top_ratio_masks(rot_scores, trans_scores, keep_ratio)
         return KeepAllRanker()(None, None, keep_ratio, num_candidates, batch_size)

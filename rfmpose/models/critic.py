@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from rfmpose.models.scorer import even_stride
 from rfmpose.models.velocity import GaussianFourierProjection
 
 
@@ -54,9 +55,7 @@ class Critic(nn.Module):
         """The ``num_points`` points ``(B, P, 3)`` of clouds ``(B, N, 3)`` the critic reads: an even
         stride through the cloud (the clouds are random subsamples of the crop), deterministic so
         that every candidate of an object is judged on the same points."""
-        n = points.shape[1]
-        idx = torch.div(torch.arange(self.num_points, device=points.device) * n, self.num_points, rounding_mode="floor")
-        return points[:, idx]
+        return even_stride(points, self.num_points)
 
     def forward(self, x: Tensor, t: Tensor | float, cond: Tensor, local_points: Tensor | None = None) -> Tensor:
         """Values ``(M, 2)`` = ``[V_rot, V_trans]`` of states ``x (M, D)`` at times ``t`` (``(M,)`` or

@@ -10,6 +10,7 @@ backend changes how the networks run and nothing else:
 * ``velocity(x (B, K, D), t, cond)`` → ``(B, K, D)``, with ``t`` as the integrator passes it
   (``x.shape[:-1]``);
 * ``critic(x (M, D), t (M,), cond (M, hidden), local_points (M, P, 3) | None)`` → ``(M, 2)``;
+* ``scorer(local (M, P, 3), half (M, 3))`` → ``(M, 2)`` (:mod:`rfmpose.models.scorer`);
 * ``device``: where the sampler puts its tensors.
 
 :class:`TorchNetworks` runs the model's own modules (the reference). :class:`FusedNetworks`
@@ -254,9 +255,14 @@ class TorchNetworks:
         with self.autocast():
             return self.full(self.model.critic(x, t, cond, local_points))
 
+    def scorer(self, local: Tensor, half: Tensor) -> Tensor:
+        """Scores ``(M, 2)``."""
+        with self.autocast():
+            return self.full(self.model.scorer(local, half))
+
 
 class FusedNetworks(TorchNetworks):
-    """The model's encoder and critic, and its velocity field as :class:`FusedVelocity`.
+    """The model's encoder, critic and scorer, and its velocity field as :class:`FusedVelocity`.
 
     In float32 the per-candidate layers write into buffers reused from step to step (fresh
     output tensors, so a scheme that keeps two velocities, like Heun's, is safe); with

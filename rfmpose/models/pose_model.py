@@ -20,10 +20,11 @@ from torch import Tensor, nn
 
 from rfmpose.config import to_plain
 from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
-from rfmpose.inference.pipeline import build_component, build_ranker, rank_candidates
+from rfmpose.inference.pipeline import build_component, build_ranker, learned_scores, rank_candidates
 from rfmpose.models import encoders as _encoders  # noqa: F401  (registers the encoders)
 from rfmpose.models.critic import Critic
 from rfmpose.models.networks import TorchNetworks
+from rfmpose.models.scorer import candidate_frames
 from rfmpose.models.velocity import VelocityNet
 from rfmpose.registry import build
 
@@ -47,16 +48,22 @@ class PoseModel(nn.Module):
             encoder (stage 2 with ``ppo.train_encoder``) leaves the sizes unchanged.
         cloud_filter: Cloud filter spec (kind ``cloud_filter``) run on the points before
             everything else, in training (:meth:`observe`) and in :meth:`estimate`.
+        scorer: Candidate-scorer spec (kind ``scorer``, :mod:`rfmpose.models.scorer`), or None
+            for a model without one; needs a size head (it reads the predicted box).
     """
 
     def __init__(self, encoder: Spec = "pointnet", pose: Spec = "rot6d", velocity: Mapping[str, Any] | None = None,
                  size_head: Spec | None = None, integrator: Spec = "euler", critic: Mapping[str, Any] | None = None,
-                 size_encoder: bool = False, cloud_filter: Spec = "none") -> None:
+                 size_encoder: bool = False, cloud_filter: Spec = "none", scorer: Spec | None = None) -> None:
         super().__init__()
+        if scorer is not None and size_head is None:
+            raise ValueError("a scorer reads the predicted box: it needs a model with a size head")
         self.spec: dict[str, Any] = to_plain(dict(
             encoder=encoder, pose=pose, velocity=dict(velocity or {}), size_head=size_head,
             integrator=integrator, critic=None if critic is None else dict(critic), size_encoder=bool(size_encoder),
             cloud_filter=cloud_filter))
+        if scorer is not None:  # absent, not None, in the specs of models without one (older files)
+            self.spec["scorer"] = to_plain(scorer)
         self.cloud_filter = build("cloud_filter", self.spec["cloud_filter"])
         self.pose = build("pose", self.spec["pose"])
         self.encoder = build("encoder", self.spec["encoder"])
@@ -67,6 +74,7 @@ class PoseModel(nn.Module):
         self.size_encoder = copy.deepcopy(self.encoder).requires_grad_(False) if size_encoder else None
         self.critic = None if critic is None else Critic(feature_dim, self.pose.dim, **self.spec["critic"])
         self.integrator = build("integrator", self.spec["integrator"])
+        self.scorer = None if scorer is None else build("scorer", self.spec["scorer"])
 
     def copy_networks(self, other: "PoseModel") -> None:
         """Load ``other``'s encoder, velocity field and size head (and, where this model has a
@@ -136,6 +144,15 @@ class PoseModel(nn.Module):
         network = self.critic if critic is None else critic
         return network(flat, t, ctx["cond"][obj], local).view(*x.shape[:-1], 2)
 
+    def candidate_scores(self, points: Tensor, rotations: Tensor, translations: Tensor, size: Tensor,
+                         scorer: Any = None) -> Tensor:
+        """The scorer's ``[s_rot, s_trans]`` ``(B, K, 2)`` of candidates ``(B, K, 3, 3)``, ``(B, K, 3)``
+        of clouds ``(B, N, 3)`` with predicted sides ``size (B, 3)``; ``scorer`` is the network's
+        runner (default: :attr:`scorer`)."""
+        local, half = candidate_frames(points, rotations, translations, size, self.scorer.num_points)
+        network = self.scorer if scorer is None else scorer
+        return network(local.flatten(0, 1), half.flatten(0, 1)).view(*rotations.shape[:2], 2)
+
     # -- sampling and estimation ----------------------------------------------------------------
     def prior(self, points: Tensor, num_candidates: int, generator: Any = None) -> Tensor:
         """Prior draws ``ε ~ N(0, I)`` ``(B, K, D)``, from one torch generator for the batch or
@@ -165,8 +182,10 @@ class PoseModel(nn.Module):
             generator: Torch generator of the prior draws, or a list of one per object
                 (:meth:`prior`).
             return_path: Also return the states at every grid time, ``"path" (steps + 1, B, K, D)``.
-            score: Also return the critic's values ``"v_rot"``, ``"v_trans"`` ``(B, K)`` at the
-                state of the last step's start, ``s_{H−1}`` (needs a critic).
+            score: Also return the learned scores of the candidates: the critic's values
+                ``"v_rot"``, ``"v_trans"`` ``(B, K)`` at the state of the last step's start,
+                ``s_{H−1}`` (with a critic), and the scorer's ``"s_rot"``, ``"s_trans"`` of the final
+                candidates (with a scorer); needs one of the two.
             networks: The runner of the networks (:mod:`rfmpose.models.networks`; a backend of
                 :mod:`rfmpose.inference.backends`); None: this model's modules in torch.
 
@@ -178,8 +197,8 @@ class PoseModel(nn.Module):
             raise ValueError("t0 > 0 needs x_init, the pose the flow starts from")
         if not 0.0 <= t0 < 1.0:
             raise ValueError(f"t0 must be in [0, 1), got {t0}")
-        if score and self.critic is None:
-            raise ValueError("score=True needs a model with a critic (a stage=ppo checkpoint)")
+        if score and self.critic is None and self.scorer is None:
+            raise ValueError("score=True needs a model with a critic (stage=ppo) or a scorer (stage=scorer)")
         nets = TorchNetworks(self) if networks is None else networks
         encoded = nets.encode(points)
         feature, cond = encoded["feature"], encoded["cond"]
@@ -197,7 +216,10 @@ class PoseModel(nn.Module):
             out["size"] = encoded["size"]
         if return_path:
             out["path"] = path
-        if score:
+        if score and self.scorer is not None:
+            scores = self.candidate_scores(points, rotation, translation, encoded["size"], scorer=nets.scorer)
+            out["s_rot"], out["s_trans"] = scores[..., 0], scores[..., 1]
+        if score and self.critic is not None:
             t_last = t0 + (steps - 1) * ((1.0 - t0) / steps)
             ctx = self.critic_context(feature, points, encoded["critic_cond"])
             values = self.critic_values(path[-2], t_last, ctx, critic=nets.critic)
@@ -226,7 +248,8 @@ class PoseModel(nn.Module):
             return_candidates: Also return ``candidates_R (B, K, 3, 3)``, ``candidates_t (B, K, 3)``,
                 the ranker's 0/1 keep-weights ``candidates_keep_rot``, ``candidates_keep_trans (B, K)``,
                 the scores it ranked by (``candidates_score_rot``, ``candidates_score_trans``, when
-                it read any) and, with a critic, ``candidates_v_rot``, ``candidates_v_trans (B, K)``.
+                it read any) and, with a critic, ``candidates_v_rot``, ``candidates_v_trans (B, K)``,
+                with a scorer ``candidates_s_rot``, ``candidates_s_trans``.
             cloud_filter: Cloud filter spec or instance (None: the model's own).
             networks: The runner of the networks (see :meth:`sample`).
 
@@ -239,17 +262,18 @@ class PoseModel(nn.Module):
         rank, agg = build_ranker(ranker), build_component("aggregator", aggregator)
         wants = getattr(rank, "uses_scores", False) or (getattr(rank, "needs_scores", False)
                                                          and not getattr(rank, "needs_ground_truth", False))
-        score = self.critic is not None and (wants or return_candidates)
+        score = (self.critic is not None or self.scorer is not None) and (wants or return_candidates)
         c = self.sample(points, num_candidates, steps, x_init=x_init, t0=t0, generator=generator, score=score,
                         networks=networks)
-        rot_s, trans_s, rot_w, trans_w = rank_candidates(c["R"], c["t"], rank, float(keep_ratio), c.get("v_rot"),
-                                                         c.get("v_trans"), batch, size=c.get("size"))
+        rot_s, trans_s, rot_w, trans_w = rank_candidates(c["R"], c["t"], rank, float(keep_ratio),
+                                                         *learned_scores(rank, c), batch, size=c.get("size"))
         rotation, translation = agg(c["R"], c["t"], rot_w, trans_w)
         out = {"R": rotation, "t": translation, "inlier_fraction": inliers}
         if "size" in c:
             out["size"] = c["size"]
         if return_candidates:
-            out.update({f"candidates_{key}": c[key] for key in ("R", "t", "v_rot", "v_trans") if key in c})
+            out.update({f"candidates_{key}": c[key] for key in ("R", "t", "v_rot", "v_trans", "s_rot", "s_trans")
+                        if key in c})
             out.update(candidates_keep_rot=rot_w, candidates_keep_trans=trans_w)
             if rot_s is not None and trans_s is not None:
                 out.update(candidates_score_rot=rot_s, candidates_score_trans=trans_s)

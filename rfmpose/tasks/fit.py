@@ -1,7 +1,9 @@
 """``rfmpose fit``: train a model.
 
 ``stage=fm`` pretrains the flow (:class:`rfmpose.training.fm.FlowMatchingModule`);
-``stage=ppo init_from=FM.ckpt`` refines it with PPO (:class:`rfmpose.training.ppo.PPOModule`).
+``stage=ppo init_from=FM.ckpt`` refines it with PPO (:class:`rfmpose.training.ppo.PPOModule`);
+``stage=scorer init_from=CKPT`` fits a candidate scorer to a frozen model's candidates
+(:class:`rfmpose.training.scorer.ScorerModule`).
 The run folder ``cfg.run_dir`` receives
 ``checkpoints/last.ckpt`` and ``checkpoints/best-*.ckpt`` (best by ``val/5deg2cm``, both
 written atomically), CSV logs (``csv/metrics.csv``) and TensorBoard logs (``tb/``).
@@ -17,6 +19,10 @@ from pathlib import Path
 from typing import Any
 
 from rfmpose.errors import UserError
+
+#: The LightningModule of each stage.
+STAGE_MODULES = {"fm": "rfmpose.training.fm.FlowMatchingModule", "ppo": "rfmpose.training.ppo.PPOModule",
+                 "scorer": "rfmpose.training.scorer.ScorerModule"}
 
 #: Validation metric that picks the best checkpoint.
 MONITOR = "val/5deg2cm"
@@ -119,8 +125,8 @@ def format_table(metrics: dict[str, float]) -> str:
 def _stage(cfg: Any) -> str:
     """The stage to train, refused if unknown or if the config's preset belongs to the other."""
     stage = str(cfg.stage.name)
-    if stage not in ("fm", "ppo"):
-        raise UserError(f"unknown stage {stage!r}; expected stage=fm or stage=ppo")
+    if stage not in STAGE_MODULES:
+        raise UserError(f"unknown stage {stage!r}; expected stage=fm, stage=ppo or stage=scorer")
     preset = cfg.get("preset") or {}
     if preset.get("stage") and preset.get("stage") != stage:
         raise UserError(f"experiment={preset.get('name')} is a stage={preset.get('stage')} preset, this run is "
@@ -165,11 +171,12 @@ def _build(cfg: Any, stage: str) -> tuple[Any, Any]:
 
 def _build_module(cfg: Any, stage: str) -> Any:
     """The stage's LightningModule of a composed config."""
-    from rfmpose.registry import RegistryError
-    from rfmpose.training.fm import FlowMatchingModule
-    from rfmpose.training.ppo import PPOModule
+    import importlib
 
-    module_class = FlowMatchingModule if stage == "fm" else PPOModule
+    from rfmpose.registry import RegistryError
+
+    module_path, name = STAGE_MODULES[stage].rsplit(".", 1)
+    module_class = getattr(importlib.import_module(module_path), name)
     try:
         return module_class.from_config(cfg)
     except (RegistryError, ValueError, TypeError) as exc:

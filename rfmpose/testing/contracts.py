@@ -273,6 +273,24 @@ def check_cloud_filter(obj: Any) -> None:
     assert torch.equal(same, compact), "a cloud filter must leave a compact cloud (a 5 cm sphere) unchanged"
 
 
+
+def check_scorer(obj: Any) -> None:
+    """``(local (M, P, 3), half (M, 3))`` → finite scores ``(M, 2)`` that depend on the points,
+    with an int ``num_points`` (P) and gradients for every parameter (``stage=scorer`` trains it)."""
+    n = getattr(obj, "num_points", None)
+    assert isinstance(n, int) and n > 0, "a scorer needs an int attribute num_points > 0"
+    g = torch.Generator().manual_seed(0)
+    local = torch.randn(5, n, 3, generator=g) * 0.05
+    half = torch.full((5, 3), 0.05)
+    scores = obj(local, half)
+    assert scores.shape == (5, 2), f"scores shape {tuple(scores.shape)}, expected (5, 2)"
+    assert torch.isfinite(scores).all(), "scores must be finite"
+    turned = local[..., [1, 0, 2]] * torch.tensor([-1.0, 1.0, 1.0])  # the same cloud in another frame
+    assert not torch.allclose(obj(turned, half), scores), "the scores must depend on the frame's points"
+    scores.sum().backward()
+    params = list(obj.parameters())
+    assert params and all(p.grad is not None for p in params), "every parameter of a scorer must get a gradient"
+
 CHECKS: dict[str, Callable[[Any], None]] = {
     "size_head": check_size_head,
     "pose": check_pose,
@@ -285,6 +303,7 @@ CHECKS: dict[str, Callable[[Any], None]] = {
     "exploration": check_exploration,
     "mask_noise": check_mask_noise,
     "cloud_filter": check_cloud_filter,
+    "scorer": check_scorer,
 }
 
 

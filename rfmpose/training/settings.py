@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Optional, TypeVar
+from typing import Any, Dict, Optional, TypeVar
 
 from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
 
@@ -173,6 +173,39 @@ class PPOSettings:
 
 
 @dataclass
+class ScorerSettings:
+    """``stage=scorer`` settings (config section ``scorer``; all ours, not in the paper).
+
+    Attributes:
+        network: The scorer's spec (registry kind ``scorer``): name and keyword arguments.
+        train_candidates: Candidates the frozen flow draws per training object.
+        steps: Integration steps H of those candidates (the inference H).
+        lr: Peak learning rate (AdamW).
+        weight_decay: Weight decay.
+        warmup_steps: Linear warm-up steps, then a cosine decay to 0 at the last step.
+        tau_rot_deg: τ of the rotation target ``softmax(−error / τ)`` (degrees).
+        tau_trans_cm: τ of the translation target (cm).
+    """
+
+    network: Dict[str, Any] = field(default_factory=lambda: {"name": "frame_pointnet"})
+    train_candidates: int = 16
+    steps: int = 20
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 60
+    tau_rot_deg: float = 5.0
+    tau_trans_cm: float = 1.0
+
+    def __post_init__(self) -> None:
+        _at_least("scorer.train_candidates", self.train_candidates, 2)
+        _at_least("scorer.steps", self.steps, 1)
+        _at_least("scorer.warmup_steps", self.warmup_steps, 0)
+        for name in ("lr", "tau_rot_deg", "tau_trans_cm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"scorer.{name} must be > 0, got {getattr(self, name)}")
+
+
+@dataclass
 class ValidationSettings:
     """How a recipe scores its model during training (from the config's ``sampling`` and groups).
 
@@ -215,7 +248,8 @@ def as_dict(value: Any) -> dict[str, Any]:
 
 
 #: Config sections whose schema is a settings class.
-SCHEMAS: Mapping[str, type] = {"loss": LossSettings, "optim": OptimSettings, "ppo": PPOSettings}
+SCHEMAS: Mapping[str, type] = {"loss": LossSettings, "optim": OptimSettings, "ppo": PPOSettings,
+                               "scorer": ScorerSettings}
 
 
 def register_configs() -> None:

@@ -25,7 +25,8 @@ UP = (0.0, -1.0, 0.0)
 LIST_MODES = ("failures first", "failures only", "in order")
 #: Most entries of a list of failures.
 MAX_LISTED = 200
-SCORE_NAMES = {"value": "the critic's value (V_rot / V_trans)", "box_fit": "the box-fit score",
+SCORE_NAMES = {"value": "the critic's value (V_rot / V_trans)", "scorer": "the scorer's score (s_rot / s_trans)",
+               "box_fit": "the box-fit score",
                "oracle": "minus the true error (oracle)", None: "no score (every candidate kept)"}
 
 

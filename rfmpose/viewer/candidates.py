@@ -13,7 +13,7 @@
   ``points[offsets[i]:offsets[i + 1]]`` (the points the model saw);
 - ``frame_points (M, 3)``: only from ``predict --depth``: the whole depth image's cloud;
 - ``info``: a JSON string: ``version``, ``source`` (eval | predict), ``ranker`` (its class),
-  ``score`` (``value``: the critic's V_rot / V_trans; ``box_fit``; ``oracle``: minus the true
+  ``score`` (``value``: the critic's V_rot / V_trans; ``scorer``: the scorer's s_rot / s_trans; ``box_fit``; ``oracle``: minus the true
   errors; null: none), ``keep_ratio``, ``num_candidates``.
 """
 
@@ -46,14 +46,17 @@ def candidates_path_of_output(output: str | Path) -> Path:
 
 
 def score_kind(ranker: Any, model: Any = None) -> str | None:
-    """What a ranker ranks by: ``box_fit``, ``oracle``, ``value`` (the critic) or None; for
-    ``auto``, what it ranks ``model``'s candidates by (its critic, else its size head's box)."""
+    """What a ranker ranks by: ``box_fit``, ``oracle``, ``value`` (the critic), ``scorer`` or None;
+    for ``auto``, what it ranks ``model``'s candidates by (its scorer, else its critic, else its
+    size head's box)."""
     if hasattr(ranker, "ranks_by") and model is not None:
         return ranker.ranks_by(model)
     if getattr(ranker, "needs_geometry", False):
         return "box_fit"
     if getattr(ranker, "needs_ground_truth", False):
         return "oracle"
+    if getattr(ranker, "scores_from", None) == "scorer":
+        return "scorer"
     if getattr(ranker, "uses_scores", False) or getattr(ranker, "needs_scores", False):
         return "value"
     return None

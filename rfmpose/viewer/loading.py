@@ -111,7 +111,7 @@ class RunView:
         title: One line naming the run.
         frames: Its frames, in order.
         summary: Markdown lines of the run's accuracy.
-        score_kind: What the candidates are ranked by (``value``, ``box_fit``, ``oracle``) or None.
+        score_kind: What the candidates are ranked by (``value``, ``scorer``, ``box_fit``, ``oracle``) or None.
         keep_ratio: ρ of the ranker, or None.
         notes: Things the viewer could not show, and why.
         frame_points: predict ``--depth``: the depth image's cloud.

@@ -168,7 +168,7 @@ def test_bad_checkpoints(tmp_path):
     unknown_stage = tmp_path / "stage.ckpt"
     torch.save({"rfmpose": {"stage": "gan"}, "state_dict": {}}, unknown_stage)
     for path, msg in [(missing, "does not exist"), (corrupt, "cannot be read"),
-                      (foreign, "not an rfmpose checkpoint"), (unknown_stage, "expected a stage fm or ppo checkpoint, got stage 'gan'")]:
+                      (foreign, "not an rfmpose checkpoint"), (unknown_stage, "expected a stage fm, ppo or scorer checkpoint, got stage 'gan'")]:
         with pytest.raises(UserError, match=msg):
             PoseEstimator.from_checkpoint(path)
 

@@ -1,4 +1,4 @@
-"""Fixtures of the deployment tests: tiny stage-1 and stage-2 checkpoints and their models."""
+"""Fixtures of the deployment tests: tiny stage-1, stage-2 and scorer checkpoints and their models."""
 
 from __future__ import annotations
 
@@ -37,9 +37,21 @@ def ppo_ckpt(tmp_path_factory, fm_ckpt):
 
 
 @pytest.fixture(scope="session")
-def models(fm_ckpt, ppo_ckpt):
-    """``{"fm": PoseModel, "ppo": PoseModel}`` as inference loads them."""
+def scorer_ckpt(tmp_path_factory, fm_ckpt):
+    """A tiny ``stage=scorer`` checkpoint whose scorer reads 16 points, with random weights."""
+    from rfmpose.training.scorer import ScorerModule
+
+    torch.manual_seed(2)
+    module = ScorerModule.from_checkpoint(str(fm_ckpt), network={"name": "frame_pointnet", "num_points": 16,
+                                                                 "width": 16, "hidden_dim": 16})
+    return save(module, tmp_path_factory.mktemp("deploy_ckpt") / "scorer.ckpt", "scorer")
+
+
+@pytest.fixture(scope="session")
+def models(fm_ckpt, ppo_ckpt, scorer_ckpt):
+    """``{"fm": PoseModel, "ppo": PoseModel, "scorer": PoseModel}`` as inference loads them."""
     from rfmpose.inference.loading import load_pose_model
 
-    return {"fm": load_pose_model(fm_ckpt)[0], "ppo": load_pose_model(ppo_ckpt)[0]}
+    return {"fm": load_pose_model(fm_ckpt)[0], "ppo": load_pose_model(ppo_ckpt)[0],
+            "scorer": load_pose_model(scorer_ckpt)[0]}
 

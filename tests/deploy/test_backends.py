@@ -33,7 +33,7 @@ def _assert_close(got, ref, atol):
         assert torch.allclose(got[key].float(), value.float(), atol=atol, rtol=0), (key, (got[key] - value).abs().max())
 
 
-@pytest.mark.parametrize("stage", ["fm", "ppo"])
+@pytest.mark.parametrize("stage", ["fm", "ppo", "scorer"])
 @pytest.mark.parametrize("backend", ["fused", "onnx"])
 def test_backend_gives_the_torch_poses(models, stage, backend):
     model = models[stage]
@@ -41,6 +41,8 @@ def test_backend_gives_the_torch_poses(models, stage, backend):
     got = _estimate(model, make_networks(model, backend, num_points=128))
     if stage == "ppo":
         assert "candidates_v_rot" in ref  # the critic's values are compared too
+    elif stage == "scorer":
+        assert "candidates_s_rot" in ref and "candidates_score_rot" in ref  # ranked by the scorer
     else:
         assert "size" in ref
     _assert_close(got, ref, TOLERANCE[backend])

@@ -26,14 +26,14 @@ def _estimate(model, networks, points, **kw):
                           return_candidates=True, **kw)
 
 
-@pytest.mark.parametrize("which", ["fm", "ppo"])
-def test_onnx_export_runs_like_the_model(tmp_path, fm_ckpt, ppo_ckpt, which, capsys):
-    ckpt = fm_ckpt if which == "fm" else ppo_ckpt
+@pytest.mark.parametrize("which", ["fm", "ppo", "scorer"])
+def test_onnx_export_runs_like_the_model(tmp_path, fm_ckpt, ppo_ckpt, scorer_ckpt, which, capsys):
+    ckpt = {"fm": fm_ckpt, "ppo": ppo_ckpt, "scorer": scorer_ckpt}[which]
     out = tmp_path / "deploy"
     assert main(["export", str(ckpt), "--format", "onnx", "--output", str(out), "--steps", "7"]) == 0
     assert f"-> {out}/" in capsys.readouterr().out
     settings = read_settings(out, "onnx")
-    graphs = {"encoder", "velocity"} | ({"critic"} if which == "ppo" else set())
+    graphs = {"encoder", "velocity"} | ({"critic"} if which == "ppo" else {"scorer"} if which == "scorer" else set())
     assert set(settings["graphs"]) == graphs
     assert sorted(p.name for p in out.iterdir()) == sorted([SETTINGS_FILE] + [f"{g}.onnx" for g in graphs])
     assert settings["sampling"]["steps"] == 7 and settings["pose"]["dim"] == 9
@@ -47,6 +47,8 @@ def test_onnx_export_runs_like_the_model(tmp_path, fm_ckpt, ppo_ckpt, which, cap
         assert torch.allclose(got[key].float(), value.float(), atol=1e-4), key
     if which == "ppo":
         assert settings["critic"]["num_points"] == 16 and "candidates_v_rot" in got
+    if which == "scorer":
+        assert settings["scorer"]["num_points"] == 16 and "candidates_s_rot" in got
 
 
 def test_torchscript_export_runs_like_the_model(tmp_path, ppo_ckpt):

@@ -1,5 +1,5 @@
-"""tools/ablations.py without a stage-2 checkpoint: the stage-1 ranking × aggregation table
-over evaluation seeds, on the tiny world."""
+"""tools/ablations.py without a stage-2 checkpoint: the stage-1 ranking × aggregation table and
+the keep-ratio table over evaluation seeds, on the tiny world."""
 
 from __future__ import annotations
 
@@ -22,10 +22,17 @@ def test_stage_one_aggregation_table(ablations, tiny_world, tmp_path, capsys):
                            "data=synth_tiny"]) == 0
     text = out.read_text()
     assert "Stage-1 ranking × aggregation" in text and "seeds 0, 1" in text
-    rows = [line for line in text.splitlines() if line.startswith("| `")]
+    first, ratios = text.split("### Keep ratio ρ × ranker")
+    rows = [line for line in first.splitlines() if line.startswith("| `")]
     assert [r.split(" | ")[0] for r in rows] == ["| `none`", "| `box_fit`"]
     for r in rows:
         cells = r.strip(" |").split(" | ")[1:]
         assert len(cells) == 3 and all(c.count("±") == 2 for c in cells), r
+    from rfmpose.inference.loading import load_pose_model
+
+    rows = [line for line in ratios.splitlines() if line.startswith("| `")]
+    scorer = ["| `scorer`"] if load_pose_model(MODEL)[0].scorer is not None else []
+    assert [r.split(" | ")[0] for r in rows] == ["| `box_fit`", *scorer, "| `oracle`"]
+    assert all(len(r.strip(" |").split(" | ")[1:]) == 3 for r in rows)  # the default ρ = 0.2, 0.4, 0.6
     assert "Effect of RL refinement" not in text  # no --ppo: stage 1 only
     capsys.readouterr()

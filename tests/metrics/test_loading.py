@@ -74,7 +74,7 @@ def test_missing_directory_corrupt_and_foreign_files(tmp_path):
         load_estimator(str(foreign))
     odd = tmp_path / "odd.ckpt"
     torch.save({"rfmpose": {"stage": "gan"}}, odd)
-    with pytest.raises(UserError, match=f"{odd}: expected a stage fm or ppo checkpoint, got stage 'gan'"):
+    with pytest.raises(UserError, match=f"{odd}: expected a stage fm, ppo or scorer checkpoint, got stage 'gan'"):
         load_estimator(str(odd))
 
 
