@@ -32,7 +32,7 @@ init_from: null
 sampling:
   num_candidates: 50   # K
   steps: 20            # H
-  keep_ratio: 0.6      # ρ of the ranker
+  keep_ratio: 0.3      # ρ of the ranker (the paper: 0.6; docs/results.md, the candidate scorer)
 
 # How eval, predict and track run the networks (docs/deployment.md): torch (the reference) |
 # fused (exact, faster) | compiled (fused through torch.compile) | onnx (onnxruntime, CPU).

@@ -22,7 +22,7 @@ import numpy as np
 from rfmpose.config import fraction_setting, int_setting
 from rfmpose.categories import CATEGORIES, category_index
 from rfmpose.errors import UserError
-from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
+from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
 
 #: The bundled default model (trained by the maintainers, shipped with the package).
 DEFAULT_MODEL = Path(__file__).resolve().parent / "assets" / "default_model.ckpt"
@@ -218,7 +218,7 @@ class PoseEstimator:
     """
 
     def __init__(self, model: Any, device: Any = "cpu", num_candidates: int = 50, steps: int = 20,
-                 keep_ratio: float = 0.6, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
+                 keep_ratio: float = DEFAULT_KEEP_RATIO, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
                  max_batch: int = 64, ranker: Any = DEFAULT_RANKER, aggregator: Any = DEFAULT_AGGREGATOR,
                  cloud_filter: Any = "trim", stage: str = "fm", source: str = "", evaluation: bool = False,
                  backend: str = "torch", precision: str = "fp32") -> None:
@@ -247,7 +247,7 @@ class PoseEstimator:
     # -- construction ------------------------------------------------------------------------
     @classmethod
     def from_checkpoint(cls, path: str | Path | None = None, device: Any = "cpu", num_candidates: int = 50,
-                        steps: int = 20, keep_ratio: float = 0.6, num_points: int | None = None,
+                        steps: int = 20, keep_ratio: float = DEFAULT_KEEP_RATIO, num_points: int | None = None,
                         seed: int = 0, max_batch: int = 64, ranker: Any = DEFAULT_RANKER,
                         aggregator: Any = DEFAULT_AGGREGATOR, cloud_filter: Any = "trim",
                         evaluation: bool = False, backend: str = "torch",

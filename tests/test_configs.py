@@ -118,14 +118,19 @@ def test_inference_config_defaults_are_the_apis():
     import inspect
 
     from rfmpose import PoseEstimator
-    from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
+    from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
     from rfmpose.models.pose_model import PoseModel
+    from rfmpose.tracking.module import TrackSettings
+    from rfmpose.training.settings import ValidationSettings
 
     cfg = compose_config("eval", [])
     assert (cfg.ranker.name, cfg.aggregator.name) == (DEFAULT_RANKER, DEFAULT_AGGREGATOR)
+    assert cfg.sampling.keep_ratio == DEFAULT_KEEP_RATIO
     for fn in (PoseEstimator.__init__, PoseEstimator.from_checkpoint, PoseModel.estimate):
         params = inspect.signature(fn).parameters
         assert (params["ranker"].default, params["aggregator"].default) == (DEFAULT_RANKER, DEFAULT_AGGREGATOR)
+        assert params["keep_ratio"].default == DEFAULT_KEEP_RATIO
+    assert TrackSettings().keep_ratio == ValidationSettings().keep_ratio == DEFAULT_KEEP_RATIO
 
 
 @pytest.mark.e2e

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from rfmpose.config import to_plain
-from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
+from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
 from rfmpose.inference.pipeline import build_component, build_ranker, learned_scores, rank_candidates
 from rfmpose.models import encoders as _encoders  # noqa: F401  (registers the encoders)
 from rfmpose.models.critic import Critic
@@ -228,7 +228,7 @@ class PoseModel(nn.Module):
 
     @torch.no_grad()
     def estimate(self, batch: Mapping[str, Any], num_candidates: int = 50, steps: int = 20, ranker: Any = DEFAULT_RANKER,
-                 aggregator: Any = DEFAULT_AGGREGATOR, keep_ratio: float = 0.6, x_init: Tensor | None = None, t0: float = 0.0,
+                 aggregator: Any = DEFAULT_AGGREGATOR, keep_ratio: float = DEFAULT_KEEP_RATIO, x_init: Tensor | None = None, t0: float = 0.0,
                  generator: torch.Generator | None = None, return_candidates: bool = False,
                  cloud_filter: Any = None, networks: Any = None) -> dict[str, Tensor]:
         """Poses of a batch of object samples: K candidates, ranked, aggregated.

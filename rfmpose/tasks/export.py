@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from rfmpose.errors import UserError
+from rfmpose.inference import DEFAULT_KEEP_RATIO
 
 FORMATS = ("onnx", "torchscript")
 
@@ -29,7 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", metavar="DIR", help="output folder (default: ./<checkpoint name>-<format>)")
     parser.add_argument("--num-candidates", type=int, default=50, help="K written to the settings (default 50)")
     parser.add_argument("--steps", type=int, default=20, help="H written to the settings (default 20)")
-    parser.add_argument("--keep-ratio", type=float, default=0.6, help="ρ written to the settings (default 0.6)")
+    parser.add_argument("--keep-ratio", type=float, default=DEFAULT_KEEP_RATIO,
+                        help=f"ρ written to the settings (default {DEFAULT_KEEP_RATIO})")
     parser.add_argument("--verbose", action="store_true", help="full stack traces on errors")
 
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from rfmpose.config import to_plain as _plain
 from rfmpose.errors import UserError
+from rfmpose.inference import DEFAULT_KEEP_RATIO
 
 POINT_SUFFIXES = (".npz", ".npy", ".ply")
 #: Below this share of points kept by the cloud filter, predict notes the object on stderr.
@@ -390,7 +391,7 @@ def run(cfg: Any) -> int:
     try:
         num_candidates = int(sampling.get("num_candidates", 50))
         steps = int(sampling.get("steps", 20))
-        keep_ratio = float(sampling.get("keep_ratio", 0.6))
+        keep_ratio = float(sampling.get("keep_ratio", DEFAULT_KEEP_RATIO))
         seed = int(cfg.get("seed", 0) or 0)
     except (TypeError, ValueError) as exc:
         raise UserError(f"sampling settings: {exc}") from None

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
+from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
 from rfmpose.inference.pipeline import build_component, build_ranker
 
 #: Per-instance modes of a frame's plan.
@@ -58,7 +58,7 @@ class TrackSettings:
     steps: int = 6
     detect_candidates: int = 50
     detect_steps: int = 20
-    keep_ratio: float = 0.6
+    keep_ratio: float = DEFAULT_KEEP_RATIO
     rot_noise_deg: float = 5.0
     trans_noise_cm: float = 3.0
     seed: int = 0

@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, TypeVar
 
-from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_RANKER
+from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
 
 T = TypeVar("T")
 
@@ -219,7 +219,7 @@ class ValidationSettings:
 
     num_candidates: int = 50
     steps: int = 20
-    keep_ratio: float = 0.6
+    keep_ratio: float = DEFAULT_KEEP_RATIO
     ranker: Any = DEFAULT_RANKER
     aggregator: Any = DEFAULT_AGGREGATOR
 

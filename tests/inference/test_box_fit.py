@@ -94,7 +94,7 @@ def test_auto_ranks_by_the_box_fit_of_a_model_with_a_size_head_and_keeps_all_wit
     with_size = PoseModel(**tiny, size_head={"name": "mlp", "hidden_dim": 16}).eval()
     auto, box = estimate(with_size, "auto"), estimate(with_size, "box_fit")
     assert torch.equal(auto["candidates_keep_rot"], box["candidates_keep_rot"])
-    assert auto["candidates_keep_rot"].sum(1).tolist() == [5.0] * 3  # ρ = 0.6 of 8, rounded
+    assert auto["candidates_keep_rot"].sum(1).tolist() == [3.0] * 3  # the default ρ = 0.3 of 8, rounded up
     assert torch.allclose(auto["R"], box["R"]) and torch.equal(auto["candidates_score_rot"], box["candidates_score_rot"])
     assert build("ranker", "auto").ranks_by(with_size) == "box_fit"
     without = PoseModel(**tiny, size_head=None).eval()

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from viewer_helpers import K
+from rfmpose.inference import DEFAULT_KEEP_RATIO
 from rfmpose.viewer.app import ordered_objects
 from rfmpose.viewer.candidates import read_candidates
 from rfmpose.viewer.loading import ObjectView, Pose, candidate_modes, load_run
@@ -25,7 +26,7 @@ def test_eval_writes_the_candidates_the_ranker_kept(eval_run):
     cands = read_candidates(eval_run / "candidates.npz")
     assert cands.info["score"] == "box_fit" and cands.info["num_candidates"] == K
     assert len(cands.candidates) == len(cands.clouds) == len(records) > 0
-    kept = math.ceil(0.6 * K)
+    kept = math.ceil(DEFAULT_KEEP_RATIO * K)
     for c, cloud in zip(cands.candidates, cands.clouds):
         assert c.R.shape == (K, 3, 3) and c.t.shape == (K, 3) and cloud.shape == (64, 3)
         assert np.allclose(c.R @ c.R.transpose(0, 2, 1), np.eye(3), atol=1e-4)
@@ -37,7 +38,7 @@ def test_eval_writes_the_candidates_the_ranker_kept(eval_run):
 def test_an_eval_run_reads_into_frames_of_objects(eval_run):
     records = _lines(eval_run / "predictions.jsonl")
     view = load_run(eval_run)
-    assert view.kind == "eval" and view.score_kind == "box_fit" and view.keep_ratio == 0.6
+    assert view.kind == "eval" and view.score_kind == "box_fit" and view.keep_ratio == DEFAULT_KEEP_RATIO
     assert [f.frame_id for f in view.frames] == list(dict.fromkeys(r["frame_id"] for r in records))
     objects = view.objects()
     assert [o.index for o in sorted(objects, key=lambda o: o.index)] == list(range(len(records)))
@@ -59,9 +60,9 @@ def test_a_predict_output_reads_with_its_candidates(predict_output):
     assert [o.category for o in objects] == ["mug", "bowl"]
     assert all(o.truth is None and o.rot_err is None and o.candidates.R.shape == (K, 3, 3) for o in objects)
     assert objects[0].cloud.shape == (300, 3)
-    # the default ranker of a stage-1 model with a size head keeps the ρ = 60 % best box fits
-    assert view.score_kind == "box_fit" and view.keep_ratio == pytest.approx(0.6)
-    assert all(int(o.candidates.keep_rot.sum()) == math.ceil(0.6 * K) for o in objects)
+    # the default ranker of a stage-1 model with a size head keeps the ρ best box fits
+    assert view.score_kind == "box_fit" and view.keep_ratio == pytest.approx(DEFAULT_KEEP_RATIO)
+    assert all(int(o.candidates.keep_rot.sum()) == math.ceil(DEFAULT_KEEP_RATIO * K) for o in objects)
 
 
 def test_a_track_run_reads_frames_paths_and_running_accuracy(track_run):
@@ -156,7 +157,7 @@ def test_the_estimate_form_runs_predict_with_candidates(predict_output, tiny_ckp
     view = estimate_view(opts)
     assert view.kind == "predict" and [o.category for o in view.objects()] == ["mug", "bowl"]
     assert view.score_kind == "box_fit" and "clouds.npz" in view.title
-    assert all(o.candidates.score_rot is not None and o.candidates.keep_rot.sum() == math.ceil(0.6 * 50)
+    assert all(o.candidates.score_rot is not None and o.candidates.keep_rot.sum() == math.ceil(DEFAULT_KEEP_RATIO * 50)
                for o in view.objects())
 
 
