@@ -3,8 +3,8 @@
     from rfmpose import PoseEstimator
     pose = PoseEstimator.from_checkpoint().estimate(points, "mug")   # pose["R"], pose["t"]
 
-:class:`PoseEstimator` wraps a trained flow-matching (``stage=fm``) or PPO (``stage=ppo``)
-checkpoint. Clouds are metres in the camera frame, any number N ≥ 50 of finite points; each is
+:class:`PoseEstimator` wraps a trained flow-matching (``stage=fm``), PPO (``stage=ppo``) or
+scorer (``stage=scorer``) checkpoint. Clouds are metres in the camera frame, any number N ≥ 50 of finite points; each is
 resampled to the model's number of points (without replacement when there are more, with
 replacement when fewer, as the evaluation protocol's crops do). Each object's resampling and prior
 draws are seeded from the run seed and the cloud itself (:func:`object_seed`), so a cloud gets
@@ -203,13 +203,13 @@ class PoseEstimator:
         num_points: Points each cloud is resampled to.
         seed: Seed of the point resampling and of the prior draws.
         max_batch: Objects per forward pass of :meth:`estimate_batch` (larger inputs are split).
-        ranker: Ranker spec (default ``auto``: by the critic's values when the model has one,
-            else by the box fit of its size head).
+        ranker: Ranker spec (default ``auto``: by the scorer when the model has one, else by
+            the critic's values, else by the box fit of its size head).
         aggregator: Aggregator spec (default ``mode``: the mean of the densest mode).
         cloud_filter: Cloud filter spec (``docs/data.md``), the command line's default
             ``trim``: it replaces the model's own (the one it was trained with) everywhere the
             model runs; None keeps the model's.
-        stage: ``"fm"`` or ``"ppo"``.
+        stage: ``"fm"``, ``"ppo"`` or ``"scorer"``.
         source: Where the model came from (a path), for messages.
         evaluation: Allow rankers that read ground truth (``rfmpose eval`` ablations only).
         backend: How the networks run: ``torch`` (the reference), ``fused``, ``compiled`` or
