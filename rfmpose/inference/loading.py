@@ -210,7 +210,9 @@ def load_pose_model(path: str | Path, device: Any = "cpu", expect_stage: str | N
     Args:
         path: The ``.ckpt`` file.
         device: Torch device of the model.
-        expect_stage: Refuse a checkpoint of another stage (``fm``: ``init_from``).
+        expect_stage: Refuse a checkpoint of another stage (``fm``: ``init_from``; a ``scorer``
+            checkpoint without a critic counts as ``fm``, its flow being stage 1's, and comes
+            without its scorer).
         option: The setting that named the file, for messages (``init_from``, ``ckpt``).
 
     Returns:
@@ -227,14 +229,20 @@ def load_pose_model(path: str | Path, device: Any = "cpu", expect_stage: str | N
     ckpt = read_checkpoint(path)
     stage = ckpt["rfmpose"].get("stage")
     who = f"checkpoint {path}" if option == "checkpoint" else f"{option}={path}"
-    if stage not in STAGES or (expect_stage and stage != expect_stage):
-        expected = f"stage={expect_stage}" if expect_stage else f"stage {', '.join(STAGES[:-1])} or {STAGES[-1]}"
-        raise UserError(f"{who}: expected a {expected} checkpoint, got stage {stage!r}")
+    if stage not in STAGES:
+        raise UserError(f"{who}: expected a stage {', '.join(STAGES[:-1])} or {STAGES[-1]} checkpoint, got stage {stage!r}")
     try:
         spec = model_spec(ckpt)
+        flow_of_stage_one = expect_stage == "fm" and stage == "scorer" and not spec.get("critic")
+        if expect_stage and stage != expect_stage and not flow_of_stage_one:
+            raise UserError(f"{who}: expected a stage={expect_stage} checkpoint, got stage {stage!r}")
+        if flow_of_stage_one:
+            spec.pop("scorer", None)
         with torch.random.fork_rng(devices=[]):  # loading leaves the caller's random stream alone
             model = PoseModel(**spec)
         state = inference_state(ckpt, spec)
+        if flow_of_stage_one:
+            state = {key: value for key, value in state.items() if not key.startswith("scorer.")}
     except KeyError as exc:
         raise UserError(f"{who}: holds no {exc.args[0]!r}; expected {_EXPECTED}") from None
     except (TypeError, ValueError, AttributeError, RegistryError) as exc:

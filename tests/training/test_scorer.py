@@ -109,3 +109,24 @@ def test_refusals(tmp_path):
     with pytest.raises(UserError, match="ranker=scorer needs a model with a scorer"):
         model.estimate(fake_object_batch(2, 64), 4, 2, ranker="scorer")
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_a_scorer_checkpoint_starts_stage_one_and_stage_two_without_its_scorer(tmp_path):
+    from rfmpose.training.ppo import PPOModule
+
+    module = ScorerModule.from_checkpoint(str(_tiny_fm(tmp_path)), network=TINY_SCORER)
+    path = tmp_path / "scorer.ckpt"
+    ckpt = {"hyper_parameters": dict(module.hparams), "state_dict": module.state_dict(),
+            "pytorch-lightning_version": lightning.__version__}
+    module.on_save_checkpoint(ckpt)
+    torch.save(ckpt, path)
+    flow, info = load_pose_model(path, expect_stage="fm", option="init_from")
+    assert info["stage"] == "scorer" and flow.scorer is None and "scorer" not in flow.spec
+    ppo = PPOModule.from_fm_checkpoint(str(path), critic_hidden_dim=16, critic_points=4)
+    assert ppo.net.scorer is None
+    for key, value in flow.velocity.state_dict().items():
+        assert torch.equal(ppo.net.velocity.state_dict()[key], value), key
+    fm = FlowMatchingModule({"encoder": {"name": "pointnet", "widths": [16, 32]},
+                             "size_head": {"name": "mlp", "hidden_dim": 16}})
+    fm.start_from(str(path))  # continued stage-1 training from it
+    assert torch.equal(fm.net.velocity.out[0].weight, flow.velocity.out[0].weight)
