@@ -41,6 +41,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from rfmpose.inference import DEFAULT_KEEP_RATIO
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 HS = (5, 10, 20)
@@ -150,7 +152,8 @@ class Pipeline:
 
     def __call__(self, networks: Any, points: torch.Tensor, h: int, seed: int = 0) -> dict[str, torch.Tensor]:
         return self.model.estimate({"points": points}, K, h, ranker=self.ranker, aggregator=self.aggregator,
-                                   keep_ratio=0.6, generator=torch.Generator().manual_seed(seed), networks=networks)
+                                   keep_ratio=DEFAULT_KEEP_RATIO, generator=torch.Generator().manual_seed(seed),
+                                   networks=networks)
 
 
 def deviations(pipe: Pipeline, runners: dict[str, Any], points: torch.Tensor) -> dict[str, tuple[float, float]]:
@@ -350,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
            "| machine | |", "|---|---|", *[f"| {k} | {v} |" for k, v in machine_rows(args.device)],
            f"| model | {source}; {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; N = {n_points} |",
            f"| timing | interleaved rounds, median over {reps} (1 object per call) and {max(2, reps // 3)} "
-           f"({batch} per call) after a warm-up; ρ = 0.6; ranker {type(api.ranker).__name__} |",
+           f"({batch} per call) after a warm-up; ρ = {DEFAULT_KEEP_RATIO}; ranker {type(api.ranker).__name__} |",
            f"| load average (1/5/15 min) at the start | {load_start} |", "",
            "Deviation from the torch backend (same clouds and prior draws, H = 20; largest rotation-matrix "
            "entry / translation in m): " + ", ".join(f"{k} {r:.1e} / {t:.1e}" for k, (r, t) in dev.items()), ""]

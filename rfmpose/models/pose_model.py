@@ -30,6 +30,11 @@ from rfmpose.registry import build
 
 Spec = str | Mapping[str, Any]
 
+#: Candidates scored at a time: the scorer's (candidates × points × width) activations of a few
+#: objects stay in the CPU's cache, which made 32 objects of K = 50 score about twice as fast on
+#: 2 cores (the result does not change).
+SCORER_CHUNK = 200
+
 
 class PoseModel(nn.Module):
     """Encoder, velocity field Γθ, optional size head and optional critic, with sampling.
@@ -151,7 +156,10 @@ class PoseModel(nn.Module):
         runner (default: :attr:`scorer`)."""
         local, half = candidate_frames(points, rotations, translations, size, self.scorer.num_points)
         network = self.scorer if scorer is None else scorer
-        return network(local.flatten(0, 1), half.flatten(0, 1)).view(*rotations.shape[:2], 2)
+        local, half = local.flatten(0, 1), half.flatten(0, 1)
+        chunks = [network(local[i:i + SCORER_CHUNK], half[i:i + SCORER_CHUNK])
+                  for i in range(0, local.shape[0], SCORER_CHUNK)]
+        return torch.cat(chunks).view(*rotations.shape[:2], 2)
 
     # -- sampling and estimation ----------------------------------------------------------------
     def prior(self, points: Tensor, num_candidates: int, generator: Any = None) -> Tensor:
