@@ -130,3 +130,17 @@ def test_a_scorer_checkpoint_starts_stage_one_and_stage_two_without_its_scorer(t
                              "size_head": {"name": "mlp", "hidden_dim": 16}})
     fm.start_from(str(path))  # continued stage-1 training from it
     assert torch.equal(fm.net.velocity.out[0].weight, flow.velocity.out[0].weight)
+
+
+def test_stage_scorer_resumes_from_its_last_checkpoint(tmp_path):
+    from rfmpose.tasks import fit
+
+    fm_path = _tiny_fm(tmp_path)
+    assert fit.run(_compose(tmp_path, fm_path, "trainer.max_steps=2", "trainer.limit_train_batches=2")) == 0
+    last = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    assert torch.load(last, weights_only=True)["global_step"] == 2
+    assert fit.run(_compose(tmp_path, fm_path, "trainer.max_steps=4", "trainer.limit_train_batches=2",
+                            "trainer.max_epochs=-1", f"stage.resume={last}")) == 0
+    assert torch.load(last, weights_only=True)["global_step"] == 4
+    with pytest.raises(UserError, match="stage=fm checkpoint; this run is stage=scorer"):
+        fit.run(_compose(tmp_path, fm_path, f"stage.resume={fm_path}"))
