@@ -34,7 +34,7 @@ from rfmpose.inference.pipeline import build_component, build_ranker
 from rfmpose.models.pose_model import PoseModel
 from rfmpose.registry import split_spec
 from rfmpose.training.settings import LossSettings, OptimSettings, ValidationSettings, as_dict, settings
-from rfmpose.training.validation import checkpoint_entry, log_accuracy, log_size_error, validation_settings
+from rfmpose.training.validation import checkpoint_entry, log_accuracy, validate_batch, validation_settings
 
 _OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
 
@@ -262,12 +262,9 @@ class FlowMatchingModule(L.LightningModule):
     # -- validation and checkpoints -----------------------------------------------------------
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
         """The EMA model's loss and estimates (K candidates, ranked, aggregated)."""
-        b, v, net = batch["points"].shape[0], self.validation, self.inference_net
-        self.log("val/loss", self.losses(batch, net)["total"], batch_size=b, sync_dist=True)
-        out = net.estimate(batch, int(v.num_candidates), int(v.steps), ranker=self.val_ranker,
-                           aggregator=self.val_aggregator, keep_ratio=float(v.keep_ratio))
-        self.val_accuracy.update(out, batch)
-        log_size_error(self, out, batch)
+        net = self.inference_net
+        self.log("val/loss", self.losses(batch, net)["total"], batch_size=batch["points"].shape[0], sync_dist=True)
+        validate_batch(self, net, batch)
 
     def on_validation_epoch_end(self) -> None:
         """Log ``val/5deg2cm`` ... and the mean errors."""

@@ -26,7 +26,7 @@ from rfmpose.inference.pipeline import build_component, build_ranker, candidate_
 from rfmpose.models.pose_model import PoseModel
 from rfmpose.models.scorer import listwise_loss
 from rfmpose.training.settings import ScorerSettings, ValidationSettings, as_dict, settings
-from rfmpose.training.validation import checkpoint_entry, log_accuracy, log_size_error, validation_settings
+from rfmpose.training.validation import checkpoint_entry, log_accuracy, validate_batch, validation_settings
 
 
 class ScorerModule(L.LightningModule):
@@ -146,11 +146,7 @@ class ScorerModule(L.LightningModule):
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
         """Accuracy of the model ranked and aggregated as inference does (``auto``: by the scorer)."""
-        v = self.validation
-        out = self.net.estimate(batch, int(v.num_candidates), int(v.steps), ranker=self.val_ranker,
-                                aggregator=self.val_aggregator, keep_ratio=float(v.keep_ratio))
-        self.val_accuracy.update(out, batch)
-        log_size_error(self, out, batch)
+        validate_batch(self, self.net, batch)
 
     def on_validation_epoch_end(self) -> None:
         """The accuracies, as in the other recipes."""

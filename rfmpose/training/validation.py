@@ -23,6 +23,17 @@ def log_size_error(module: Any, out: Mapping[str, Tensor], batch: Mapping[str, A
         module.log("val/size_rel_err", rel, batch_size=batch["points"].shape[0], sync_dist=True)
 
 
+def validate_batch(module: Any, net: Any, batch: Mapping[str, Any]) -> None:
+    """One validation batch of a recipe: ``net``'s estimates with the recipe's validation settings
+    (``module.validation``: K, H, ρ; ``module.val_ranker``, ``module.val_aggregator``) into
+    ``module.val_accuracy``, and the size error in the logs."""
+    v = module.validation
+    out = net.estimate(batch, int(v.num_candidates), int(v.steps), ranker=module.val_ranker,
+                       aggregator=module.val_aggregator, keep_ratio=float(v.keep_ratio))
+    module.val_accuracy.update(out, batch)
+    log_size_error(module, out, batch)
+
+
 def log_accuracy(module: Any, accuracy: Any) -> None:
     """Log ``val/5deg2cm`` ... (category-averaged) and the mean errors of a
     :class:`~rfmpose.metrics.pose_accuracy.PoseAccuracy`, then reset it."""

@@ -37,7 +37,7 @@ from rfmpose.training import distributed
 from rfmpose.training.ppo.exploration import Rollout
 from rfmpose.training.ppo.objectives import explained_variance, gaussian_log_prob
 from rfmpose.training.settings import PPOSettings, ValidationSettings, as_dict, settings
-from rfmpose.training.validation import checkpoint_entry, log_accuracy, log_size_error, validation_settings
+from rfmpose.training.validation import checkpoint_entry, log_accuracy, validate_batch, validation_settings
 
 #: PPO settings a resumed run must share with its checkpoint (they shape the weights or the
 #: optimiser state).
@@ -255,11 +255,7 @@ class PPOModule(L.LightningModule):
     # -- validation and checkpoints ---------------------------------------------------------------
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
         """Accuracy of the policy mean, ranked and aggregated as inference does."""
-        v = self.validation
-        out = self.net.estimate(batch, int(v.num_candidates), int(v.steps), ranker=self.val_ranker,
-                                aggregator=self.val_aggregator, keep_ratio=float(v.keep_ratio))
-        self.val_accuracy.update(out, batch)
-        log_size_error(self, out, batch)
+        validate_batch(self, self.net, batch)
 
     def on_validation_epoch_end(self) -> None:
         """The accuracies (as in stage 1) and ``val/update``, the PPO updates done so far."""
