@@ -22,7 +22,6 @@ Prints the tables (Markdown) and writes them to ``--output`` with the command an
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 

@@ -96,28 +96,23 @@ class ValueRanker(Ranker):
 
     needs_scores = True
     uses_scores = True
+    #: The error when the model has no such scores.
+    missing = "the value ranker needs critic scores; this model has no critic"
 
     def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
         """Top-ρ masks of the two score tables."""
         if rot_scores is None or trans_scores is None:
-            raise ValueError("the value ranker needs critic scores; this model has no critic")
+            raise ValueError(self.missing)
         return _top_ratio_masks(rot_scores, trans_scores, keep_ratio)
 
 
 @register("ranker", "scorer", aliases=("learned",))
-class ScorerRanker(Ranker):
+class ScorerRanker(ValueRanker):
     """Keep the top ρ by the model's scorer (:mod:`rfmpose.models.scorer`): rotations by
     ``s_rot``, translations by ``s_trans``. Needs a model fitted with ``stage=scorer``."""
 
     scores_from = "scorer"
-    needs_scores = True
-    uses_scores = True
-
-    def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
-        """Top-ρ masks of the two score tables."""
-        if rot_scores is None or trans_scores is None:
-            raise ValueError("the scorer ranker needs scorer scores; this model has no scorer")
-        return _top_ratio_masks(rot_scores, trans_scores, keep_ratio)
+    missing = "the scorer ranker needs scorer scores; this model has no scorer"
 
 
 @register("ranker", "box_fit", aliases=("box",))
