@@ -84,11 +84,52 @@ class FusedPointNet(nn.Module):
         return (h.reshape(b * n, c) @ last.weight.t()).view(b, n, -1).amax(1) + last.bias
 
 
-def fused_encoder(model: Any) -> nn.Module:
-    """The model's encoder for inference: :class:`FusedPointNet` of a PointNet, else the encoder."""
-    from rfmpose.models.encoders import PointNet
+class FusedPCN(nn.Module):
+    """:class:`~rfmpose.models.encoders.PCNEncoder` rearranged for inference: the second stage's
+    first layer reads ``[h_i, g]`` (point feature, global feature), so it is split as
+    ``W·[h_i, g] + b = W_h·h_i + (W_g·g + b)``, the global term once per cloud and no
+    concatenated input; the last layer's bias is added after the max-pool, as in
+    :class:`FusedPointNet`.
 
-    return FusedPointNet(model.encoder) if type(model.encoder) is PointNet else model.encoder
+    Args:
+        encoder: The PCN encoder (shares its layers).
+    """
+
+    def __init__(self, encoder: nn.Module) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.feature_dim = encoder.feature_dim
+        first = encoder.second[0]
+        c = first.in_features // 2
+        self.register_buffer("w_point", first.weight[:, :c].detach().clone(), persistent=False)
+        self.register_buffer("w_global", first.weight[:, c:].detach().clone(), persistent=False)
+
+    def forward(self, points: Tensor) -> Tensor:
+        """Global features ``(B, feature_dim)`` of clouds ``(B, N, 3)``."""
+        enc = self.encoder
+        h = enc.first((points - points.mean(1, keepdim=True)) * enc.input_scale)
+        b, n, c = h.shape
+        offset = h.amax(1) @ self.w_global.t() + enc.second[0].bias             # (B, W)
+        z = (h.reshape(b * n, c) @ self.w_point.t()).view(b, n, -1)
+        if len(enc.second) == 1:  # the split layer is the last: its per-cloud term after the pool
+            return z.amax(1) + offset
+        z.add_(offset[:, None])
+        for layer in enc.second[1:-1]:
+            z = layer(z)
+        last = enc.second[-1]
+        return (z.reshape(b * n, -1) @ last.weight.t()).view(b, n, -1).amax(1) + last.bias
+
+
+def fused_encoder(model: Any) -> nn.Module:
+    """The model's encoder for inference: :class:`FusedPointNet` of a PointNet, :class:`FusedPCN`
+    of a PCN encoder, else the encoder."""
+    from rfmpose.models.encoders import PCNEncoder, PointNet
+
+    if type(model.encoder) is PointNet:
+        return FusedPointNet(model.encoder)
+    if type(model.encoder) is PCNEncoder:
+        return FusedPCN(model.encoder)
+    return model.encoder
 
 
 def encode_in_chunks(encode: Any, points: Tensor, chunk: int = ENCODER_CHUNK) -> dict[str, Tensor]:

@@ -194,3 +194,21 @@ def test_knn_includes_the_point_itself_first():
     x = _cloud(1, 30)
     idx = enc.knn(x, 4)
     assert torch.equal(idx[0, :, 0], torch.arange(30))
+
+
+@pytest.mark.parametrize("make", [lambda: PointNet(), lambda: PCNEncoder(first=(16, 32), second=(32,)),
+                                  lambda: PCNEncoder(first=(16, 32), second=(32, 64)),
+                                  lambda: PCNEncoder(first=(8,), second=(16, 24, 64))])
+def test_fused_encoders_equal_their_encoders(make):
+    """The inference rearrangements of the fused and onnx backends compute the same features."""
+    from rfmpose.models.networks import FusedPCN, FusedPointNet, fused_encoder
+
+    torch.manual_seed(0)
+    model = make().eval()
+    for p in model.parameters():  # non-trivial biases and norms
+        p.data.add_(torch.randn_like(p) * 0.1)
+    fused = fused_encoder(type("M", (), {"encoder": model})())
+    assert isinstance(fused, (FusedPCN, FusedPointNet))
+    x = _cloud(4, 96)
+    with torch.no_grad():
+        torch.testing.assert_close(fused(x), model(x), atol=2e-5, rtol=1e-5)
