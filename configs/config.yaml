@@ -33,6 +33,10 @@ sampling:
   num_candidates: 50   # K
   steps: 20            # H
   keep_ratio: 0.3      # ρ of the ranker (the paper: 0.6; docs/results.md, the candidate scorer)
+  refine:              # refinement passes: the flow restarted from its estimate (docs/concepts.md)
+    passes: 1          # 0: off
+    start: 0.9         # flow time t0 of a pass: x_t0 = t0·estimate + (1 − t0)·noise
+    steps: 2           # integration steps of a pass
 
 # How eval, predict and track run the networks (docs/deployment.md): torch (the reference) |
 # fused (exact, faster) | compiled (fused through torch.compile) | onnx (onnxruntime, CPU).

@@ -23,6 +23,7 @@ from rfmpose.config import fraction_setting, int_setting
 from rfmpose.categories import CATEGORIES, category_index
 from rfmpose.errors import UserError
 from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
+from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
 
 #: The bundled default model (trained by the maintainers, shipped with the package).
 DEFAULT_MODEL = Path(__file__).resolve().parent / "assets" / "default_model.ckpt"
@@ -215,13 +216,16 @@ class PoseEstimator:
         backend: How the networks run: ``torch`` (the reference), ``fused``, ``compiled`` or
             ``onnx`` (:mod:`rfmpose.inference.backends`, docs/deployment.md).
         precision: ``fp32``, or ``bf16``/``fp16`` networks (torch backends, for GPUs).
+        refine: Refinement passes after the first estimate
+            (:class:`~rfmpose.inference.refinement.Refinement`, a mapping of its fields, or None /
+            0: off; docs/concepts.md).
     """
 
     def __init__(self, model: Any, device: Any = "cpu", num_candidates: int = 50, steps: int = 20,
                  keep_ratio: float = DEFAULT_KEEP_RATIO, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
                  max_batch: int = 64, ranker: Any = DEFAULT_RANKER, aggregator: Any = DEFAULT_AGGREGATOR,
                  cloud_filter: Any = "trim", stage: str = "fm", source: str = "", evaluation: bool = False,
-                 backend: str = "torch", precision: str = "fp32") -> None:
+                 backend: str = "torch", precision: str = "fp32", refine: Any = DEFAULT_REFINE) -> None:
         from rfmpose.inference.backends import make_networks
         from rfmpose.inference.pipeline import build_component, build_ranker
 
@@ -229,6 +233,7 @@ class PoseEstimator:
                             ("max_batch", max_batch), ("seed", seed)):
             int_setting(name, value, minimum=0 if name == "seed" else 1)
         fraction_setting("keep_ratio", keep_ratio)
+        self.refine = Refinement.of(refine)
         self.device = _device(device)
         self.model = model.to(self.device)
         self.num_candidates, self.steps = int(num_candidates), int(steps)
@@ -251,7 +256,7 @@ class PoseEstimator:
                         seed: int = 0, max_batch: int = 64, ranker: Any = DEFAULT_RANKER,
                         aggregator: Any = DEFAULT_AGGREGATOR, cloud_filter: Any = "trim",
                         evaluation: bool = False, backend: str = "torch",
-                        precision: str = "fp32") -> "PoseEstimator":
+                        precision: str = "fp32", refine: Any = DEFAULT_REFINE) -> "PoseEstimator":
         """An estimator from a checkpoint of ``rfmpose fit`` (stage ``fm`` or ``ppo``).
 
         Args:
@@ -272,6 +277,7 @@ class PoseEstimator:
             evaluation: Allow rankers that read ground truth.
             backend: ``torch``, ``fused``, ``compiled`` or ``onnx`` (docs/deployment.md).
             precision: ``fp32``, ``bf16`` or ``fp16`` (torch backends).
+            refine: Refinement passes (as in the constructor).
 
         Raises:
             UserError: The bundled model is not installed, or the checkpoint is missing,
@@ -294,7 +300,7 @@ class PoseEstimator:
         return cls(model, device=dev, num_candidates=num_candidates, steps=steps, keep_ratio=keep_ratio,
                    num_points=n or info["num_points"] or DEFAULT_NUM_POINTS, seed=seed, max_batch=max_batch,
                    ranker=ranker, aggregator=aggregator, cloud_filter=cloud_filter, stage=info["stage"],
-                   source=info["path"], evaluation=evaluation, backend=backend, precision=precision)
+                   source=info["path"], evaluation=evaluation, backend=backend, precision=precision, refine=refine)
 
     # -- estimation ----------------------------------------------------------------------------
     def estimate(self, points: Any, category: str, return_candidates: bool = False) -> dict[str, Any]:
@@ -392,7 +398,7 @@ class PoseEstimator:
         return self.model.estimate(moved, self.num_candidates, self.steps, ranker=self.ranker,
                                    aggregator=self.aggregator, keep_ratio=self.keep_ratio,
                                    return_candidates=return_candidates, generator=generator,
-                                   networks=self.networks)
+                                   networks=self.networks, refine=self.refine)
 
     def _forward(self, batch: dict[str, Any], return_candidates: bool, generator: Any) -> dict[str, Any]:
         return self.estimate_samples(batch, return_candidates, generator)
@@ -400,4 +406,5 @@ class PoseEstimator:
     def __repr__(self) -> str:
         return (f"PoseEstimator(stage={self.stage!r}, source={self.source!r}, device={str(self.device)!r}, "
                 f"K={self.num_candidates}, H={self.steps}, keep_ratio={self.keep_ratio}, "
+                f"refine={self.refine.passes}, "
                 f"num_points={self.num_points}, backend={self.backend!r})")

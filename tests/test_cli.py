@@ -124,3 +124,11 @@ def test_eval_sampling_out_of_range_is_refused_before_any_output(tmp_path, capsy
     assert (run_dir / "metrics.json").read_text() == "previous\n"
     assert (run_dir / "config.yaml").read_text() == "previous: config\n"
     assert not (run_dir / "predictions.jsonl").exists()
+
+
+def test_eval_refinement_out_of_range_is_refused_before_any_output(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    code = main(["eval", "ckpt=baseline:centroid", "sampling.refine.start=1.5", f"run_dir={run_dir}"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.endswith("rfmpose eval: error: sampling.refine.start=1.5; expected a number in (0, 1)\n")
+    assert not (run_dir / "metrics.json").exists()

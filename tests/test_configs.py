@@ -119,6 +119,7 @@ def test_inference_config_defaults_are_the_apis():
 
     from rfmpose import PoseEstimator
     from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
+    from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
     from rfmpose.models.pose_model import PoseModel
     from rfmpose.tracking.module import TrackSettings
     from rfmpose.training.settings import ValidationSettings
@@ -130,7 +131,10 @@ def test_inference_config_defaults_are_the_apis():
         params = inspect.signature(fn).parameters
         assert (params["ranker"].default, params["aggregator"].default) == (DEFAULT_RANKER, DEFAULT_AGGREGATOR)
         assert params["keep_ratio"].default == DEFAULT_KEEP_RATIO
+        assert params["refine"].default == DEFAULT_REFINE
     assert TrackSettings().keep_ratio == ValidationSettings().keep_ratio == DEFAULT_KEEP_RATIO
+    assert Refinement.from_sampling(cfg.sampling) == DEFAULT_REFINE
+    assert TrackSettings().refine == ValidationSettings().refine == DEFAULT_REFINE.as_dict()
 
 
 @pytest.mark.e2e

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from rfmpose.inference import DEFAULT_KEEP_RATIO
+from rfmpose.inference.refinement import DEFAULT_REFINE
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -147,13 +148,13 @@ def clouds(b: int, n: int, device: torch.device, seed: int = 0) -> torch.Tensor:
 class Pipeline:
     """The model's ``estimate`` (encoder, sampling, ranking, aggregation) with a given runner."""
 
-    def __init__(self, model: Any, ranker: Any, aggregator: Any) -> None:
-        self.model, self.ranker, self.aggregator = model, ranker, aggregator
+    def __init__(self, model: Any, ranker: Any, aggregator: Any, refine: Any) -> None:
+        self.model, self.ranker, self.aggregator, self.refine = model, ranker, aggregator, refine
 
     def __call__(self, networks: Any, points: torch.Tensor, h: int, seed: int = 0) -> dict[str, torch.Tensor]:
         return self.model.estimate({"points": points}, K, h, ranker=self.ranker, aggregator=self.aggregator,
                                    keep_ratio=DEFAULT_KEEP_RATIO, generator=torch.Generator().manual_seed(seed),
-                                   networks=networks)
+                                   networks=networks, refine=self.refine)
 
 
 def deviations(pipe: Pipeline, runners: dict[str, Any], points: torch.Tensor) -> dict[str, tuple[float, float]]:
@@ -313,6 +314,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--seq", help="sequence folder for the tracking rows (default: the default world's scene_1; "
                                   "none: no tracking rows)")
     ap.add_argument("--track-frames", type=int, default=60, help="frames of the tracking rows (default 60)")
+    ap.add_argument("--refine", type=int, default=DEFAULT_REFINE.passes,
+                    help=f"refinement passes (default {DEFAULT_REFINE.passes}; docs/concepts.md#refinement-passes)")
     ap.add_argument("--output", help="also write the Markdown to this file")
     return ap.parse_args(argv)
 
@@ -323,9 +326,10 @@ def load_model(args: argparse.Namespace) -> tuple[Any, Any, str]:
 
     if args.untrained:
         model, n_points = build_untrained(args.stage, args.device)
-        api = PoseEstimator(model, device=args.device, num_points=n_points, stage=args.stage, source="untrained")
+        api = PoseEstimator(model, device=args.device, num_points=n_points, stage=args.stage, source="untrained",
+                            refine=args.refine)
         return model, api, f"untrained default config (stage {args.stage})"
-    api = PoseEstimator.from_checkpoint(args.ckpt, device=args.device)
+    api = PoseEstimator.from_checkpoint(args.ckpt, device=args.device, refine=args.refine)
     return api.model, api, api.source
 
 
@@ -347,13 +351,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     n_points = api.num_points
     peaks = [matmul_gflops(device, 1024 if args.quick else 2048, 4 if args.quick else 10)]
-    pipe = Pipeline(model, api.ranker, api.aggregator)
+    pipe = Pipeline(model, api.ranker, api.aggregator, api.refine)
     dev = deviations(pipe, runners, clouds(3, n_points, device, 3))
     out = ["## Inference speed per backend (`tools/bench_speed.py" + (" --quick" if args.quick else "") + "`)", "",
            "| machine | |", "|---|---|", *[f"| {k} | {v} |" for k, v in machine_rows(args.device)],
            f"| model | {source}; {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; N = {n_points} |",
            f"| timing | interleaved rounds, median over {reps} (1 object per call) and {max(2, reps // 3)} "
-           f"({batch} per call) after a warm-up; ρ = {DEFAULT_KEEP_RATIO}; ranker {type(api.ranker).__name__} |",
+           f"({batch} per call) after a warm-up; ρ = {DEFAULT_KEEP_RATIO}; ranker {type(api.ranker).__name__}; "
+           f"refinement passes {api.refine.passes} (start {api.refine.start}, {api.refine.steps} steps) |",
            f"| load average (1/5/15 min) at the start | {load_start} |", "",
            "Deviation from the torch backend (same clouds and prior draws, H = 20; largest rotation-matrix "
            "entry / translation in m): " + ", ".join(f"{k} {r:.1e} / {t:.1e}" for k, (r, t) in dev.items()), ""]

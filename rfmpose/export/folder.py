@@ -57,8 +57,10 @@ def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str
         fmt: ``onnx`` or ``torchscript``.
         shapes: ``{graph: {"inputs", "outputs"}}`` (:meth:`rfmpose.export.graphs.Graph.shapes`).
         info: What the checkpoint says of the model (``stage``, ``num_points``, ``path``).
-        sampling: ``num_candidates``, ``steps``, ``keep_ratio``.
+        sampling: ``num_candidates``, ``steps``, ``keep_ratio`` (and ``refine``, the
+            :class:`~rfmpose.inference.refinement.Refinement` fields; default: the default).
     """
+    from rfmpose.inference.refinement import Refinement
     from rfmpose import __version__
 
     pose = model.pose
@@ -89,7 +91,11 @@ def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str
                      "prior": "x_0 ~ N(0, I), shape (batch, num_candidates, dim)",
                      "time_grid": "t_h = h / steps for h = 0 .. steps - 1, passed as t of shape (1, 1)",
                      "step": STEPS.get(_integrator_name(model.spec["integrator"]),
-                                       "see the integrator's step in rfmpose.sampling.integrators")},
+                                       "see the integrator's step in rfmpose.sampling.integrators"),
+                     "refine": {**Refinement.from_sampling(sampling).as_dict(),
+                                "pass": "x_start = start * x_estimate + (1 - start) * x_0 (x_estimate: the current "
+                                        "estimate encoded as a pose vector), integrated over t_h = start + h * "
+                                        "(1 - start) / steps, then ranked and aggregated again"}},
         "critic": critic,
         "scorer": scorer,
         "cloud_filter": filter_settings(model),

@@ -31,7 +31,7 @@ _EXPECTED = "a .ckpt file written by `rfmpose fit` (or ckpt=baseline:NAME, e.g. 
 
 
 def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
-    """K, H and the inference options (ranker, aggregator, cloud filter, keep ratio) of a composed config.
+    """K, H and the inference options (ranker, aggregator, cloud filter, keep ratio, refinement) of a composed config.
 
     Raises:
         UserError: ``sampling.num_candidates`` or ``sampling.steps`` not an integer >= 1, or
@@ -50,7 +50,10 @@ def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
     h = int_setting("sampling.steps", sampling.get("steps", 20))
     if options["keep_ratio"] is not None:
         options["keep_ratio"] = fraction_setting("sampling.keep_ratio", options["keep_ratio"])
-    return k, h, {key: value for key, value in options.items() if value is not None}
+    from rfmpose.inference.refinement import Refinement
+
+    options = {key: value for key, value in options.items() if value is not None}
+    return k, h, {**options, "refine": Refinement.from_sampling(sampling)}
 
 
 def _build_baseline(name: str) -> Any:
@@ -263,8 +266,8 @@ def load_estimator(ckpt: str | Path | None, device: str = "cpu", cfg: Any = None
     Args:
         ckpt: ``baseline:NAME`` (a registered ``estimator``) or the path of a checkpoint.
         device: Device of the model.
-        cfg: The composed config: ``cfg.sampling.num_candidates`` / ``.steps`` / ``.keep_ratio``
-            set K, H and ρ; ``cfg.ranker`` and ``cfg.aggregator`` the ranker and aggregator
+        cfg: The composed config: ``cfg.sampling.num_candidates`` / ``.steps`` / ``.keep_ratio`` /
+            ``.refine`` set K, H, ρ and the refinement; ``cfg.ranker`` and ``cfg.aggregator`` the ranker and aggregator
             (ground-truth rankers are allowed: this is for ``rfmpose eval``); ``cfg.backend`` and
             ``cfg.precision`` how the networks run (:mod:`rfmpose.inference.backends`).
 

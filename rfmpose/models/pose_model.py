@@ -20,6 +20,7 @@ from torch import Tensor, nn
 
 from rfmpose.config import to_plain
 from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
+from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
 from rfmpose.inference.pipeline import build_component, build_ranker, learned_scores, rank_candidates
 from rfmpose.models import encoders as _encoders  # noqa: F401  (registers the encoders)
 from rfmpose.models.critic import Critic
@@ -177,7 +178,7 @@ class PoseModel(nn.Module):
     @torch.no_grad()
     def sample(self, points: Tensor, num_candidates: int = 50, steps: int = 20, x_init: Tensor | None = None,
                t0: float = 0.0, generator: torch.Generator | None = None, return_path: bool = False,
-               score: bool = False, networks: Any = None) -> dict[str, Tensor]:
+               score: bool = False, networks: Any = None, encoded: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
         """K pose candidates per object, integrated from the prior (or from a given pose).
 
         Args:
@@ -196,6 +197,7 @@ class PoseModel(nn.Module):
                 candidates (with a scorer); needs one of the two.
             networks: The runner of the networks (:mod:`rfmpose.models.networks`; a backend of
                 :mod:`rfmpose.inference.backends`); None: this model's modules in torch.
+            encoded: The runner's ``encode(points)`` of these clouds, when already computed.
 
         Returns:
             ``{"R": (B, K, 3, 3), "t": (B, K, 3), "x": (B, K, D), "feature": (B, F)}``, + ``"size"
@@ -208,7 +210,7 @@ class PoseModel(nn.Module):
         if score and self.critic is None and self.scorer is None:
             raise ValueError("score=True needs a model with a critic (stage=ppo) or a scorer (stage=scorer)")
         nets = TorchNetworks(self) if networks is None else networks
-        encoded = nets.encode(points)
+        encoded = nets.encode(points) if encoded is None else encoded
         feature, cond = encoded["feature"], encoded["cond"]
         steps = int(steps)
         eps = self.prior(points, num_candidates, generator)
@@ -238,8 +240,8 @@ class PoseModel(nn.Module):
     def estimate(self, batch: Mapping[str, Any], num_candidates: int = 50, steps: int = 20, ranker: Any = DEFAULT_RANKER,
                  aggregator: Any = DEFAULT_AGGREGATOR, keep_ratio: float = DEFAULT_KEEP_RATIO, x_init: Tensor | None = None, t0: float = 0.0,
                  generator: torch.Generator | None = None, return_candidates: bool = False,
-                 cloud_filter: Any = None, networks: Any = None) -> dict[str, Tensor]:
-        """Poses of a batch of object samples: K candidates, ranked, aggregated.
+                 cloud_filter: Any = None, networks: Any = None, refine: Any = DEFAULT_REFINE) -> dict[str, Tensor]:
+        """Poses of a batch of object samples: K candidates, ranked, aggregated, then refined.
 
         Args:
             batch: Object samples; ``points (B, N, 3)`` is needed (the ``oracle`` ranker also
@@ -260,6 +262,10 @@ class PoseModel(nn.Module):
                 with a scorer ``candidates_s_rot``, ``candidates_s_trans``.
             cloud_filter: Cloud filter spec or instance (None: the model's own).
             networks: The runner of the networks (see :meth:`sample`).
+            refine: Refinement passes after the first estimate, each a warm start of the flow
+                from the current estimate with K new candidates
+                (:class:`~rfmpose.inference.refinement.Refinement` or its config value; None or 0:
+                off). The candidates returned are the last pass's.
 
         Returns:
             ``{"R": (B, 3, 3), "t": (B, 3), "inlier_fraction": (B,)}`` (the fraction of points
@@ -271,18 +277,30 @@ class PoseModel(nn.Module):
         wants = getattr(rank, "uses_scores", False) or (getattr(rank, "needs_scores", False)
                                                          and not getattr(rank, "needs_ground_truth", False))
         score = (self.critic is not None or self.scorer is not None) and (wants or return_candidates)
-        c = self.sample(points, num_candidates, steps, x_init=x_init, t0=t0, generator=generator, score=score,
-                        networks=networks)
-        rot_s, trans_s, rot_w, trans_w = rank_candidates(c["R"], c["t"], rank, float(keep_ratio),
-                                                         *learned_scores(rank, c), batch, size=c.get("size"))
-        rotation, translation = agg(c["R"], c["t"], rot_w, trans_w)
+        refine = Refinement.of(refine)
+        nets = TorchNetworks(self) if networks is None else networks
+        encoded = nets.encode(points)
+        for i in range(1 + refine.passes):
+            if i > 0:
+                x_init, t0, steps = self.encode_pose(rotation, translation, points), refine.start, refine.steps
+            c = self.sample(points, num_candidates, steps, x_init=x_init, t0=t0, generator=generator, score=score,
+                            networks=nets, encoded=encoded)
+            c["scores"] = rank_candidates(c["R"], c["t"], rank, float(keep_ratio), *learned_scores(rank, c), batch,
+                                          size=c.get("size"))
+            rotation, translation = agg(c["R"], c["t"], *c["scores"][2:])
         out = {"R": rotation, "t": translation, "inlier_fraction": inliers}
         if "size" in c:
             out["size"] = c["size"]
         if return_candidates:
-            out.update({f"candidates_{key}": c[key] for key in ("R", "t", "v_rot", "v_trans", "s_rot", "s_trans")
-                        if key in c})
-            out.update(candidates_keep_rot=rot_w, candidates_keep_trans=trans_w)
-            if rot_s is not None and trans_s is not None:
-                out.update(candidates_score_rot=rot_s, candidates_score_trans=trans_s)
+            out.update(self._candidates_out(c))
+        return out
+
+    @staticmethod
+    def _candidates_out(c: Mapping[str, Any]) -> dict[str, Tensor]:
+        """The ``candidates_*`` entries of :meth:`estimate` from one pass's candidates and scores."""
+        rot_s, trans_s, rot_w, trans_w = c["scores"]
+        out = {f"candidates_{key}": c[key] for key in ("R", "t", "v_rot", "v_trans", "s_rot", "s_trans") if key in c}
+        out.update(candidates_keep_rot=rot_w, candidates_keep_trans=trans_w)
+        if rot_s is not None and trans_s is not None:
+            out.update(candidates_score_rot=rot_s, candidates_score_trans=trans_s)
         return out

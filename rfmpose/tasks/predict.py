@@ -33,6 +33,7 @@ import numpy as np
 from rfmpose.config import to_plain as _plain
 from rfmpose.errors import UserError
 from rfmpose.inference import DEFAULT_KEEP_RATIO
+from rfmpose.inference.refinement import Refinement
 
 POINT_SUFFIXES = (".npz", ".npy", ".ply")
 #: Below this share of points kept by the cloud filter, predict notes the object on stderr.
@@ -400,6 +401,7 @@ def run(cfg: Any) -> int:
         keep_ratio=keep_ratio, seed=seed, ranker=_plain(cfg.get("ranker")),
         aggregator=_plain(cfg.get("aggregator")), cloud_filter=_plain(cfg.get("cloud_filter")),
         backend=str(cfg.get("backend") or "torch"), precision=str(cfg.get("precision") or "fp32"),
+        refine=Refinement.from_sampling(sampling),
     )
     with_candidates = bool(_get(cfg, "candidates", False))
     poses = estimator.estimate_batch(clouds, categories, return_candidates=with_candidates)

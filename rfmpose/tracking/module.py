@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Dict
 
 import lightning as L
 import torch
@@ -28,6 +28,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
+from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
 from rfmpose.inference.pipeline import build_component, build_ranker
 
 #: Per-instance modes of a frame's plan.
@@ -47,6 +48,8 @@ class TrackSettings:
         detect_candidates: K of a full single-frame estimate (``init=detect``).
         detect_steps: H of a full single-frame estimate.
         keep_ratio: ρ of the ranker.
+        refine: Refinement passes of every estimate, tracked or detected
+            (:class:`~rfmpose.inference.refinement.Refinement` fields; ``sampling.refine``).
         rot_noise_deg: CAPTRA rotation perturbation: |N(0,1)|·this, random axis.
         trans_noise_cm: CAPTRA translation perturbation: N(0,1)·this, random direction.
         seed: Seed of the perturbations and the prior draws.
@@ -59,6 +62,7 @@ class TrackSettings:
     detect_candidates: int = 50
     detect_steps: int = 20
     keep_ratio: float = DEFAULT_KEEP_RATIO
+    refine: Dict[str, Any] = field(default_factory=DEFAULT_REFINE.as_dict)
     rot_noise_deg: float = 5.0
     trans_noise_cm: float = 3.0
     seed: int = 0
@@ -70,6 +74,7 @@ class TrackSettings:
             raise ValueError(f"track.start_time must be in [0, 1), got {self.start_time}")
         if int(self.num_candidates) < 1 or int(self.steps) < 1:
             raise ValueError("track.num_candidates and track.steps must be >= 1")
+        self.refine = Refinement.of(self.refine).as_dict()
 
 
 def collate_frame(frame: Any) -> dict[str, Any]:
@@ -151,7 +156,8 @@ class TrackingModule(L.LightningModule):
 
     def _estimate(self, batch: Mapping[str, Any], num_candidates: int, steps: int, **start: Any) -> tuple:
         out = self.model.estimate(batch, int(num_candidates), int(steps), ranker=self.ranker, aggregator=self.aggregator,
-                                  keep_ratio=float(self.settings.keep_ratio), generator=self.generator,
+                                  keep_ratio=float(self.settings.keep_ratio), refine=self.settings.refine,
+                                  generator=self.generator,
                                   networks=self.networks, **start)
         return out["R"], out["t"], out.get("size")
 

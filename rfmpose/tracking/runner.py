@@ -16,6 +16,7 @@ import lightning as L
 from torch.utils.data import DataLoader
 
 from rfmpose.inference import DEFAULT_RANKER
+from rfmpose.inference.refinement import Refinement
 from rfmpose.tracking.callback import TrackingCallback
 from rfmpose.tracking.module import FrameDataset, TrackingModule, TrackSettings
 
@@ -33,7 +34,8 @@ def settings_from_config(cfg: Any) -> TrackSettings:
     return TrackSettings(
         init=str(tr.init), start_time=t0, num_candidates=int(tr.num_candidates), steps=int(steps),
         detect_candidates=int(sampling.num_candidates), detect_steps=int(sampling.steps),
-        keep_ratio=float(sampling.keep_ratio), rot_noise_deg=float(tr.get("rot_noise_deg", 5.0)),
+        keep_ratio=float(sampling.keep_ratio), refine=Refinement.from_sampling(sampling).as_dict(),
+        rot_noise_deg=float(tr.get("rot_noise_deg", 5.0)),
         trans_noise_cm=float(tr.get("trans_noise_cm", 3.0)), seed=int(cfg.get("seed", 0)),
     )
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, TypeVar
 
 from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
+from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
 
 T = TypeVar("T")
 
@@ -215,6 +216,7 @@ class ValidationSettings:
         keep_ratio: ρ of the ranker.
         ranker: Ranker spec (``auto``: the critic's values when the model has one).
         aggregator: Aggregator spec.
+        refine: Refinement passes (:class:`~rfmpose.inference.refinement.Refinement` fields).
     """
 
     num_candidates: int = 50
@@ -222,6 +224,10 @@ class ValidationSettings:
     keep_ratio: float = DEFAULT_KEEP_RATIO
     ranker: Any = DEFAULT_RANKER
     aggregator: Any = DEFAULT_AGGREGATOR
+    refine: Dict[str, Any] = field(default_factory=DEFAULT_REFINE.as_dict)
+
+    def __post_init__(self) -> None:
+        self.refine = Refinement.of(self.refine).as_dict()
 
 
 def settings(cls: type[T], values: Any, section: str) -> T:

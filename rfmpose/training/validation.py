@@ -29,7 +29,7 @@ def validate_batch(module: Any, net: Any, batch: Mapping[str, Any]) -> None:
     ``module.val_accuracy``, and the size error in the logs."""
     v = module.validation
     out = net.estimate(batch, int(v.num_candidates), int(v.steps), ranker=module.val_ranker,
-                       aggregator=module.val_aggregator, keep_ratio=float(v.keep_ratio))
+                       aggregator=module.val_aggregator, keep_ratio=float(v.keep_ratio), refine=v.refine)
     module.val_accuracy.update(out, batch)
     log_size_error(module, out, batch)
 
@@ -49,10 +49,10 @@ def log_accuracy(module: Any, accuracy: Any) -> None:
 
 
 def validation_settings(cfg: Mapping[str, Any], aggregator: Any, ranker: Any = None) -> dict[str, Any]:
-    """The ``ValidationSettings`` of a plain composed config: K, H and ρ of ``sampling``, the
-    given ranker (None: the ``ranker`` group) and aggregator."""
+    """The ``ValidationSettings`` of a plain composed config: K, H, ρ and the refinement of
+    ``sampling``, the given ranker (None: the ``ranker`` group) and aggregator."""
     sampling = cfg.get("sampling") or {}
-    settings = {key: sampling[key] for key in ("num_candidates", "steps", "keep_ratio") if key in sampling}
+    settings = {key: sampling[key] for key in ("num_candidates", "steps", "keep_ratio", "refine") if key in sampling}
     return {**settings, "ranker": cfg.get("ranker", DEFAULT_RANKER) if ranker is None else ranker,
             "aggregator": aggregator}
 

@@ -145,7 +145,10 @@ def test_the_standalone_onnxruntime_snippet_gives_the_torch_poses(tmp_path, fm_c
     points = clouds(1, est.num_points, seed=4)
     points[0, :20] += torch.tensor([0.0, 0.0, 2.0])  # mask bleed onto a wall 2 m behind: trimmed
     assert est.model.observe(points)[1].item() < 1.0
-    prior = est.model.prior(points, 10, torch.Generator().manual_seed(9))
+    g = torch.Generator().manual_seed(9)  # the prior draws of the first pass, then of the refinement pass
+    passes = 1 + read_settings(out, "onnx")["sampling"]["refine"]["passes"]
+    assert passes == 2
+    prior = torch.stack([est.model.prior(points, 10, g) for _ in range(passes)])
     ref = est.model.estimate({"points": points}, 10, 6, ranker="none", aggregator="mean",
                              generator=torch.Generator().manual_seed(9))
     R, t, size = namespace["estimate"](points[0].numpy(), x=prior.numpy())

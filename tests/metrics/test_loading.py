@@ -82,6 +82,7 @@ def test_fm_checkpoint_gives_a_pose_estimator_with_the_configs_settings(tmp_path
     from rfmpose.inference import loading
     from rfmpose.inference.aggregators import MeanAggregator
     from rfmpose.inference.rankers import RandomRanker
+    from rfmpose.inference.refinement import Refinement
 
     path = _tiny_fm_checkpoint(tmp_path / "fm.ckpt")
     loads = []
@@ -92,13 +93,14 @@ def test_fm_checkpoint_gives_a_pose_estimator_with_the_configs_settings(tmp_path
         return real_load(f, *args, **kwargs)
 
     monkeypatch.setattr(loading.torch, "load", spy_load)
-    cfg = {"sampling": {"num_candidates": 7, "steps": 3, "keep_ratio": 0.5},
+    cfg = {"sampling": {"num_candidates": 7, "steps": 3, "keep_ratio": 0.5, "refine": {"start": 0.8, "steps": 4}},
            "ranker": {"name": "random"}, "aggregator": {"name": "mean"}}
     est = load_estimator(str(path), device="cpu", cfg=cfg)
     assert isinstance(est, PoseEstimator) and est.name == "fm: fm" and est.stage == "fm"
     assert loads == [(str(path), "cpu", True)]  # one read, weights only
     assert not est.model.training  # eval mode
     assert (est.num_candidates, est.steps, est.keep_ratio) == (7, 3, 0.5)
+    assert est.refine == Refinement(passes=1, start=0.8, steps=4)
     assert isinstance(est.ranker, RandomRanker) and isinstance(est.aggregator, MeanAggregator)
     calls = []
     inner = est.model.sample
@@ -110,7 +112,7 @@ def test_fm_checkpoint_gives_a_pose_estimator_with_the_configs_settings(tmp_path
     est.model.sample = spy_sample
     out = est.estimate_samples({"points": torch.randn(2, 64, 3), "frame_id": ["a", "b"]},
                                return_candidates=True)
-    assert out["R"].shape == (2, 3, 3) and out["t"].shape == (2, 3) and calls == [(7, 3)]
+    assert out["R"].shape == (2, 3, 3) and out["t"].shape == (2, 3) and calls == [(7, 3), (7, 4)]
     assert out["candidates_R"].shape == (2, 7, 3, 3)
 
 
@@ -209,6 +211,7 @@ def test_real_flow_matching_checkpoint(tmp_path):
     est = load_estimator(str(path), cfg=cfg)
     from rfmpose.inference.aggregators import MeanAggregator
     from rfmpose.inference.rankers import RandomRanker
+    from rfmpose.inference.refinement import Refinement
 
     assert est.keep_ratio == 0.5
     assert isinstance(est.ranker, RandomRanker)

@@ -48,7 +48,7 @@ class _Spy:
 
 def test_each_frame_starts_from_the_previous_estimate(fm, frames, tmp_path, monkeypatch):
     spy = _Spy(monkeypatch, fm, "sample")
-    settings = TrackSettings(start_time=0.7, **FAST)
+    settings = TrackSettings(start_time=0.7, refine={"passes": 0}, **FAST)  # one pass: one sample per frame
     cb = track_sequence(fm, frames, tmp_path, settings)
     lines = _lines(tmp_path)
     keys = list(frames[0].samples)
@@ -73,6 +73,17 @@ def test_each_frame_starts_from_the_previous_estimate(fm, frames, tmp_path, monk
     first = [r for r in lines if r["frame"] == 0]
     assert all(not r["scored"] and 0 < r["rot_err"] < 30 and r["trans_err"] < 15 for r in first)
     assert cb.states[keys[0]].last_frame == len(frames) - 1
+
+
+def test_tracked_frames_are_refined_from_their_own_estimate(fm, frames, tmp_path, monkeypatch):
+    """With the default refinement each tracked frame samples twice: from the previous estimate
+    at t0, then from this frame's estimate at the refinement's start, with its steps."""
+    from rfmpose.inference.refinement import DEFAULT_REFINE
+
+    spy = _Spy(monkeypatch, fm, "sample")
+    track_sequence(fm, frames[:3], tmp_path, TrackSettings(start_time=0.7, **FAST))
+    starts = [(kwargs["t0"], args[2]) for args, kwargs in spy.calls]
+    assert starts == [(0.7, 2), (DEFAULT_REFINE.start, DEFAULT_REFINE.steps)] * 2
 
 
 def test_gt_noise_initialisation_is_seeded(fm, frames, tmp_path):
@@ -253,8 +264,8 @@ def test_ppo_ranks_tracked_candidates_by_its_critic(fm_ckpt, frames, tmp_path, m
             ranked.append(rot is not None and trans is not None)
             return auto(rot, trans, rho, num_candidates, batch_size)
 
-    track_sequence(ppo, frames[:3], tmp_path, TrackSettings(start_time=0.5, num_candidates=4, steps=2),
-                   ranker=Ranker())
+    track_sequence(ppo, frames[:3], tmp_path, TrackSettings(start_time=0.5, num_candidates=4, steps=2,
+                                                            refine={"passes": 0}), ranker=Ranker())
     b = len(frames[0].samples)
     # Two tracked frames, each: critic at s_{H'-1} on the B·K states, t = 1 - (1 - t0)/H', with
     # each state's view of its object's points.

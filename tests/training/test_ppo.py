@@ -343,10 +343,10 @@ def test_value_guided_estimate_and_candidates(tmp_path):
     def gen():
         return torch.Generator().manual_seed(2)
 
-    out = ppo.net.estimate(batch, num_candidates=6, steps=3, return_candidates=True, generator=gen())
+    out = ppo.net.estimate(batch, num_candidates=6, steps=3, return_candidates=True, generator=gen(), refine=0)
     assert out["R"].shape == (3, 3, 3) and out["t"].shape == (3, 3)
     assert out["candidates_v_rot"].shape == (3, 6) and out["candidates_R"].shape == (3, 6, 3, 3)
-    # the candidates' values are the critic's at s_{H-1}, as sample(score=True) returns them
+    # the candidates' values are the critic's at s_{H-1}, as sample(score=True) returns them (one pass)
     scored = ppo.net.sample(batch["points"], 6, 3, score=True, generator=gen())
     assert torch.equal(out["candidates_v_rot"], scored["v_rot"]) and torch.equal(out["candidates_R"], scored["R"])
     for ranker in ("value", "none", "random", "oracle", "auto"):
