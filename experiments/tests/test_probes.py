@@ -87,3 +87,27 @@ def test_scorer_probe_trains_and_ranks(tiny_world, probe, net):
     table = results["strength 0"]
     assert set(table) == {"box_fit+mode", "scorer 0.2+mode", "scorer 0.2+markley", "box 0.6 → scorer 0.2+mode"}
     assert all(len(row) == 2 * 6 + 2 for row in table.values())
+
+
+def test_scorer_inputs_probe_caches_fits_and_ranks(tmp_path, tiny_world, probe):
+    """The candidate cache on the tiny world, two variants over two seeds (saved, then loaded
+    again), the ensemble row and the diagnostic rows."""
+    args = ["--cache", str(tmp_path / "cache.pt"), "--passes", "1", "--train-root", str(tiny_world),
+            "--val-root", str(tiny_world), "--variants", "base,normals_offset", "--seeds", "0,1", "--steps", "6",
+            "--save-dir", str(tmp_path / "nets"), "--ensemble", "--diagnose"]
+    results = probe("scorer_inputs").main(args)
+    assert set(results) == {(v, s) for v in ("base", "normals_offset") for s in (0, 1, "ensemble")}
+    clean, noisy = results[("base", 0)]
+    assert len(clean) == len(noisy) >= 2 and all(0 <= x <= 100 for x in clean)
+    assert len(list((tmp_path / "nets").iterdir())) == 4
+    assert probe("scorer_inputs").main(args) == results  # the cache and the nets, loaded
+
+
+def test_second_pass_probe_scores_every_pass(tiny_world, probe):
+    from rfmpose.api import DEFAULT_MODEL
+
+    results = probe("second_pass").main(["--ckpt", str(DEFAULT_MODEL), "--root", str(tiny_world), "--seeds", "0",
+                                         "--strengths", "0"])
+    table = results[(0.0, 0)]
+    assert set(table) == set(probe("second_pass").PASSES)
+    assert len({len(row) for row in table.values()}) == 1
