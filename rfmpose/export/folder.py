@@ -60,8 +60,8 @@ def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str
         sampling: ``num_candidates``, ``steps``, ``keep_ratio`` (and ``refine``, the
             :class:`~rfmpose.inference.refinement.Refinement` fields; default: the default).
     """
-    from rfmpose.inference.refinement import Refinement
     from rfmpose import __version__
+    from rfmpose.inference.refinement import Refinement
 
     pose = model.pose
     critic = None
