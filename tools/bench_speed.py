@@ -19,10 +19,12 @@ machine falls on all of them alike: read the ratios. The run prints:
 3. for H = 5, 10, 20 and K = 50: ms/object and objects/s at one object per call (median, p90) and
    at ``--batch`` objects per call, and the speed-up over the torch backend, for the model's
    pipeline (encoder, sampling, ranking and aggregation);
-4. the :class:`rfmpose.PoseEstimator` call end to end (validation, resampling of a 2000-point cloud);
-5. with ``--seq`` (default: the default world's ``seq/scene_1`` when it exists), tracking FPS
+4. per backend, at ``--batch`` objects per call: the encoder alone, and the pipeline with the
+   refinement passes against without them (``Refinement(passes=0)``), interleaved;
+5. the :class:`rfmpose.PoseEstimator` call end to end (validation, resampling of a 2000-point cloud);
+6. with ``--seq`` (default: the default world's ``seq/scene_1`` when it exists), tracking FPS
    end to end over ``--track-frames`` frames, data loading included;
-6. each backend's matmul FLOPs per object (``torch.utils.flop_counter``; the onnx graphs compute
+7. each backend's matmul FLOPs per object (``torch.utils.flop_counter``; the onnx graphs compute
    what ``fused`` does) and its achieved GFLOP/s against a 2048×2048 fp32 matmul measured in the
    same run (before and after the timings).
 """
@@ -42,7 +44,7 @@ import numpy as np
 import torch
 
 from rfmpose.inference import DEFAULT_KEEP_RATIO
-from rfmpose.inference.refinement import DEFAULT_REFINE
+from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -210,6 +212,27 @@ def latency_section(pipe: Pipeline, runners: dict[str, Any], n_points: int, batc
     return lines + [""], per_object
 
 
+def components_section(model: Any, runners: dict[str, Any], api: Any, n_points: int, batch: int, reps: int,
+                       device: torch.device) -> list[str]:
+    """Two parts of the batched pipeline per backend, interleaved: the encoder alone, and the
+    pipeline with the refinement passes against without them (H = 20)."""
+    many = clouds(batch, n_points, device, 2)
+    rounds = max(4, reps // 2)  # four pipelines per backend pair: more rounds than the H table's
+    encode = interleaved({k: (lambda n=n: n.encode(many)) for k, n in runners.items()}, rounds, device)
+    with_pass = Pipeline(model, api.ranker, api.aggregator, api.refine)
+    without = Pipeline(model, api.ranker, api.aggregator, Refinement(passes=0))
+    fns = {f"{k} {name}": (lambda n=n, p=p: p(n, many, 20)) for k, n in runners.items()
+           for name, p in (("with", with_pass), ("without", without))}
+    timed = interleaved(fns, rounds, device)
+    lines = [f"### Parts of the pipeline ({batch} per call, K = {K}, H = 20)", "",
+             f"| backend | `encode` ms/object (encoder, size head) | objects/s with {api.refine.passes} refinement pass(es) | "
+             "objects/s without | time ratio |", "|---|---|---|---|---|"]
+    for k in runners:
+        e, w, wo = (statistics.median(x) for x in (encode[k], timed[f"{k} with"], timed[f"{k} without"]))
+        lines.append(f"| {k} | {1e3 * e / batch:.2f} | {batch / w:.1f} | {batch / wo:.1f} | {w / wo:.2f} |")
+    return lines + [""]
+
+
 def api_section(model: Any, runners: dict[str, Any], api: Any, batch: int, reps: int,
                 device: torch.device) -> list[str]:
     """``PoseEstimator.estimate`` and ``estimate_batch`` per backend, end to end."""
@@ -367,7 +390,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"bench_speed: {label} deviates from torch by {max(r, t):.2g}; not timed", file=sys.stderr)
             del runners[label]
     lines, per_object = latency_section(pipe, runners, n_points, batch, reps, device)
-    out += lines + api_section(model, runners, api, batch, reps, device)
+    out += lines + components_section(model, runners, api, n_points, batch, reps, device)
+    out += api_section(model, runners, api, batch, reps, device)
     seq = Path(args.seq) if args.seq else Path("data_cache/synth/default/seq/scene_1")
     if seq.is_dir():
         out += tracking_section(model, runners, seq, 10 if args.quick else args.track_frames, n_points)
