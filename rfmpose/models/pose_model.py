@@ -285,20 +285,21 @@ class PoseModel(nn.Module):
                 x_init, t0, steps = self.encode_pose(rotation, translation, points), refine.start, refine.steps
             c = self.sample(points, num_candidates, steps, x_init=x_init, t0=t0, generator=generator, score=score,
                             networks=nets, encoded=encoded)
-            c["scores"] = rank_candidates(c["R"], c["t"], rank, float(keep_ratio), *learned_scores(rank, c), batch,
-                                          size=c.get("size"))
-            rotation, translation = agg(c["R"], c["t"], *c["scores"][2:])
+            ranked = rank_candidates(c["R"], c["t"], rank, float(keep_ratio), *learned_scores(rank, c), batch,
+                                     size=c.get("size"))
+            rotation, translation = agg(c["R"], c["t"], *ranked[2:])
         out = {"R": rotation, "t": translation, "inlier_fraction": inliers}
         if "size" in c:
             out["size"] = c["size"]
         if return_candidates:
-            out.update(self._candidates_out(c))
+            out.update(self._candidates_out(c, ranked))
         return out
 
     @staticmethod
-    def _candidates_out(c: Mapping[str, Any]) -> dict[str, Tensor]:
-        """The ``candidates_*`` entries of :meth:`estimate` from one pass's candidates and scores."""
-        rot_s, trans_s, rot_w, trans_w = c["scores"]
+    def _candidates_out(c: Mapping[str, Any], ranked: tuple) -> dict[str, Tensor]:
+        """The ``candidates_*`` entries of :meth:`estimate` from one pass's candidates and
+        :func:`~rfmpose.inference.pipeline.rank_candidates` output."""
+        rot_s, trans_s, rot_w, trans_w = ranked
         out = {f"candidates_{key}": c[key] for key in ("R", "t", "v_rot", "v_trans", "s_rot", "s_trans") if key in c}
         out.update(candidates_keep_rot=rot_w, candidates_keep_trans=trans_w)
         if rot_s is not None and trans_s is not None:
