@@ -22,7 +22,8 @@ import torch
 from rfmpose.config import to_plain
 from rfmpose.errors import UserError
 from rfmpose.inference import DEFAULT_AGGREGATOR
-from rfmpose.inference.pipeline import build_component, build_ranker, candidate_errors
+from rfmpose.inference.pipeline import build_component, build_ranker, candidate_errors, rank_candidates
+from rfmpose.inference.refinement import Refinement
 from rfmpose.models.pose_model import PoseModel
 from rfmpose.models.scorer import listwise_loss
 from rfmpose.training.settings import ScorerSettings, ValidationSettings, as_dict, settings
@@ -119,21 +120,40 @@ class ScorerModule(L.LightningModule):
 
     def scorer_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The loss of one batch of objects and its statistics (also usable without a Trainer):
-        the true errors of the top-scored candidate and of the average candidate."""
+        the true errors of the top-scored candidate and of the average candidate (``refined_*``:
+        of the refinement passes' candidates, with ``scorer.fit_refinement``)."""
         s = self.settings
         points = self.net.observe(torch.as_tensor(batch["points"]).to(self.net.device))[0]
-        with torch.no_grad():
-            c = self.net.sample(points, int(s.train_candidates), int(s.steps))
-            rot_err, trans_err = candidate_errors(c["R"], c["t"], batch)
-        scores = self.net.candidate_scores(points, c["R"], c["t"], c["size"])
-        loss = (listwise_loss(scores[..., 0], rot_err, s.tau_rot_deg)
-                + listwise_loss(scores[..., 1], trans_err, s.tau_trans_cm))
-        with torch.no_grad():
-            top = scores.detach().argmax(1, keepdim=True)
-            stats = {"top_rot_err_deg": rot_err.gather(1, top[..., 0]).mean(), "mean_rot_err_deg": rot_err.mean(),
-                     "top_trans_err_cm": trans_err.gather(1, top[..., 1]).mean(),
-                     "mean_trans_err_cm": trans_err.mean()}
+        refine = Refinement.of(self.validation.refine if s.fit_refinement else None)
+        k, x_init, t0, steps = int(s.train_candidates), None, 0.0, int(s.steps)
+        loss, stats = 0.0, {}
+        for i in range(1 + refine.passes):
+            with torch.no_grad():
+                if i > 0:
+                    x_init, t0, steps = self._estimate_from(c, scores.detach(), batch, points), refine.start, refine.steps
+                c = self.net.sample(points, k, steps, x_init=x_init, t0=t0)
+                rot_err, trans_err = candidate_errors(c["R"], c["t"], batch)
+            scores = self.net.candidate_scores(points, c["R"], c["t"], c["size"])
+            loss = loss + (listwise_loss(scores[..., 0], rot_err, s.tau_rot_deg)
+                           + listwise_loss(scores[..., 1], trans_err, s.tau_trans_cm))
+            with torch.no_grad():
+                top = scores.detach().argmax(1, keepdim=True)
+                prefix = "" if i == 0 else "refined_"
+                stats.update({f"{prefix}top_rot_err_deg": rot_err.gather(1, top[..., 0]).mean(),
+                              f"{prefix}mean_rot_err_deg": rot_err.mean(),
+                              f"{prefix}top_trans_err_cm": trans_err.gather(1, top[..., 1]).mean(),
+                              f"{prefix}mean_trans_err_cm": trans_err.mean()})
         return loss, stats
+
+    def _estimate_from(self, candidates: Mapping[str, torch.Tensor], scores: torch.Tensor,
+                       batch: Mapping[str, Any], points: torch.Tensor) -> torch.Tensor:
+        """The pose vectors of the estimates that the validation ranker and aggregator make of
+        ``candidates`` scored ``scores (B, K, 2)``: where a refinement pass starts."""
+        c = candidates
+        ranked = rank_candidates(c["R"], c["t"], self.val_ranker, float(self.validation.keep_ratio),
+                                 scores[..., 0], scores[..., 1], {**batch, "points": points}, size=c["size"])
+        rotation, translation = self.val_aggregator(c["R"], c["t"], *ranked[2:])
+        return self.net.encode_pose(rotation, translation, points)
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
         """One step of the listwise loss; logs it with the top and mean candidate errors."""

@@ -186,6 +186,10 @@ class ScorerSettings:
         warmup_steps: Linear warm-up steps, then a cosine decay to 0 at the last step.
         tau_rot_deg: τ of the rotation target ``softmax(−error / τ)`` (degrees).
         tau_trans_cm: τ of the translation target (cm).
+        fit_refinement: Also fit the scorer to the candidates of the refinement passes
+            (``sampling.refine``): each step, the first pass's estimate (ranked by the scorer
+            being fitted, without gradients) starts the warm-started pass that inference runs,
+            and its candidates add their own listwise loss.
     """
 
     network: Dict[str, Any] = field(default_factory=lambda: {"name": "frame_pointnet"})
@@ -196,6 +200,7 @@ class ScorerSettings:
     warmup_steps: int = 60
     tau_rot_deg: float = 5.0
     tau_trans_cm: float = 1.0
+    fit_refinement: bool = False
 
     def __post_init__(self) -> None:
         _at_least("scorer.train_candidates", self.train_candidates, 2)

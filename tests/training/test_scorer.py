@@ -59,6 +59,46 @@ def test_the_scorer_learns_the_order_of_its_candidates(tmp_path):
             assert torch.equal(value, frozen[key]), key
 
 
+def test_fit_refinement_also_fits_the_candidates_of_the_refinement_pass(tmp_path):
+    """With ``fit_refinement`` each step runs the first pass, then the inference's refinement
+    pass from the estimate that pass gives, and adds the loss of its candidates."""
+    path = str(_tiny_fm(tmp_path))
+    refine = {"passes": 1, "start": 0.9, "steps": 3}
+    plain = ScorerModule.from_checkpoint(path, validation={"refine": refine}, network=TINY_SCORER,
+                                         train_candidates=8, steps=2)
+    fitted = ScorerModule.from_checkpoint(path, validation={"refine": refine}, network=TINY_SCORER,
+                                          train_candidates=8, steps=2, fit_refinement=True)
+    fitted.net.scorer.load_state_dict(plain.net.scorer.state_dict())
+    calls = []
+    sample = fitted.net.sample
+
+    def recorded(points, k, steps, **kwargs):
+        out = sample(points, k, steps, **kwargs)
+        calls.append((steps, kwargs["t0"], kwargs["x_init"], out))
+        return out
+
+    fitted.net.sample = recorded
+    batch = fake_object_batch(6, 64, seed=1)
+    torch.manual_seed(3)
+    loss_plain, stats_plain = plain.scorer_loss(batch)
+    torch.manual_seed(3)
+    loss, stats = fitted.scorer_loss(batch)
+    assert [(steps, t0) for steps, t0, _, _ in calls] == [(2, 0.0), (3, 0.9)]
+    first = calls[0][3]
+    with torch.no_grad():
+        scores = fitted.net.candidate_scores(torch.as_tensor(batch["points"]),
+                                             first["R"], first["t"], first["size"])
+        expected = fitted._estimate_from(first, scores, batch, torch.as_tensor(batch["points"]))
+    torch.testing.assert_close(calls[1][2], expected)
+    assert torch.equal(stats["top_rot_err_deg"], stats_plain["top_rot_err_deg"])
+    assert float(loss) > float(loss_plain) and "refined_top_trans_err_cm" in stats
+    # started near one pose, the refined candidates are closer to each other than the first pass's
+    spread = [float(c[3]["t"].std(1).mean()) for c in calls]
+    assert spread[1] < 0.5 * spread[0]
+    loss.backward()
+    assert all(p.grad is not None for p in fitted.net.scorer.parameters())
+
+
 def _compose(tmp_path, init_from, *overrides):
     from rfmpose.cli import compose_config
 
