@@ -14,5 +14,5 @@ stage:
 scorer:
   steps: ${sampling.steps}   # H of the candidates: the H of inference
 trainer:
-  max_epochs: 14             # 1,176 steps on the default world (~15 min on 2 CPU cores)
+  max_epochs: 14             # 1,176 steps on the default world (~30 min on 2 CPU cores)
   check_val_every_n_epoch: 2

@@ -200,7 +200,7 @@ class ScorerSettings:
     warmup_steps: int = 60
     tau_rot_deg: float = 5.0
     tau_trans_cm: float = 1.0
-    fit_refinement: bool = False
+    fit_refinement: bool = True
 
     def __post_init__(self) -> None:
         _at_least("scorer.train_candidates", self.train_candidates, 2)

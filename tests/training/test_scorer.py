@@ -65,7 +65,7 @@ def test_fit_refinement_also_fits_the_candidates_of_the_refinement_pass(tmp_path
     path = str(_tiny_fm(tmp_path))
     refine = {"passes": 1, "start": 0.9, "steps": 3}
     plain = ScorerModule.from_checkpoint(path, validation={"refine": refine}, network=TINY_SCORER,
-                                         train_candidates=8, steps=2)
+                                         train_candidates=8, steps=2, fit_refinement=False)
     fitted = ScorerModule.from_checkpoint(path, validation={"refine": refine}, network=TINY_SCORER,
                                           train_candidates=8, steps=2, fit_refinement=True)
     fitted.net.scorer.load_state_dict(plain.net.scorer.state_dict())
