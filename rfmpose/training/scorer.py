@@ -22,7 +22,7 @@ import torch
 from rfmpose.config import to_plain
 from rfmpose.errors import UserError
 from rfmpose.inference import DEFAULT_AGGREGATOR
-from rfmpose.inference.pipeline import build_component, build_ranker, candidate_errors, rank_candidates
+from rfmpose.inference.pipeline import build_component, build_ranker, candidate_errors, rank_and_aggregate
 from rfmpose.inference.refinement import Refinement
 from rfmpose.models.pose_model import PoseModel
 from rfmpose.models.scorer import listwise_loss
@@ -150,9 +150,9 @@ class ScorerModule(L.LightningModule):
         """The pose vectors of the estimates that the validation ranker and aggregator make of
         ``candidates`` scored ``scores (B, K, 2)``: where a refinement pass starts."""
         c = candidates
-        ranked = rank_candidates(c["R"], c["t"], self.val_ranker, float(self.validation.keep_ratio),
-                                 scores[..., 0], scores[..., 1], {**batch, "points": points}, size=c["size"])
-        rotation, translation = self.val_aggregator(c["R"], c["t"], *ranked[2:])
+        rotation, translation = rank_and_aggregate(c["R"], c["t"], self.val_ranker, self.val_aggregator,
+                                                   float(self.validation.keep_ratio), scores[..., 0], scores[..., 1],
+                                                   {**batch, "points": points}, size=c["size"])
         return self.net.encode_pose(rotation, translation, points)
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
