@@ -42,4 +42,5 @@ world:
   color: false           # also write shaded NNNN_color.png files
   noise: true
   seen_test_scenes: 0    # scenes of a test_seen split: new scenes of the training shapes (0: none)
+  families: classic      # shape families: classic (the default world), train, heldout, all (docs/data.md)
   overwrite: false

@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rfmpose.data.meshes import Mesh, box, cylinder, merge
+from rfmpose.data.meshes import Mesh
+from rfmpose.data.primitives import box, cylinder, merge
 from rfmpose.data.camera import REAL_INTRINSICS, Intrinsics
 
 BACKGROUND = 255

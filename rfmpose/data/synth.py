@@ -31,6 +31,7 @@ import numpy as np
 
 from rfmpose.categories import CATEGORIES, HANDLE_CATEGORY
 from rfmpose.data.meshes import Mesh, make_shape_set
+from rfmpose.data.shapes import check_selection
 from rfmpose.data.camera import REAL_INTRINSICS
 from rfmpose.data.render import (
     CATEGORY_COLORS, Scene, SceneObject, distractor_mesh, hemisphere_eye, look_at,
@@ -177,7 +178,7 @@ def _target_folder(root: str | Path, overwrite: bool) -> Path:
 
 def _world_params(train_scenes, test_scenes, seq_count, seq_frames, objects_per_scene, seed,
                   frames_per_scene, test_frames_per_scene, train_shapes, test_shapes, distractors,
-                  color, noise, seen_test_scenes) -> dict[str, Any]:
+                  color, noise, seen_test_scenes, families="classic") -> dict[str, Any]:
     """The checked generator parameters, as ``world.json`` records them."""
     for name, val in (("train_scenes", train_scenes), ("test_scenes", test_scenes),
                       ("seq_count", seq_count), ("train_shapes", train_shapes),
@@ -198,6 +199,8 @@ def _world_params(train_scenes, test_scenes, seq_count, seq_frames, objects_per_
                   noise=bool(noise))
     if seen_test_scenes:  # only then, so that worlds without the split keep their world.json
         params["seen_test_scenes"] = int(seen_test_scenes)
+    if check_selection(str(families)) != "classic":  # likewise: classic worlds keep theirs
+        params["families"] = str(families)
     return params
 
 
@@ -258,7 +261,7 @@ def _world_info(params: dict[str, Any], jobs: list[tuple[str, int, int]], counts
         "frames": {s: sum(j[2] for j in jobs if j[0] == s) for s in SPLIT_KEYS if s in counts},
         "labelled_instances": counts,
         "shapes": {name: {"category": m.category, "split": split, "scale": m.scale,
-                          "nocs_size": m.nocs_size.tolist(), "params": m.params}
+                          "nocs_size": m.nocs_size.tolist(), "params": m.params, "family": m.family}
                    for split, ss in shapes.items() for name, m in ss.items()},
     }
 
@@ -312,6 +315,7 @@ def generate_world(
     color: bool = False,
     noise: bool = True,
     seen_test_scenes: int = 0,
+    families: str = "classic",
     overwrite: bool = False,
     progress: bool = True,
 ) -> Path:
@@ -334,15 +338,17 @@ def generate_world(
         noise: Apply the depth sensor model.
         seen_test_scenes: Scene folders in the ``test_seen`` split (new scenes of the train
             shapes, ``test_frames_per_scene`` views each; 0: no such split).
+        families: Which shape families both splits draw from (``classic``, ``train``,
+            ``heldout`` or ``all``; :mod:`rfmpose.data.shapes`).
         overwrite: Replace an existing world.
         progress: Report progress (a bar on a terminal, one-line reports otherwise).
     """
     root = _target_folder(root, overwrite)
     params = _world_params(train_scenes, test_scenes, seq_count, seq_frames, objects_per_scene, seed,
                            frames_per_scene, test_frames_per_scene, train_shapes, test_shapes,
-                           distractors, color, noise, seen_test_scenes)
-    shapes = {"train": make_shape_set(seed, "train", train_shapes),
-              "test": make_shape_set(seed, "test", test_shapes)}
+                           distractors, color, noise, seen_test_scenes, families)
+    shapes = {"train": make_shape_set(seed, "train", train_shapes, families),
+              "test": make_shape_set(seed, "test", test_shapes, families)}
     jobs = _world_jobs(train_scenes, test_scenes, seq_count, seq_frames, frames_per_scene,
                        test_frames_per_scene, seen_test_scenes)
     tmp = _partial_folder(root)

@@ -1,0 +1,87 @@
+"""Shape families: parameterised generators of real product styles, per NOCS category.
+
+Each category has the ``classic`` family (the shapes of the default world) and styles of real
+products (DSLR and compact cameras, barrel mugs, wedge laptops, ...). Some families are
+*held out*: no training world draws them, so a world of them measures how a model generalises to
+styles it has never seen (docs/data.md, "Shape families"). A world picks its families with one
+of the :data:`SELECTIONS`:
+
+- ``classic``: the classic family only (the default world);
+- ``train``: the classic family and every family that is not held out;
+- ``heldout``: the held-out families only;
+- ``all``: every family.
+
+Every generator takes a numpy Generator and returns ``(parts, part_ids, params)``; the mesh is
+centred on its bounding box afterwards (:func:`rfmpose.data.meshes.make_mesh`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+from rfmpose.data.shapes import cameras, classic, laptops, mugs, vessels
+from rfmpose.errors import UserError
+
+SELECTIONS = ("classic", "train", "heldout", "all")
+
+
+@dataclass(frozen=True)
+class Family:
+    """One style of a category.
+
+    Attributes:
+        name: Unique within its category.
+        build: ``rng -> (parts, part_ids, params)``.
+        heldout: Never drawn by a ``train`` world.
+    """
+
+    name: str
+    build: Callable
+    heldout: bool = False
+
+    @property
+    def description(self) -> str:
+        """The first line of the generator's docstring."""
+        return (self.build.__doc__ or "").strip().splitlines()[0]
+
+
+def _families(*families: Family) -> dict[str, Family]:
+    return {f.name: f for f in families}
+
+
+#: Category → family name → :class:`Family`.
+FAMILIES: dict[str, dict[str, Family]] = {
+    "bottle": _families(Family("classic", classic.classic_bottle), Family("wine", vessels.wine_bottle),
+                        Family("beer", vessels.beer_bottle), Family("jug", vessels.jug_bottle),
+                        Family("pump", vessels.pump_bottle, heldout=True)),
+    "bowl": _families(Family("classic", classic.classic_bowl), Family("salad", vessels.salad_bowl),
+                      Family("footed", vessels.footed_bowl), Family("rimmed", vessels.rimmed_bowl, heldout=True)),
+    "camera": _families(Family("classic", classic.classic_camera), Family("dslr", cameras.dslr_camera),
+                        Family("compact", cameras.compact_camera),
+                        Family("mirrorless", cameras.mirrorless_camera, heldout=True),
+                        Family("action", cameras.action_camera, heldout=True)),
+    "can": _families(Family("classic", classic.classic_can), Family("drink", vessels.drink_can),
+                     Family("tin", vessels.food_tin), Family("ribbed", vessels.ribbed_tin, heldout=True)),
+    "laptop": _families(Family("classic", classic.classic_laptop), Family("thin", laptops.thin_laptop),
+                        Family("thick", laptops.thick_laptop), Family("wedge", laptops.wedge_laptop, heldout=True)),
+    "mug": _families(Family("classic", classic.classic_mug), Family("straight", mugs.straight_mug),
+                     Family("tapered", mugs.tapered_mug), Family("barrel", mugs.barrel_mug, heldout=True),
+                     Family("conical", mugs.conical_mug, heldout=True)),
+}
+
+
+def check_selection(selection: str) -> str:
+    """``selection`` if it is one of :data:`SELECTIONS`, else a one-line error."""
+    if selection not in SELECTIONS:
+        raise UserError(f"world families={selection!r}; expected one of {', '.join(SELECTIONS)}")
+    return selection
+
+
+def family_names(category: str, selection: str) -> list[str]:
+    """The families of ``category`` that ``selection`` draws, in a fixed order."""
+    fams = FAMILIES[category]
+    check_selection(selection)
+    if selection == "classic":
+        return ["classic"]
+    return [n for n, f in fams.items() if selection == "all" or f.heldout == (selection == "heldout")]
