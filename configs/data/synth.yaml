@@ -42,5 +42,8 @@ world:
   color: false           # also write shaded NNNN_color.png files
   noise: true
   seen_test_scenes: 0    # scenes of a test_seen split: new scenes of the training shapes (0: none)
-  families: classic      # shape families: classic (the default world), train, heldout, all (docs/data.md)
+  families: classic      # shape families: classic (the default world), train, heldout, all, none (docs/data.md)
+  meshes: null           # a folder of your own meshes, one subfolder per category (docs/data.md)
+  mesh_units: m          # their unit: m, cm or mm
+  mesh_splits: both      # the splits they join: both, train or test
   overwrite: false

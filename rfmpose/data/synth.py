@@ -32,6 +32,7 @@ import numpy as np
 from rfmpose.categories import CATEGORIES, HANDLE_CATEGORY
 from rfmpose.data.meshes import Mesh, make_shape_set
 from rfmpose.data.shapes import check_selection
+from rfmpose.data.user_meshes import load_user_meshes
 from rfmpose.data.camera import REAL_INTRINSICS
 from rfmpose.data.render import (
     CATEGORY_COLORS, Scene, SceneObject, distractor_mesh, hemisphere_eye, look_at,
@@ -41,6 +42,8 @@ from rfmpose.errors import UserError
 
 WORLD_VERSION = 1
 SPLIT_KEYS = {"train": 0, "test": 1, "seq": 2, "test_seen": 3}
+#: ``data.world.mesh_splits`` → the shape splits the user's meshes join.
+MESH_SPLITS = {"both": ("train", "test"), "train": ("train",), "test": ("test",)}
 
 
 def _range(x: Any) -> tuple[float, float]:
@@ -62,11 +65,12 @@ def build_scene(
     by_cat: dict[str, list[str]] = {c: [] for c in CATEGORIES}
     for name, m in shapes.items():
         by_cat[m.category].append(name)
+    present = [c for c in CATEGORIES if by_cat[c]]  # all six, unless a world of the user's meshes
     lo, hi = objects_per_scene
     n = int(rng.integers(lo, hi + 1))
-    cats = list(rng.permutation(len(CATEGORIES))[: min(n, len(CATEGORIES))])
-    cats += list(rng.integers(0, len(CATEGORIES), max(0, n - len(CATEGORIES))))
-    chosen = [shapes[by_cat[CATEGORIES[c]][rng.integers(len(by_cat[CATEGORIES[c]]))]] for c in cats]
+    cats = list(rng.permutation(len(present))[: min(n, len(present))])
+    cats += list(rng.integers(0, len(present), max(0, n - len(present))))
+    chosen = [shapes[by_cat[present[c]][rng.integers(len(by_cat[present[c]]))]] for c in cats]
     nd = int(rng.integers(distractors[0], distractors[1] + 1))
     extra = [distractor_mesh(rng) for _ in range(nd)]
     placed = place_on_table(chosen + extra, rng, radius)
@@ -178,15 +182,14 @@ def _target_folder(root: str | Path, overwrite: bool) -> Path:
 
 def _world_params(train_scenes, test_scenes, seq_count, seq_frames, objects_per_scene, seed,
                   frames_per_scene, test_frames_per_scene, train_shapes, test_shapes, distractors,
-                  color, noise, seen_test_scenes, families="classic") -> dict[str, Any]:
+                  color, noise, seen_test_scenes, families="classic", meshes=None, mesh_units="m",
+                  mesh_splits="both") -> dict[str, Any]:
     """The checked generator parameters, as ``world.json`` records them."""
     for name, val in (("train_scenes", train_scenes), ("test_scenes", test_scenes),
                       ("seq_count", seq_count), ("train_shapes", train_shapes),
                       ("test_shapes", test_shapes), ("seen_test_scenes", seen_test_scenes)):
         if int(val) < 0:
             raise UserError(f"world parameter {name}={val}; expected a non-negative integer")
-    if ((train_scenes or seen_test_scenes) and train_shapes < 1) or ((test_scenes or seq_count) and test_shapes < 1):
-        raise UserError("world needs at least one shape per category for each split it renders")
     opr = tuple(int(x) for x in _range(objects_per_scene))
     dr = tuple(int(x) for x in _range(distractors))
     if opr[0] < 1 or opr[1] < opr[0]:
@@ -201,7 +204,35 @@ def _world_params(train_scenes, test_scenes, seq_count, seq_frames, objects_per_
         params["seen_test_scenes"] = int(seen_test_scenes)
     if check_selection(str(families)) != "classic":  # likewise: classic worlds keep theirs
         params["families"] = str(families)
+    if meshes:
+        if mesh_splits not in MESH_SPLITS:
+            raise UserError(f"data.world.mesh_splits={mesh_splits!r}; expected one of {', '.join(MESH_SPLITS)}")
+        params.update(meshes=str(meshes), mesh_units=str(mesh_units), mesh_splits=str(mesh_splits))
+    elif families == "none":
+        raise UserError("data.world.families=none draws no procedural shapes; give your own with "
+                        "data.world.meshes=DIR, or choose classic, train, heldout or all")
     return params
+
+
+def _world_shapes(params: dict[str, Any]) -> dict[str, dict[str, Mesh]]:
+    """The shapes of each split: the procedural families' and the user's meshes; a one-line
+    error when a split that renders scenes would have none."""
+    families = params.get("families", "classic")
+    shapes = {"train": {}, "test": {}}
+    if families != "none":
+        shapes = {"train": make_shape_set(params["seed"], "train", params["train_shapes"], families),
+                  "test": make_shape_set(params["seed"], "test", params["test_shapes"], families)}
+    if params.get("meshes"):
+        splits = MESH_SPLITS[params["mesh_splits"]]
+        for split, user in load_user_meshes(params["meshes"], params["mesh_units"], splits).items():
+            shapes[split].update(user)
+    needs = {"train": params["train_scenes"] or params.get("seen_test_scenes", 0),
+             "test": params["test_scenes"] or params["seq_count"]}
+    for split, needed in needs.items():
+        if needed and not shapes[split]:
+            raise UserError(f"world has no {split} shapes for the {split} scenes it renders; raise "
+                            f"data.world.{split}_shapes or add your meshes to that split (data.world.mesh_splits)")
+    return shapes
 
 
 def _world_jobs(train_scenes, test_scenes, seq_count, seq_frames, frames_per_scene,
@@ -316,6 +347,9 @@ def generate_world(
     noise: bool = True,
     seen_test_scenes: int = 0,
     families: str = "classic",
+    meshes: str | Path | None = None,
+    mesh_units: str = "m",
+    mesh_splits: str = "both",
     overwrite: bool = False,
     progress: bool = True,
 ) -> Path:
@@ -339,16 +373,21 @@ def generate_world(
         seen_test_scenes: Scene folders in the ``test_seen`` split (new scenes of the train
             shapes, ``test_frames_per_scene`` views each; 0: no such split).
         families: Which shape families both splits draw from (``classic``, ``train``,
-            ``heldout`` or ``all``; :mod:`rfmpose.data.shapes`).
+            ``heldout``, ``all``, or ``none`` with ``meshes``; :mod:`rfmpose.data.shapes`).
+        meshes: A folder of the user's own meshes, one subfolder per category
+            (:mod:`rfmpose.data.user_meshes`), added to the procedural shapes.
+        mesh_units: The unit of those mesh files: ``m``, ``cm`` or ``mm``.
+        mesh_splits: The splits the user's meshes go to: ``both`` (train scenes and test scenes
+            of the same objects), ``train`` or ``test``.
         overwrite: Replace an existing world.
         progress: Report progress (a bar on a terminal, one-line reports otherwise).
     """
     root = _target_folder(root, overwrite)
     params = _world_params(train_scenes, test_scenes, seq_count, seq_frames, objects_per_scene, seed,
                            frames_per_scene, test_frames_per_scene, train_shapes, test_shapes,
-                           distractors, color, noise, seen_test_scenes, families)
-    shapes = {"train": make_shape_set(seed, "train", train_shapes, families),
-              "test": make_shape_set(seed, "test", test_shapes, families)}
+                           distractors, color, noise, seen_test_scenes, families, meshes, mesh_units,
+                           mesh_splits)
+    shapes = _world_shapes(params)
     jobs = _world_jobs(train_scenes, test_scenes, seq_count, seq_frames, frames_per_scene,
                        test_frames_per_scene, seen_test_scenes)
     tmp = _partial_folder(root)

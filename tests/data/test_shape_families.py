@@ -90,7 +90,7 @@ def test_selections_split_the_families():
         assert all(FAMILIES[cat][n].heldout for n in held)
     with pytest.raises(UserError, match="families='unseen'; expected one of classic, train"):
         family_names("mug", "unseen")
-    assert SELECTIONS == ("classic", "train", "heldout", "all")
+    assert SELECTIONS == ("classic", "train", "heldout", "all", "none") and family_names("mug", "none") == []
 
 
 def test_classic_selection_draws_the_default_world_shapes_unchanged():

@@ -9,7 +9,8 @@ of the :data:`SELECTIONS`:
 - ``classic``: the classic family only (the default world);
 - ``train``: the classic family and every family that is not held out;
 - ``heldout``: the held-out families only;
-- ``all``: every family.
+- ``all``: every family;
+- ``none``: no procedural shapes (a world of the user's own meshes, ``data.world.meshes``).
 
 Every generator takes a numpy Generator and returns ``(parts, part_ids, params)``; the mesh is
 centred on its bounding box afterwards (:func:`rfmpose.data.meshes.make_mesh`).
@@ -23,7 +24,7 @@ from typing import Callable
 from rfmpose.data.shapes import cameras, classic, laptops, mugs, vessels
 from rfmpose.errors import UserError
 
-SELECTIONS = ("classic", "train", "heldout", "all")
+SELECTIONS = ("classic", "train", "heldout", "all", "none")
 
 
 @dataclass(frozen=True)
@@ -82,6 +83,6 @@ def family_names(category: str, selection: str) -> list[str]:
     """The families of ``category`` that ``selection`` draws, in a fixed order."""
     fams = FAMILIES[category]
     check_selection(selection)
-    if selection == "classic":
-        return ["classic"]
+    if selection in ("classic", "none"):
+        return ["classic"] if selection == "classic" else []
     return [n for n, f in fams.items() if selection == "all" or f.heldout == (selection == "heldout")]
