@@ -23,10 +23,11 @@ from rfmpose.config import fraction_setting, int_setting
 from rfmpose.categories import CATEGORIES, category_index
 from rfmpose.errors import UserError
 from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
+from rfmpose.inference.named_models import BUNDLED_MODEL
 from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
 
 #: The bundled default model (trained by the maintainers, shipped with the package).
-DEFAULT_MODEL = Path(__file__).resolve().parent / "assets" / "default_model.ckpt"
+DEFAULT_MODEL = BUNDLED_MODEL  # ``PoseEstimator.from_checkpoint()`` without a path
 
 #: Fewest points an object cloud may have (the protocol drops instances below this).
 MIN_POINTS = 50

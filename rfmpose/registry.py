@@ -1,5 +1,5 @@
 """One registry for every swappable component: encoders, pose parameterisations, integrators,
-rankers, aggregators, data modules and estimators.
+rankers, aggregators, data modules, estimators and named models (among others: :data:`KINDS`).
 
 Components register by kind and name::
 
@@ -45,6 +45,7 @@ BUILTIN_MODULES: dict[str, tuple[str, ...]] = {
     "mask_noise": ("rfmpose.data.noise",),
     "cloud_filter": ("rfmpose.inference.filters",),
     "scorer": ("rfmpose.models.scorer",),
+    "named_model": ("rfmpose.inference.named_models",),
 }
 
 #: Entry-point group of each kind.
@@ -61,6 +62,7 @@ ENTRY_POINT_GROUPS: dict[str, str] = {
     "mask_noise": "rfmpose.mask_noise",
     "cloud_filter": "rfmpose.cloud_filters",
     "scorer": "rfmpose.scorers",
+    "named_model": "rfmpose.named_models",
 }
 
 #: Entry-point group under which a plugin names its Hydra config package.

@@ -5,7 +5,7 @@ estimator, ranker, aggregator and cloud filter of the composed config), once per
 strength and evaluation seed (``seed`` and ``data.seed``: the prior draws, the point sampling
 and the noise draws). Rows give the mean over the seeds and, after ±, half the range.
 
-    python tools/noise_sweep.py --ckpt rfmpose/assets/default_model.ckpt --ckpt RUN/checkpoints/last.ckpt \\
+    python tools/noise_sweep.py --ckpt bundled --ckpt RUN/checkpoints/last.ckpt \\
         --strengths 0,0.5,1,1.5 --heldout lowres_mask --seeds 0,1,2 --output noise.md [overrides]
 
 Strength 0 is the exact masks (the crop cache, as plain ``rfmpose eval``).

@@ -372,13 +372,10 @@ def generate_world(
         noise: Apply the depth sensor model.
         seen_test_scenes: Scene folders in the ``test_seen`` split (new scenes of the train
             shapes, ``test_frames_per_scene`` views each; 0: no such split).
-        families: Which shape families both splits draw from (``classic``, ``train``,
-            ``heldout``, ``all``, or ``none`` with ``meshes``; :mod:`rfmpose.data.shapes`).
-        meshes: A folder of the user's own meshes, one subfolder per category
-            (:mod:`rfmpose.data.user_meshes`), added to the procedural shapes.
-        mesh_units: The unit of those mesh files: ``m``, ``cm`` or ``mm``.
-        mesh_splits: The splits the user's meshes go to: ``both`` (train scenes and test scenes
-            of the same objects), ``train`` or ``test``.
+        families: The shape families both splits draw (:mod:`rfmpose.data.shapes`).
+        meshes: A folder of the user's own meshes (:mod:`rfmpose.data.user_meshes`).
+        mesh_units: Their unit: ``m``, ``cm`` or ``mm``.
+        mesh_splits: The splits they join: ``both``, ``train`` or ``test``.
         overwrite: Replace an existing world.
         progress: Report progress (a bar on a terminal, one-line reports otherwise).
     """
@@ -387,19 +384,23 @@ def generate_world(
                            frames_per_scene, test_frames_per_scene, train_shapes, test_shapes,
                            distractors, color, noise, seen_test_scenes, families, meshes, mesh_units,
                            mesh_splits)
-    shapes = _world_shapes(params)
     jobs = _world_jobs(train_scenes, test_scenes, seq_count, seq_frames, frames_per_scene,
                        test_frames_per_scene, seen_test_scenes)
+    _write_world(root, jobs, _world_shapes(params), params, progress)
+    return root
+
+
+def _write_world(root: Path, jobs, shapes, params: dict[str, Any], progress: bool) -> None:
+    """Fill a partial folder next to ``root``, then move it there: no half world on a failure."""
     tmp = _partial_folder(root)
     t0 = time.perf_counter()
     try:
-        _fill_world(tmp, root, jobs, shapes, params, seed, color, noise, progress)
+        _fill_world(tmp, root, jobs, shapes, params, params["seed"], params["color"], params["noise"], progress)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     if progress:
         _print_speed(root, sum(j[2] for j in jobs), time.perf_counter() - t0)
-    return root
 
 
 def missing_world(root: str | Path) -> UserError:

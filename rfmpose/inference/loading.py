@@ -27,7 +27,8 @@ BASELINE_PREFIX = "baseline:"
 #: The stages a checkpoint can come from.
 STAGES = ("fm", "ppo", "scorer")
 
-_EXPECTED = "a .ckpt file written by `rfmpose fit` (or ckpt=baseline:NAME, e.g. baseline:centroid)"
+_EXPECTED = ("a .ckpt file written by `rfmpose fit`, a model name (ckpt=bundled) or ckpt=baseline:NAME "
+             "(e.g. baseline:centroid)")
 
 
 def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
@@ -211,7 +212,7 @@ def load_pose_model(path: str | Path, device: Any = "cpu", expect_stage: str | N
     """The model of a checkpoint, in eval mode on ``device``, and what the checkpoint says of it.
 
     Args:
-        path: The ``.ckpt`` file.
+        path: The ``.ckpt`` file, or a model name (``bundled``; :mod:`rfmpose.inference.named_models`).
         device: Torch device of the model.
         expect_stage: Refuse a checkpoint of another stage (``fm``: ``init_from``; a ``scorer``
             checkpoint without a critic counts as ``fm``, its flow being stage 1's, and comes
@@ -228,7 +229,9 @@ def load_pose_model(path: str | Path, device: Any = "cpu", expect_stage: str | N
     from rfmpose.models.pose_model import PoseModel
     from rfmpose.registry import RegistryError
 
-    path = Path(str(path)).expanduser()
+    from rfmpose.inference.named_models import checkpoint_path
+
+    path = checkpoint_path(path)
     ckpt = read_checkpoint(path)
     stage = ckpt["rfmpose"].get("stage")
     who = f"checkpoint {path}" if option == "checkpoint" else f"{option}={path}"

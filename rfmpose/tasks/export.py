@@ -77,13 +77,14 @@ def export_checkpoint(ckpt: str | None, fmt: str, output: str | None, sampling: 
     from rfmpose.config import fraction_setting, int_setting
     from rfmpose.export.folder import SUFFIXES, check_output, export_settings, write_folder
     from rfmpose.inference.loading import load_pose_model
+    from rfmpose.inference.named_models import checkpoint_path
 
     if fmt not in FORMATS:
         raise UserError(f"--format {fmt!r}; expected one of {', '.join(FORMATS)}")
     int_setting("--num-candidates", sampling["num_candidates"])
     int_setting("--steps", sampling["steps"])
     fraction_setting("--keep-ratio", sampling["keep_ratio"])
-    path = Path(ckpt) if ckpt else DEFAULT_MODEL
+    path = checkpoint_path(ckpt) if ckpt else DEFAULT_MODEL
     folder = Path(output) if output else Path(f"{path.stem}-{fmt}")
     check_output(folder)
     model, info = load_pose_model(path, device="cpu")

@@ -291,6 +291,17 @@ def check_scorer(obj: Any) -> None:
     params = list(obj.parameters())
     assert params and all(p.grad is not None for p in params), "every parameter of a scorer must get a gradient"
 
+def check_named_model(obj: Any) -> None:
+    """The path of a checkpoint file that loads as a pose model."""
+    from pathlib import Path
+
+    from rfmpose.inference.loading import load_pose_model
+
+    assert isinstance(obj, Path) and obj.is_file(), f"a named model must return a checkpoint path, got {obj!r}"
+    model, info = load_pose_model(obj)
+    assert info["stage"] in ("fm", "ppo", "scorer") and model is not None
+
+
 CHECKS: dict[str, Callable[[Any], None]] = {
     "size_head": check_size_head,
     "pose": check_pose,
@@ -304,6 +315,7 @@ CHECKS: dict[str, Callable[[Any], None]] = {
     "mask_noise": check_mask_noise,
     "cloud_filter": check_cloud_filter,
     "scorer": check_scorer,
+    "named_model": check_named_model,
 }
 
 

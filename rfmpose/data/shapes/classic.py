@@ -15,6 +15,7 @@ from rfmpose.data.primitives import Part, Y_TO_Z, box, cylinder, lathe, rot_x, s
 Built = tuple[list[Part], list[int], dict]
 
 def classic_bottle(rng: np.random.Generator) -> Built:
+    """A round bottle: body with an optional waist, a smooth shoulder, a neck and a cap."""
     p = {
         "height": rng.uniform(0.15, 0.30),
         "body_radius": rng.uniform(0.028, 0.045),
@@ -40,6 +41,7 @@ def classic_bottle(rng: np.random.Generator) -> Built:
 
 
 def classic_bowl(rng: np.random.Generator) -> Built:
+    """An open bowl: a foot, a wall blending a cone and a quarter circle, a rounded rim."""
     p = {
         "width": rng.uniform(0.12, 0.20),
         "height_ratio": rng.uniform(0.35, 0.55),
@@ -61,6 +63,7 @@ def classic_bowl(rng: np.random.Generator) -> Built:
 
 
 def classic_can(rng: np.random.Generator) -> Built:
+    """A drink can: a straight body, a neck inset and a recessed lid."""
     p = {"width": rng.uniform(0.06, 0.075), "height": rng.uniform(0.10, 0.15),
          "neck": rng.uniform(0.004, 0.008), "lid_recess": rng.uniform(0.002, 0.005)}
     r, h, n = p["width"] / 2, p["height"], p["neck"]
@@ -70,6 +73,7 @@ def classic_can(rng: np.random.Generator) -> Built:
 
 
 def classic_mug(rng: np.random.Generator) -> Built:
+    """A slightly tapered cup with a C-shaped handle along +x."""
     p = {
         "width": rng.uniform(0.07, 0.10),
         "height": rng.uniform(0.075, 0.115),
@@ -93,6 +97,7 @@ def classic_mug(rng: np.random.Generator) -> Built:
 
 
 def classic_laptop(rng: np.random.Generator) -> Built:
+    """A slab base with a keyboard block and a slab lid opened 70–130°."""
     p = {
         "width": rng.uniform(0.25, 0.40),
         "depth_ratio": rng.uniform(0.62, 0.75),
@@ -113,6 +118,7 @@ def classic_laptop(rng: np.random.Generator) -> Built:
 
 
 def classic_camera(rng: np.random.Generator) -> Built:
+    """A box body with a lens barrel along +z, an optional grip and viewfinder, a shutter and a dial."""
     p = {
         "width": rng.uniform(0.09, 0.15),
         "height_ratio": rng.uniform(0.55, 0.75),
