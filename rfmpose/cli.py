@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -492,9 +493,13 @@ def _run(name: str, opts: argparse.Namespace) -> int:
 
 
 def _quote(value: str) -> str:
-    """Quote a path for a Hydra override so that ``=``, spaces and commas survive."""
-    escaped = str(value).replace("\\", "\\\\").replace("'", "\\'")
-    return f"'{escaped}'"
+    """Quote a path for a Hydra override so that it arrives as it was: ``=``, spaces, commas,
+    quotes and backslashes survive, and ``${...}`` stays literal (a path from the command line is
+    never interpolated). In Hydra's quoted strings a backslash escapes only a quote or the
+    backslashes before one; OmegaConf reads ``\\${`` as a literal ``${``."""
+    text = re.sub(r"(\\*)\$\{", lambda m: m.group(1) * 2 + "\\${", str(value))
+    text = re.sub(r"(\\+)(?='|$)", lambda m: m.group(1) * 2, text)
+    return "'" + text.replace("'", "\\'") + "'"
 
 
 if __name__ == "__main__":  # pragma: no cover

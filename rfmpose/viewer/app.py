@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from rfmpose.viewer.loading import ObjectView, RunView, candidate_modes
+from rfmpose.viewer.safety import html_text, markdown_text
 from rfmpose.viewer.scene import (AXIS_COLORS, ESTIMATE_COLOR, FAILURE_COLOR, LOST_COLOR, REINIT_COLOR,
                                   TRUTH_COLOR, SceneDrawer, object_label, rgb_hex)
 
@@ -41,7 +42,7 @@ def legend_html(view: RunView) -> str:
             " ".join(_swatch(c, n, "━") for c, n in zip(AXIS_COLORS, "xyz")) + " box axes / aggregate (thick)",
             "object clouds: one colour each; depth: grey by distance (colour where the world has it)"]
     if view.kind != "track":
-        score = SCORE_NAMES.get(view.score_kind, str(view.score_kind))
+        score = SCORE_NAMES.get(view.score_kind) or html_text(view.score_kind)  # from the run: text only
         rows += ['candidates: <span style="background:linear-gradient(90deg,#440154,#3b528b,#21918c,'
                  '#5ec962,#fde725);color:white;padding:0 6px">worst → best</span> by ' + score,
                  "thick: kept (top ρ), thin and faded: dropped; dots: axis tips (x/y/z), a cluster per mode",
@@ -51,6 +52,12 @@ def legend_html(view: RunView) -> str:
         rows += ["lines: estimated trajectories", _swatch(LOST_COLOR, "lost", "●"),
                  _swatch(REINIT_COLOR, "re-initialised", "●")]
     return '<div style="font-size:0.82em;line-height:1.5;padding:0 4px">' + "<br>".join(rows) + "</div>"
+
+
+def panel_markdown(view: RunView) -> str:
+    """The run's title, summary and notes; the title and notes quote the run, as literal text."""
+    notes = (f"*{markdown_text(n)}*" for n in view.notes)
+    return "\n\n".join([f"**{markdown_text(view.title)}**", *view.summary, *notes])
 
 
 def badness(obj: ObjectView, max_rot_err: float, max_trans_err: float) -> float:
@@ -89,7 +96,7 @@ def candidates_text(obj: ObjectView, view: RunView, rank_by: str) -> str:
 
 def object_text(obj: ObjectView, max_rot_err: float, max_trans_err: float) -> str:
     """Markdown of the selected object: name, error, failure."""
-    lines = [f"**{object_label(obj)}**"]
+    lines = [f"**{markdown_text(object_label(obj))}**"]
     if obj.rot_err is not None:
         verdict = "**failure**" if obj.failed(max_rot_err, max_trans_err) else "within"
         lines.append(f"{verdict} ({max_rot_err:g}° / {max_trans_err:g} cm)"
@@ -148,7 +155,7 @@ class ViewerApp:
     # -- panel ----------------------------------------------------------------------------------
     def _build_panel(self) -> None:
         gui, view = self.server.gui, self.view
-        gui.add_markdown("\n\n".join([f"**{view.title}**", *view.summary, *(f"*{n}*" for n in view.notes)]))
+        gui.add_markdown(panel_markdown(view))
         if view.kind == "track":
             self._build_track_controls()
         elif len(view.frames) > 1:

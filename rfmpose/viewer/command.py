@@ -127,6 +127,9 @@ def _start_server(viser: Any, host: str, port: int) -> Any:
     Raises:
         UserError: The port was taken between the check and the start.
     """
+    from rfmpose.viewer.safety import guard_origins
+
+    guard_origins(host)
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host=host, port=port, verbose=False)
     if port != 0 and server.get_port() != port:

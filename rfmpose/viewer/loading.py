@@ -328,9 +328,15 @@ def load_eval(run: Path) -> RunView:
     return view
 
 
+def json_number(value: Any) -> float:
+    """A number of a run's JSON, NaN where the file holds something else."""
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")
+
+
 def eval_summary(metrics: dict[str, Any]) -> list[str]:
     """Markdown lines of an eval run's mean accuracy."""
     mean = (metrics.get("accuracy") or {}).get("mean") or {}
+    mean = {k: json_number(v) for k, v in mean.items()} if isinstance(mean, dict) else {}
     keys = [k for k in ("5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm") if k in mean]
     if not keys:
         return []

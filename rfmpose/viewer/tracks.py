@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from rfmpose.errors import UserError
-from rfmpose.viewer.loading import (FrameView, ObjectView, Pose, RunView, TRACK_FILE, is_symmetric, read_json,
+from rfmpose.viewer.loading import (FrameView, ObjectView, Pose, RunView, TRACK_FILE, is_symmetric, json_number, read_json,
                                     read_jsonl)
 
 #: Points of an instance's cloud kept for display.
@@ -152,8 +152,9 @@ def _prefix(seq: Path | None, frame_id: str | None) -> Path | None:
 
 def _track_summary(summary: dict[str, Any]) -> list[str]:
     mean = (summary.get("metrics") or {}).get("mean")
-    if not mean:
+    if not mean or not isinstance(mean, dict):
         return []
+    mean = {k: json_number(mean.get(k)) for k in ("5deg5cm", "rot_err", "trans_err")}
     return [f"whole run (mean over categories): 5°5cm **{100 * mean['5deg5cm']:.1f} %**, "
             f"{mean['rot_err']:.1f}° / {mean['trans_err']:.2f} cm"]
 
