@@ -478,8 +478,12 @@ def _run(name: str, opts: argparse.Namespace) -> int:
         return 0
     if cfg.get("torch_threads") is not None:
         from rfmpose.config import int_setting
+        from rfmpose.errors import UserError
 
         cfg.torch_threads = int_setting("torch_threads", cfg.torch_threads)
+        if cfg.torch_threads > (os.cpu_count() or 1):
+            raise UserError(f"torch_threads={cfg.torch_threads}; expected at most {os.cpu_count() or 1}, "
+                            "the CPUs of this machine")
     if hasattr(module, "check"):
         module.check(cfg)  # refusals before the run folder gets anything
     if name in ("fit", "eval", "track"):

@@ -31,7 +31,7 @@ _EXPECTED = ("a .ckpt file written by `rfmpose fit`, a model name (ckpt=bundled)
              "(e.g. baseline:centroid)")
 
 
-def _sampling(cfg: Any) -> tuple[int, int, dict[str, Any]]:
+def sampling_options(cfg: Any) -> tuple[int, int, dict[str, Any]]:
     """K, H and the inference options (ranker, aggregator, cloud filter, keep ratio, refinement) of a composed config.
 
     Raises:
@@ -103,6 +103,8 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         raise UserError(f"checkpoint {path} does not exist; expected {_EXPECTED}")
     if not path.is_file():
         raise UserError(f"checkpoint {path} is not a file; expected {_EXPECTED}")
+    if path.stat().st_size == 0:
+        raise UserError(f"checkpoint {path} is empty (0 bytes); expected {_EXPECTED}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except PermissionError:
@@ -285,7 +287,7 @@ def load_estimator(ckpt: str | Path | None, device: str = "cpu", cfg: Any = None
     if ckpt is None or str(ckpt).strip() == "":
         raise UserError(f"no checkpoint given: set ckpt=PATH to {_EXPECTED}")
     text = str(ckpt)
-    k, h, options = _sampling(cfg)  # a bad setting is an error for baselines too
+    k, h, options = sampling_options(cfg)  # a bad setting is an error for baselines too
     if text.startswith(BASELINE_PREFIX):
         return _build_baseline(text[len(BASELINE_PREFIX):].strip())
     from rfmpose.api import PoseEstimator

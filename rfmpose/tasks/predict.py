@@ -30,10 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from rfmpose.config import to_plain as _plain
 from rfmpose.errors import UserError
-from rfmpose.inference import DEFAULT_KEEP_RATIO
-from rfmpose.inference.refinement import Refinement
 
 POINT_SUFFIXES = (".npz", ".npy", ".ply")
 #: Below this share of points kept by the cloud filter, predict notes the object on stderr.
@@ -363,6 +360,8 @@ def check_output(cfg: Any) -> Path:
         if same:
             raise UserError(f"--output {output} is the same file as --{flag} {value}; choose another output "
                             f"path (writing it would overwrite the input)")
+    if output.suffix.lower() != ".json":
+        raise UserError(f"--output {output}: predict writes JSON; expected a path ending in .json")
     existing = output.parent
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent  # the output's folders are created when it is written
@@ -382,27 +381,18 @@ def run(cfg: Any) -> int:
         UserError: Bad flags, input, category or checkpoint; nothing is written then.
     """
     from rfmpose.api import PoseEstimator, validate_inputs
+    from rfmpose.config import int_setting
     from rfmpose.fileio import write_json
+    from rfmpose.inference.loading import sampling_options
 
     output = check_output(cfg)
     clouds, categories = load_inputs(cfg)
     clouds, categories = validate_inputs(clouds, categories)
-    sampling = cfg.get("sampling") or {}
     ckpt = _get(cfg, "ckpt", cfg.get("ckpt"))
-    try:
-        num_candidates = int(sampling.get("num_candidates", 50))
-        steps = int(sampling.get("steps", 20))
-        keep_ratio = float(sampling.get("keep_ratio", DEFAULT_KEEP_RATIO))
-        seed = int(cfg.get("seed", 0) or 0)
-    except (TypeError, ValueError) as exc:
-        raise UserError(f"sampling settings: {exc}") from None
-    estimator = PoseEstimator.from_checkpoint(
-        ckpt, device=str(_get(cfg, "device", "cpu")), num_candidates=num_candidates, steps=steps,
-        keep_ratio=keep_ratio, seed=seed, ranker=_plain(cfg.get("ranker")),
-        aggregator=_plain(cfg.get("aggregator")), cloud_filter=_plain(cfg.get("cloud_filter")),
-        backend=str(cfg.get("backend") or "torch"), precision=str(cfg.get("precision") or "fp32"),
-        refine=Refinement.from_sampling(sampling),
-    )
+    num_candidates, steps, options = sampling_options(cfg)  # the one reading of eval and predict
+    seed = int_setting("seed", cfg.get("seed", 0) or 0, minimum=0)
+    estimator = PoseEstimator.from_checkpoint(ckpt, device=str(_get(cfg, "device", "cpu")),
+                                              num_candidates=num_candidates, steps=steps, seed=seed, **options)
     with_candidates = bool(_get(cfg, "candidates", False))
     poses = estimator.estimate_batch(clouds, categories, return_candidates=with_candidates)
     try:
