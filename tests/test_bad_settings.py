@@ -34,3 +34,19 @@ def test_an_empty_checkpoint_says_so(objects, capsys):
     (objects / "empty.ckpt").write_bytes(b"")
     assert main(["predict", "--ckpt", "empty.ckpt", "--input", "objs.npz", "--output", "p.json"]) == 2
     assert "checkpoint empty.ckpt is empty (0 bytes)" in capsys.readouterr().err
+
+
+def test_predict_refuses_a_baseline_with_where_baselines_belong(objects, capsys):
+    assert main(["predict", "--ckpt", "baseline:centroid", "--input", "objs.npz", "--output", "p.json"]) == 2
+    assert "predict needs a model" in capsys.readouterr().err and not (objects / "p.json").exists()
+
+
+def test_data_info_of_a_missing_folder_says_it_does_not_exist(tmp_path, capsys):
+    assert main(["data", "info", f"data.root={tmp_path / 'nowhere'}"]) == 2
+    assert f"data.root={tmp_path / 'nowhere'} does not exist" in capsys.readouterr().err
+
+
+def test_a_misspelt_ranker_lists_every_ranker_scorer_included(capsys):
+    assert main(["eval", "ckpt=bundled", "ranker=valu"]) == 2
+    err = capsys.readouterr().err
+    assert "available: auto, box_fit, none, oracle, random, scorer, value" in err

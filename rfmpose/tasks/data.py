@@ -73,6 +73,10 @@ def info(root: Path, synth: bool = False) -> str:
     ``world.json`` is refused with how to build a world."""
     from rfmpose.data.synth import load_world_info, missing_world
 
+    if not root.is_dir():
+        hint = (f"; build a world there with `rfmpose data synth data.root={root}` or point data.root at "
+                "an existing one") if synth else ""
+        raise UserError(f"data.root={root} {'is not a folder' if root.exists() else 'does not exist'}{hint}")
     splits = split_dirs(root)
     if not splits and synth and not (root / "world.json").exists():
         raise missing_world(root)

@@ -383,12 +383,15 @@ def run(cfg: Any) -> int:
     from rfmpose.api import PoseEstimator, validate_inputs
     from rfmpose.config import int_setting
     from rfmpose.fileio import write_json
-    from rfmpose.inference.loading import sampling_options
+    from rfmpose.inference.loading import BASELINE_PREFIX, sampling_options
 
     output = check_output(cfg)
     clouds, categories = load_inputs(cfg)
     clouds, categories = validate_inputs(clouds, categories)
     ckpt = _get(cfg, "ckpt", cfg.get("ckpt"))
+    if str(ckpt or "").startswith(BASELINE_PREFIX):
+        raise UserError(f"--ckpt {ckpt}: predict needs a model (a checkpoint or a model name such as "
+                        "bundled); baselines score a test split: rfmpose eval ckpt=baseline:centroid")
     num_candidates, steps, options = sampling_options(cfg)  # the one reading of eval and predict
     seed = int_setting("seed", cfg.get("seed", 0) or 0, minimum=0)
     estimator = PoseEstimator.from_checkpoint(ckpt, device=str(_get(cfg, "device", "cpu")),

@@ -109,7 +109,7 @@ def test_data_info_on_a_mistyped_root_is_a_one_line_error(tmp_path, capsys):
     assert main(["data", "info", f"data.root={root}"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
-    assert f"no synthetic world at {root}" in err and f"rfmpose data synth data.root={root}" in err
+    assert f"data.root={root} does not exist" in err and f"rfmpose data synth data.root={root}" in err
     assert not root.exists()
 
 
