@@ -392,9 +392,14 @@ class PoseEstimator:
     def estimate_samples(self, batch: Mapping[str, Any], return_candidates: bool = False,
                          generator: Any = None) -> dict[str, Any]:
         """Poses of a collated batch of object samples (``points (B, N, 3)``; the ``oracle``
-        ranker also reads the ground truth), as tensors on the model's device."""
+        ranker also reads the ground truth), as tensors on the model's device. Without a
+        ``generator``, each object's prior draws come from its own stream (:func:`object_seed`
+        of the estimator's seed and its points), so a pose never depends on the batch it is in."""
         import torch
 
+        if generator is None:
+            clouds = batch["points"].detach().cpu().numpy()
+            generator = [torch.Generator().manual_seed(object_seed(self.seed, c)) for c in clouds]
         moved = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         return self.model.estimate(moved, self.num_candidates, self.steps, ranker=self.ranker,
                                    aggregator=self.aggregator, keep_ratio=self.keep_ratio,

@@ -292,4 +292,6 @@ def load_estimator(ckpt: str | Path | None, device: str = "cpu", cfg: Any = None
         return _build_baseline(text[len(BASELINE_PREFIX):].strip())
     from rfmpose.api import PoseEstimator
 
-    return PoseEstimator.from_checkpoint(text, device=device, num_candidates=k, steps=h, evaluation=True, **options)
+    seed = int(cfg.get("seed", 0) or 0) if cfg is not None else 0
+    return PoseEstimator.from_checkpoint(text, device=device, num_candidates=k, steps=h, seed=seed,
+                                         evaluation=True, **options)

@@ -272,7 +272,7 @@ def test_bad_inference_settings_of_the_config_are_one_line_errors(tmp_path, cfg,
     (lambda p: torch.save([1, 2, 3], p), "is not an rfmpose checkpoint"),
     (lambda p: torch.save({"rfmpose": "fm"}, p), "is not an rfmpose checkpoint"),
     (lambda p: p.write_bytes(__import__("numpy").random.default_rng(0).bytes(4096)), "cannot be read"),
-    (lambda p: p.write_bytes(b""), "cannot be read"),
+    (lambda p: p.write_bytes(b""), r"is empty \(0 bytes\)"),
 ], ids=["tensor", "list", "rfmpose-not-a-dict", "random-bytes", "empty"])
 def test_torch_files_that_are_not_checkpoint_dicts(tmp_path, content, message):
     path = tmp_path / "x.ckpt"
