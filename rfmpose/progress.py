@@ -33,7 +33,8 @@ class LineProgress:
         elapsed = time.monotonic() - self.start
         left = elapsed / self.n * (self.total - self.n) if self.n else float("nan")
         rest = f", ~{_clock(left)} left" if self.n and self.n < self.total else ""
-        return f"[rfmpose] {self.desc}: {self.n}/{self.total} {self.unit}s, {_clock(elapsed)} elapsed{rest}"
+        units = self.unit + ("es" if self.unit.endswith(("s", "sh", "ch", "x")) else "s")
+        return f"[rfmpose] {self.desc}: {self.n}/{self.total} {units}, {_clock(elapsed)} elapsed{rest}"
 
     def update(self, n: int = 1) -> None:
         """Count ``n`` more; report if the last report is old enough."""

@@ -41,3 +41,20 @@ def test_world_generation_says_where_the_world_goes_and_reports_progress(tmp_pat
     err = capsys.readouterr().err
     assert f"rendering the synthetic world into {root}" in err
     assert "[rfmpose] rendering w: " in err and "frames" in err
+
+
+def test_eval_and_track_report_their_progress(tiny_world, tmp_path, capsys):
+    """``rfmpose eval`` counts batches and ``rfmpose track`` frames on stderr, with time left."""
+    from rfmpose.cli import main
+
+    fast = ["sampling.num_candidates=4", "sampling.steps=2"]
+    assert main(["eval", "ckpt=bundled", f"data.root={tiny_world}", "eval.map=false", "data.batch_size=4",
+                 f"run_dir={tmp_path / 'ev'}", *fast]) == 0
+    err = capsys.readouterr().err
+    assert "[rfmpose] evaluating: " in err and " batches, " in err and "elapsed" in err
+    seq = tiny_world / "seq" / "scene_1"
+    assert main(["track", "--seq", str(seq), "ckpt=bundled", f"run_dir={tmp_path / 'tr'}",
+                 "track.num_candidates=3", "track.steps=2", *fast]) == 0
+    err = capsys.readouterr().err
+    frames = len(list(seq.glob("*_depth.png")))
+    assert f"[rfmpose] tracking: {frames}/{frames} frames" in err

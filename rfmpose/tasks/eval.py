@@ -85,6 +85,18 @@ _COLUMNS = ("frame_id", "category", "score", "R_pred", "t_pred", "size_pred", "R
             "size_gt", "handle_visible")
 
 
+def _progress_bar(batches: Any, max_batches: int | None, enabled: bool) -> Any:
+    """The counter of :func:`evaluate`'s batches (silent for an iterable of unknown length)."""
+    from rfmpose.progress import progress
+
+    try:
+        total = len(batches)
+    except TypeError:
+        total, enabled = 0, False
+    total = min(total, max_batches) if max_batches is not None else total
+    return progress(total, "evaluating", "batch", enabled)
+
+
 def evaluate(
     estimator: Any,
     batches: Iterable[Mapping[str, Any]],
@@ -92,6 +104,7 @@ def evaluate(
     compute_map: bool = True,
     strict: bool = False,
     candidates: Any = None,
+    progress: bool = False,
 ) -> EvalResult:
     """Run ``estimator.estimate_samples`` over batches of object samples and score the poses.
 
@@ -104,6 +117,7 @@ def evaluate(
         strict: ``<`` instead of ``≤`` at the accuracy thresholds.
         candidates: A :class:`~rfmpose.viewer.candidates.CandidateRecorder` that records every
             batch's candidates (the estimator is then asked for them), or None.
+        progress: Report the batches done and the time left on stderr (:mod:`rfmpose.progress`).
 
     Raises:
         UserError: If the split is empty.
@@ -111,6 +125,7 @@ def evaluate(
     acc = PoseAccuracy(strict=strict)
     records: list[dict[str, Any]] = []
     cols: dict[str, list[Any]] = {k: [] for k in _COLUMNS}
+    bar = _progress_bar(batches, max_batches, progress)
     with torch.no_grad():
         for b, batch in enumerate(batches):
             if max_batches is not None and b >= max_batches:
@@ -121,6 +136,9 @@ def evaluate(
                 out = estimator.estimate_samples(batch, return_candidates=True)
                 candidates.add(out, batch["points"])
             records.extend(_score_batch(out, batch, acc, cols))
+            bar.update(1)
+    if records:
+        bar.close()
     if not records:
         raise UserError("the evaluation split yielded no instances; check data= and eval.split")
 
@@ -358,6 +376,7 @@ def run(cfg: Any) -> int:
         compute_map=bool(opts["map"]),
         strict=bool(opts["strict"]),
         candidates=candidates,
+        progress=True,
     )
     method = getattr(estimator, "name", None) or str(ckpt)
     metrics = {"method": method, "ckpt": str(ckpt), "split": opts["split"], **result.metrics,

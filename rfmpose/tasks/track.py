@@ -64,7 +64,7 @@ def run(cfg) -> int:
             "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__}}
     callback = track_sequence(model, source, run_dir, settings, ranker=_plain(cfg.get("ranker")) or DEFAULT_RANKER,
                               aggregator=_plain(cfg.get("aggregator")), device=device, info=info,
-                              networks=getattr(estimator, "networks", None))
+                              networks=getattr(estimator, "networks", None), progress=True)
     print(format_summary(callback.summary, title=f"tracking {seq_path.name} ({info['model']}, init={settings.init})"))
     if source.skipped:
         print(f"{source.skipped} instance-frames had fewer than {int(cfg.track.min_points)} points (counted absent)")

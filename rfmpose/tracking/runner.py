@@ -40,10 +40,32 @@ def settings_from_config(cfg: Any) -> TrackSettings:
     )
 
 
+class FrameProgress(L.Callback):
+    """Counts the tracked frames (:func:`rfmpose.progress.progress`)."""
+
+    def __init__(self, total: int) -> None:
+        self.total, self.bar = total, None
+
+    def on_predict_start(self, trainer: Any, module: Any) -> None:
+        """Open the counter."""
+        from rfmpose.progress import progress
+
+        self.bar = progress(self.total, "tracking", "frame")
+
+    def on_predict_batch_end(self, trainer: Any, module: Any, outputs: Any, batch: Any, batch_idx: int,
+                             dataloader_idx: int = 0) -> None:
+        """One frame more."""
+        self.bar.update(1)
+
+    def on_predict_end(self, trainer: Any, module: Any) -> None:
+        """The final report."""
+        self.bar.close()
+
+
 def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, settings: TrackSettings,
                    ranker: Any = DEFAULT_RANKER, aggregator: Any = None, device: str = "cpu",
                    info: dict[str, Any] | None = None, callbacks: Sequence[L.Callback] = (),
-                   networks: Any = None) -> TrackingCallback:
+                   networks: Any = None, progress: bool = False) -> TrackingCallback:
     """Track every instance of ``frames`` with ``model`` (a :class:`~rfmpose.models.pose_model.PoseModel`).
 
     Args:
@@ -58,6 +80,7 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
         callbacks: More Lightning callbacks (run after the tracking callback).
         networks: The runner of the model's networks (``PoseEstimator.networks``, a backend's);
             None: the model's modules in torch.
+        progress: Report the frames done and the time left on stderr (:mod:`rfmpose.progress`).
 
     Returns:
         The :class:`TrackingCallback` (``records``, ``summary``, ``states``).
@@ -69,7 +92,10 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
     module = TrackingModule(model, settings, ranker=ranker, aggregator=aggregator, networks=networks)
     module.eval()
     callback = TrackingCallback(run_dir, settings, info=info)
-    loader = DataLoader(FrameDataset(frames), batch_size=None, shuffle=False, num_workers=0)
+    dataset = FrameDataset(frames)
+    loader = DataLoader(dataset, batch_size=None, shuffle=False, num_workers=0)
+    if progress:
+        callbacks = [*callbacks, FrameProgress(len(dataset))]
     for name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda"):
         logging.getLogger(name).setLevel(logging.WARNING)
     trainer = L.Trainer(
