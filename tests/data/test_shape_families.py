@@ -128,3 +128,15 @@ def test_world_records_its_families(tmp_path):
     with pytest.raises(UserError, match="families='mugs'"):
         generate_world(tmp_path / "x", families="mugs", **tiny)
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("family", ["dslr", "mirrorless"])
+def test_cameras_with_a_grip_have_it_on_the_users_right_hand_side(family):
+    # held from behind, looking along +z (the lens), the right hand is on −x: the grip stands
+    # out in front of the body there, and not at the +x end
+    for s in SEEDS:
+        v = make_mesh("camera", s, family=family).vertices
+        width = np.ptp(v[:, 0])
+        grip_end = v[v[:, 0] < v[:, 0].min() + 0.03 * width]
+        other_end = v[v[:, 0] > v[:, 0].max() - 0.03 * width]
+        assert grip_end[:, 2].max() > other_end[:, 2].max() + 0.005, (family, s)

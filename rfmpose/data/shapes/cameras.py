@@ -1,7 +1,11 @@
 """Camera families beyond ``classic``: DSLR, mirrorless, compact and action cameras.
 
-NOCS frame: y up, the lens pointing along +z, the body's long side along x. Widths (x extent,
-metres) are drawn from each family's own range (``width`` in :data:`rfmpose.data.shapes.FAMILIES`).
+NOCS frame: y up, the lens pointing along +z, the body's long side along x. A camera is chiral:
+held from behind (looking along +z) the user's right hand is on −x, so the grip and the shutter
+of real cameras are on −x and the lens mount is offset towards +x. These families follow real
+cameras; the ``classic`` family is their mirror image (its grip on +x), so a world of both
+teaches that the grip's side is no cue to trust. Widths (x extent, metres) are drawn from each
+family's own range.
 """
 
 from __future__ import annotations
@@ -31,6 +35,11 @@ def _hump(width: float, height: float, depth: float, x: float, y0: float, z: flo
     return v + np.array([x, y0, z]), f
 
 
+def _mirror_x(parts: list[Part]) -> list[Part]:
+    """``parts`` mirrored through the yz plane (x → −x), triangles turned to keep their sides."""
+    return [(v * np.array([-1.0, 1.0, 1.0]), f[:, ::-1].copy()) for v, f in parts]
+
+
 def _top_controls(rng: np.random.Generator, w: float, h: float, d: float, x_shutter: float) -> list[Part]:
     """A shutter button and a mode dial on the top plate (at y = h / 2)."""
     parts = [transform(cylinder(w * 0.035, h * 0.07, 16), None, (x_shutter, h / 2 + h * 0.03, d * 0.15))]
@@ -41,7 +50,7 @@ def _top_controls(rng: np.random.Generator, w: float, h: float, d: float, x_shut
 
 
 def dslr_camera(rng: np.random.Generator) -> Built:
-    """A DSLR: a deep body, a tall grip on +x, a prism hump over an off-centre lens mount and a
+    """A DSLR: a deep body, a tall grip on −x, a prism hump over an off-centre lens mount and a
     lens of any length from a pancake to a short telephoto, with an optional hood."""
     p = {
         "width": rng.uniform(0.12, 0.16),
@@ -68,7 +77,7 @@ def dslr_camera(rng: np.random.Generator) -> Built:
     lens = _lens(rl, w * p["lens_length_ratio"], rng.uniform(1.02, 1.1), bool(p["hood"]))
     parts.append(transform(lens, Y_TO_Z, (lx, -0.04 * h, d / 2 - 0.002)))
     parts += _top_controls(rng, w, h, d, w / 2 - gw / 2)
-    return parts, [0] * len(parts), p
+    return _mirror_x(parts), [0] * len(parts), p  # built grip on +x, then turned to real handedness
 
 
 def mirrorless_camera(rng: np.random.Generator) -> Built:
@@ -99,7 +108,7 @@ def mirrorless_camera(rng: np.random.Generator) -> Built:
     lens = _lens(rl, w * p["lens_length_ratio"], rng.uniform(1.0, 1.08), False)
     parts.append(transform(lens, Y_TO_Z, (lx, -0.03 * h, d / 2 - 0.002)))
     parts += _top_controls(rng, w, h, d, w / 2 - gw / 2)
-    return parts, [0] * len(parts), p
+    return _mirror_x(parts), [0] * len(parts), p  # built grip on +x, then turned to real handedness
 
 
 def compact_camera(rng: np.random.Generator) -> Built:
@@ -122,9 +131,9 @@ def compact_camera(rng: np.random.Generator) -> Built:
                   (rl, w * p["lens_length_ratio"]), (rl * 0.7, w * p["lens_length_ratio"]),
                   (0.0, w * p["lens_length_ratio"] * 0.9)], 32)
     parts.append(transform(ring, Y_TO_Z, (lx, -0.04 * h, d / 2 - 0.001)))
-    flash_x = -np.sign(lx or 1.0) * w * 0.33
+    flash_x = -np.sign(lx or -1.0) * w * 0.33
     parts.append(box((w * 0.16, h * 0.1, 0.003), (flash_x, h * 0.32, d / 2)))
-    parts.append(transform(cylinder(w * 0.04, h * 0.06, 16), None, (w * 0.3, h / 2 + h * 0.02, 0.0)))
+    parts.append(transform(cylinder(w * 0.04, h * 0.06, 16), None, (-w * 0.3, h / 2 + h * 0.02, 0.0)))
     return parts, [0] * len(parts), p
 
 
