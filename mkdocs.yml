@@ -20,6 +20,7 @@ nav:
   - Python API and predict: api.md
   - Deployment: deployment.md
   - Results: results.md
+  - Changelog: changelog.md
   - Writing a plugin: plugins.md
   - Configuration: configuration.md
   - Components: components.md

@@ -32,7 +32,7 @@ init_from: null
 sampling:
   num_candidates: 50   # K
   steps: 20            # H
-  keep_ratio: 0.3      # ρ of the ranker (the paper: 0.6; docs/results.md, the candidate scorer)
+  keep_ratio: 0.3      # ρ of the ranker (the paper: 0.6; docs/changelog.md, v5)
   refine:              # refinement passes: the flow restarted from its estimate (docs/concepts.md)
     passes: 1          # 0: off
     start: 0.9         # flow time t0 of a pass: x_t0 = t0·estimate + (1 − t0)·noise

@@ -26,7 +26,8 @@ points 1 to 7) reports what it found.
 
 The retired switches measured in ``ppo.md`` (``anchor_coef``, ``fm_coef``, ``advantage``,
 ``reward_steps``, ...) and the ``--zero-advantages`` control, which showed what those
-penalties did alone, need git commit 577d505 (``tools/ppo_probe.py`` there).
+penalties did alone, need the code before the model/recipe split (rfmpose 0.1.0 with one
+``rfmpose/training/ppo.py`` module; the probe was ``tools/ppo_probe.py`` there).
 """
 
 from __future__ import annotations

@@ -4,8 +4,7 @@
 #: ``ranker`` and ``aggregator`` groups and ``sampling.keep_ratio`` say the same, checked by the
 #: tests): rank by the best score the model has (its scorer, its critic, else the box fit of its
 #: size head), keep the top 30 % and average the densest mode of the kept candidates
-#: (``docs/results.md``, "The candidate scorer" and "The bundled model v3", has the measurements;
-#: the paper's ρ is 0.6).
+#: (``docs/changelog.md``, v3 and v5, says when and why; the paper's ρ is 0.6).
 DEFAULT_RANKER = "auto"
 DEFAULT_KEEP_RATIO = 0.3
 DEFAULT_AGGREGATOR = "mode"

@@ -1,6 +1,6 @@
 """``one_step_aggregate``: one-step exploration whose actor is scored by the averaged estimate.
 
-The port of the retired ``ppo.actor_return=aggregate`` (git 577d505, ``rfmpose/training/ppo.py``:
+The port of the retired ``ppo.actor_return=aggregate`` (rfmpose 0.1.0 before the model/recipe split, ``rfmpose/training/ppo.py``:
 ``_aggregate_rewards`` and ``one_step_actor_set``). ``experiments/findings/ppo.md`` (points 7
 and 8) measured it with ``experiments/probes/ppo_probe.py``: at 4 groups per object its signal
 was too weak (5°2cm of the mean 52.4 and 50.3 after 10 and 20 updates, against 53.0 and 52.6
