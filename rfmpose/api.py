@@ -43,6 +43,15 @@ MAX_DISTANCE_M = 10.0
 #: wall behind) do not count.
 MAX_EXTENT_M = 3.0
 
+#: Nearest an object's cloud may be (its median point), in metres: depth sensors see nothing
+#: closer than a few centimetres, so a nearer cloud is in another unit (a metre depth read as
+#: millimetres, a cloud scaled by 0.001).
+MIN_DISTANCE_M = 0.05
+
+#: Smallest extent of an object's cloud (5th to 95th percentile), in metres: the smallest object
+#: of any category is centimetres across.
+MIN_EXTENT_M = 0.005
+
 
 class InputError(UserError, ValueError):
     """A bad point cloud or category; the message names the object index and the problem."""
@@ -96,8 +105,9 @@ def validate_points(points: Any, index: int | None = None) -> np.ndarray:
 
 def check_plausible(points: np.ndarray, who: str = "points") -> None:
     """Refuse a finite ``(N, 3)`` cloud that no object on a table gives: its median farther than
-    :data:`MAX_DISTANCE_M`, its bulk wider than :data:`MAX_EXTENT_M` (millimetres, or the whole
-    scene), or degenerate (all points equal, or on one line).
+    :data:`MAX_DISTANCE_M` or nearer than :data:`MIN_DISTANCE_M`, its bulk wider than
+    :data:`MAX_EXTENT_M` (millimetres, or the whole scene) or narrower than :data:`MIN_EXTENT_M`
+    (a smaller unit than metres), or degenerate (all points equal, or on one line).
 
     Raises:
         InputError: Naming ``who`` and what is wrong.
@@ -117,6 +127,13 @@ def check_plausible(points: np.ndarray, who: str = "points") -> None:
         raise InputError(f"{who}: all {len(pts)} points are the same point; expected the object's surface")
     if spread[1] <= 1e-10 * spread[0]:
         raise InputError(f"{who}: the points lie on one line; expected the object's surface")
+    if distance < MIN_DISTANCE_M:
+        raise InputError(f"{who}: the cloud is {distance:.3g} m from the camera; expected an object at least "
+                         f"{MIN_DISTANCE_M:g} m away: are the points metres (a depth in metres read as millimetres, "
+                         "or a cloud scaled by 0.001)?")
+    if extent < MIN_EXTENT_M:
+        raise InputError(f"{who}: the cloud spans {extent:.3g} m (5th to 95th percentile); an object spans at least "
+                         f"{MIN_EXTENT_M:g} m: are the points metres?")
 
 
 def validate_category(category: Any, index: int | None = None) -> int:

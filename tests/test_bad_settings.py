@@ -50,3 +50,36 @@ def test_a_misspelt_ranker_lists_every_ranker_scorer_included(capsys):
     assert main(["eval", "ckpt=bundled", "ranker=valu"]) == 2
     err = capsys.readouterr().err
     assert "available: auto, box_fit, none, oracle, random, scorer, value" in err
+
+
+@pytest.mark.parametrize(("scale", "message"), [
+    (0.001, "m from the camera; expected an object at least 0.05 m away: are the points metres"),
+])
+def test_a_cloud_in_a_smaller_unit_is_refused(scale, message):
+    from rfmpose.api import InputError, validate_points
+
+    rng = np.random.default_rng(0)
+    cloud = (rng.normal(0, 0.04, (300, 3)) + [0.1, 0.0, 0.8]) * scale
+    with pytest.raises(InputError, match=message):
+        validate_points(cloud)
+    tiny_far = rng.normal(0, 0.001, (300, 3)) + [0.0, 0.0, 0.8]  # a 2 mm blob at 0.8 m
+    with pytest.raises(InputError, match="an object spans at least 0.005 m"):
+        validate_points(tiny_far)
+    validate_points(rng.normal(0, 0.04, (300, 3)) + [0.1, 0.0, 0.8])  # metres: accepted
+
+
+def test_a_depth_png_holding_metres_is_refused(tmp_path, capsys):
+    from PIL import Image
+
+    depth = np.zeros((48, 64), np.uint16)
+    depth[10:30, 20:40] = 1  # 1 "mm": a depth of one metre written in metres
+    mask = np.zeros((48, 64), np.uint8)
+    mask[10:30, 20:40] = 1
+    Image.fromarray(depth).save(tmp_path / "d.png")
+    Image.fromarray(mask).save(tmp_path / "m.png")
+    code = main(["predict", "--depth", str(tmp_path / "d.png"), "--mask", str(tmp_path / "m.png"),
+                 "--intrinsics", "60,60,32,24", "--category", "mug", "--output", str(tmp_path / "p.json")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "the cloud is 0.001 m from the camera; expected an object at least 0.05 m away" in err, err
+    assert not (tmp_path / "p.json").exists()
