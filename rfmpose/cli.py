@@ -254,6 +254,7 @@ def compose_config(task: str, overrides: Sequence[str] = (), check: Sequence[str
 
     register_configs()
     if check:  # first: Hydra's own refusal of a typed section's value names no type
+        check_appended_keys(check)
         check_override_types(task, overrides, check)
     extra = list(overrides)
     search = plugin_search_path()
@@ -262,6 +263,42 @@ def compose_config(task: str, overrides: Sequence[str] = (), check: Sequence[str
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3", job_name=task):
         return compose(config_name="config", overrides=[f"task={task}", *extra])
+
+
+#: Sections whose keys are all known (no component's free options below them): a key appended
+#: to one with ``+`` is a typo, since the known keys are there already.
+CLOSED_SECTIONS = ("sampling", "sampling.refine", "eval", "track", "data", "data.world", "data.augment")
+
+
+def check_appended_keys(check: Sequence[str]) -> None:
+    """Refuse ``+SECTION.KEY=VALUE`` (or ``++``) for a :data:`CLOSED_SECTIONS` section, where Hydra
+    would add the misspelt key (``+eval.maxbatches=2``) and nothing would read it.
+
+    Raises:
+        UserError: Naming the override and the section's known keys.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import OverrideType
+    from omegaconf import OmegaConf
+
+    from rfmpose.errors import UserError
+
+    parsed = OverridesParser.create().parse_overrides(list(check))
+    appended = [(text, o.key_or_group) for text, o in zip(check, parsed)
+                if o.type in (OverrideType.ADD, OverrideType.FORCE_ADD) and not o.package
+                and o.key_or_group.rpartition(".")[0] in CLOSED_SECTIONS]
+    if not appended:
+        return
+    base = OmegaConf.load(os.path.join(config_dir(), "config.yaml"))
+    data = OmegaConf.load(os.path.join(config_dir(), "data", "synth.yaml"))
+    for text, key in appended:
+        section, _, name = key.rpartition(".")
+        node = data if section.startswith("data") else base
+        for part in (section.split(".")[1:] if section.startswith("data") else section.split(".")):
+            node = node.get(part) if node is not None else None
+        known = sorted(k for k in (node or {}) if not str(k).startswith("_"))
+        if name not in known:
+            raise UserError(f"{text}: {section} has no key {name!r}; its keys: {', '.join(known)}")
 
 
 #: Config keys whose values are handed to Lightning, which accepts several types for many of

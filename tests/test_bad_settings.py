@@ -83,3 +83,22 @@ def test_a_depth_png_holding_metres_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "the cloud is 0.001 m from the camera; expected an object at least 0.05 m away" in err, err
     assert not (tmp_path / "p.json").exists()
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("+eval.maxbatches=2", "+eval.maxbatches=2: eval has no key 'maxbatches'; its keys: device, map, max_batches"),
+    ("+sampling.stepz=2", "+sampling.stepz=2: sampling has no key 'stepz'; its keys: keep_ratio"),
+    ("++track.initt=detect", "++track.initt=detect: track has no key 'initt'"),
+    ("+data.world.familys=train", "+data.world.familys=train: data.world has no key 'familys'"),
+])
+def test_a_misspelt_appended_key_is_an_error(tmp_path, capsys, override, message):
+    assert main(["eval", "ckpt=bundled", override, f"run_dir={tmp_path / 'run'}"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+
+
+def test_a_components_own_option_may_still_be_appended():
+    from rfmpose.cli import compose_config
+
+    cfg = compose_config("fit", ["+data.train_mask_noise.dilation=0.1"], check=["+data.train_mask_noise.dilation=0.1"])
+    assert cfg.data.train_mask_noise.dilation == 0.1
