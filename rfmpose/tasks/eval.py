@@ -137,15 +137,12 @@ def evaluate(
                 candidates.add(out, batch["points"])
             records.extend(_score_batch(out, batch, acc, cols))
             bar.update(1)
-    if records:
-        bar.close()
     if not records:
         raise UserError("the evaluation split yielded no instances; check data= and eval.split")
-
+    bar.close()
     metrics: dict[str, Any] = {
         "num_instances": len(records),
-        "units": {"accuracy": "fraction", "map": "fraction", "rot_err": "degrees",
-                  "trans_err": "cm"},
+        "units": {"accuracy": "fraction", "map": "fraction", "rot_err": "degrees", "trans_err": "cm"},
         "accuracy": {"thresholds": [list(t) for t in acc.thresholds], "strict": strict,
                      **acc.summary()},
         "median": {"rot_err": float(np.median([r["rot_err_deg"] for r in records])),
