@@ -26,24 +26,23 @@ def _bottle_profile(h: float, r: float, body: float, shoulder: float, neck_r: fl
     return prof + [(neck_r, h - lip), (neck_r * 1.15, h - lip), (neck_r * 1.15, h), (0.0, h)]
 
 
+def _necked_bottle(rng: np.random.Generator, height, radius, body, shoulder, neck, lip: float) -> Built:
+    """A bottle of :func:`_bottle_profile` with its parameters drawn from the given ranges."""
+    p = {"height": rng.uniform(*height), "body_radius": rng.uniform(*radius), "body_fraction": rng.uniform(*body),
+         "shoulder_fraction": rng.uniform(*shoulder), "neck_radius": rng.uniform(*neck)}
+    prof = _bottle_profile(p["height"], p["body_radius"], p["body_fraction"], p["shoulder_fraction"],
+                           p["neck_radius"], lip)
+    return [lathe(prof)], [0], p
+
+
 def wine_bottle(rng: np.random.Generator) -> Built:
     """A tall bottle with a long neck (wine, spirits, oil)."""
-    p = {"height": rng.uniform(0.24, 0.32), "body_radius": rng.uniform(0.033, 0.045),
-         "body_fraction": rng.uniform(0.5, 0.65), "shoulder_fraction": rng.uniform(0.06, 0.16),
-         "neck_radius": rng.uniform(0.011, 0.016)}
-    prof = _bottle_profile(p["height"], p["body_radius"], p["body_fraction"], p["shoulder_fraction"],
-                           p["neck_radius"], 0.012)
-    return [lathe(prof)], [0], p
+    return _necked_bottle(rng, (0.24, 0.32), (0.033, 0.045), (0.5, 0.65), (0.06, 0.16), (0.011, 0.016), 0.012)
 
 
 def beer_bottle(rng: np.random.Generator) -> Built:
     """A short, narrow bottle with a long tapered shoulder (beer, soda)."""
-    p = {"height": rng.uniform(0.17, 0.25), "body_radius": rng.uniform(0.027, 0.034),
-         "body_fraction": rng.uniform(0.45, 0.6), "shoulder_fraction": rng.uniform(0.2, 0.32),
-         "neck_radius": rng.uniform(0.01, 0.013)}
-    prof = _bottle_profile(p["height"], p["body_radius"], p["body_fraction"], p["shoulder_fraction"],
-                           p["neck_radius"], 0.008)
-    return [lathe(prof)], [0], p
+    return _necked_bottle(rng, (0.17, 0.25), (0.027, 0.034), (0.45, 0.6), (0.2, 0.32), (0.01, 0.013), 0.008)
 
 
 def jug_bottle(rng: np.random.Generator) -> Built:
