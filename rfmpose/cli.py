@@ -254,7 +254,7 @@ def compose_config(task: str, overrides: Sequence[str] = (), check: Sequence[str
 
     register_configs()
     if check:  # first: Hydra's own refusal of a typed section's value names no type
-        check_appended_keys(check)
+        check_appended_keys(task, overrides, check)
         check_override_types(task, overrides, check)
     extra = list(overrides)
     search = plugin_search_path()
@@ -270,9 +270,10 @@ def compose_config(task: str, overrides: Sequence[str] = (), check: Sequence[str
 CLOSED_SECTIONS = ("sampling", "sampling.refine", "eval", "track", "data", "data.world", "data.augment")
 
 
-def check_appended_keys(check: Sequence[str]) -> None:
-    """Refuse ``+SECTION.KEY=VALUE`` (or ``++``) for a :data:`CLOSED_SECTIONS` section, where Hydra
-    would add the misspelt key (``+eval.maxbatches=2``) and nothing would read it.
+def check_appended_keys(task: str, overrides: Sequence[str], check: Sequence[str]) -> None:
+    """Refuse ``+SECTION.KEY=VALUE`` (or ``++``) for a :data:`CLOSED_SECTIONS` section that has no
+    such key in the config composed without it, where Hydra would add the misspelt key
+    (``+eval.maxbatches=2``) and nothing would read it.
 
     Raises:
         UserError: Naming the override and the section's known keys.
@@ -284,19 +285,16 @@ def check_appended_keys(check: Sequence[str]) -> None:
     from rfmpose.errors import UserError
 
     parsed = OverridesParser.create().parse_overrides(list(check))
-    appended = [(text, o.key_or_group) for text, o in zip(check, parsed)
+    appended = {text: o.key_or_group for text, o in zip(check, parsed)
                 if o.type in (OverrideType.ADD, OverrideType.FORCE_ADD) and not o.package
-                and o.key_or_group.rpartition(".")[0] in CLOSED_SECTIONS]
+                and o.key_or_group.rpartition(".")[0] in CLOSED_SECTIONS}
     if not appended:
         return
-    base = OmegaConf.load(os.path.join(config_dir(), "config.yaml"))
-    data = OmegaConf.load(os.path.join(config_dir(), "data", "synth.yaml"))
-    for text, key in appended:
+    base = compose_config(task, [o for o in overrides if o not in appended])
+    for text, key in appended.items():
         section, _, name = key.rpartition(".")
-        node = data if section.startswith("data") else base
-        for part in (section.split(".")[1:] if section.startswith("data") else section.split(".")):
-            node = node.get(part) if node is not None else None
-        known = sorted(k for k in (node or {}) if not str(k).startswith("_"))
+        node = OmegaConf.select(base, section)
+        known = sorted(str(k) for k in (node.keys() if node is not None else ()))
         if name not in known:
             raise UserError(f"{text}: {section} has no key {name!r}; its keys: {', '.join(known)}")
 
