@@ -38,9 +38,10 @@ sampling:
     start: 0.9         # flow time t0 of a pass: x_t0 = t0·estimate + (1 − t0)·noise
     steps: 2           # integration steps of a pass
 
-# How eval, predict and track run the networks (docs/deployment.md): torch (the reference) |
-# fused (exact, faster) | compiled (fused through torch.compile) | onnx (onnxruntime, CPU).
-backend: torch
+# How eval, predict and track run the networks (docs/deployment.md): fused (the default: the
+# reference's poses, faster) | torch (the reference) | compiled (fused through torch.compile) |
+# onnx (onnxruntime, CPU).
+backend: fused
 precision: fp32        # fp32 | bf16 | fp16: the torch backends' networks under autocast (GPUs)
 
 # rfmpose track: sequence folder and tracking settings.

@@ -23,6 +23,7 @@ from rfmpose.config import fraction_setting, int_setting
 from rfmpose.categories import CATEGORIES, category_index
 from rfmpose.errors import UserError
 from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
+from rfmpose.inference.backends import DEFAULT_BACKEND
 from rfmpose.inference.named_models import BUNDLED_MODEL
 from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
 
@@ -243,7 +244,7 @@ class PoseEstimator:
                  keep_ratio: float = DEFAULT_KEEP_RATIO, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
                  max_batch: int = 64, ranker: Any = DEFAULT_RANKER, aggregator: Any = DEFAULT_AGGREGATOR,
                  cloud_filter: Any = "trim", stage: str = "fm", source: str = "", evaluation: bool = False,
-                 backend: str = "torch", precision: str = "fp32", refine: Any = DEFAULT_REFINE) -> None:
+                 backend: str = DEFAULT_BACKEND, precision: str = "fp32", refine: Any = DEFAULT_REFINE) -> None:
         from rfmpose.inference.backends import make_networks
         from rfmpose.inference.pipeline import build_component, build_ranker
 
@@ -273,7 +274,7 @@ class PoseEstimator:
                         steps: int = 20, keep_ratio: float = DEFAULT_KEEP_RATIO, num_points: int | None = None,
                         seed: int = 0, max_batch: int = 64, ranker: Any = DEFAULT_RANKER,
                         aggregator: Any = DEFAULT_AGGREGATOR, cloud_filter: Any = "trim",
-                        evaluation: bool = False, backend: str = "torch",
+                        evaluation: bool = False, backend: str = DEFAULT_BACKEND,
                         precision: str = "fp32", refine: Any = DEFAULT_REFINE) -> "PoseEstimator":
         """An estimator from a checkpoint of ``rfmpose fit`` (stage ``fm`` or ``ppo``).
 

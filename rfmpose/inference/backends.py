@@ -24,8 +24,12 @@ from rfmpose.errors import UserError
 #: Backend names, in the order of docs/deployment.md's table.
 BACKENDS = ("torch", "fused", "compiled", "onnx")
 
+#: How estimates run unless told otherwise: ``fused`` gives the reference ``torch`` poses (within
+#: 1e-6; the same tracking and test accuracy) faster (docs/deployment.md).
+DEFAULT_BACKEND = "fused"
 
-def make_networks(model: Any, backend: str = "torch", precision: str = "fp32", num_points: int = 512,
+
+def make_networks(model: Any, backend: str = DEFAULT_BACKEND, precision: str = "fp32", num_points: int = 512,
                   threads: int | None = None) -> Any:
     """The runner of ``model``'s networks for ``backend``.
 

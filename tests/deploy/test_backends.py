@@ -159,3 +159,16 @@ def test_compiled_backend_gives_the_torch_poses(models):
     # torch.compile takes tens of seconds on a CPU: in the slow tier (pytest -m slow).
     model = models["ppo"]
     _assert_close(_estimate(model, make_networks(model, "compiled")), _estimate(model, None), TOLERANCE["fused"])
+
+
+def test_the_default_backend_is_fused_everywhere():
+    import inspect
+
+    from rfmpose import PoseEstimator
+    from rfmpose.cli import compose_config
+    from rfmpose.inference.backends import DEFAULT_BACKEND, make_networks
+
+    assert DEFAULT_BACKEND == "fused"
+    assert compose_config("eval").backend == DEFAULT_BACKEND
+    for fn in (PoseEstimator.__init__, PoseEstimator.from_checkpoint, make_networks):
+        assert inspect.signature(fn).parameters["backend"].default == DEFAULT_BACKEND
