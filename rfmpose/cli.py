@@ -375,6 +375,10 @@ def make_run_dir(cfg) -> str:
         while os.path.exists(run_dir):
             run_dir, n = f"{base}_{n}", n + 1
     run_dir = os.path.abspath(str(run_dir))
+    if os.path.exists(run_dir) and not os.path.isdir(run_dir):
+        from rfmpose.errors import UserError
+
+        raise UserError(f"run_dir={run_dir} is a file; expected a folder (new or of an earlier run)")
     os.makedirs(run_dir, exist_ok=True)
     os.environ[RUN_DIR_ENV] = run_dir
     cfg.run_dir = run_dir

@@ -102,3 +102,12 @@ def test_a_components_own_option_may_still_be_appended():
 
     cfg = compose_config("fit", ["+data.train_mask_noise.dilation=0.1"], check=["+data.train_mask_noise.dilation=0.1"])
     assert cfg.data.train_mask_noise.dilation == 0.1
+
+
+def test_a_run_dir_that_is_a_file_is_a_one_line_error(tmp_path, capsys):
+    target = tmp_path / "notes.txt"
+    target.write_text("mine")
+    assert main(["eval", "ckpt=bundled", f"run_dir={target}"]) == 2
+    err = capsys.readouterr().err
+    assert f"run_dir={target} is a file; expected a folder" in err and err.count("\n") == 1
+    assert target.read_text() == "mine"
