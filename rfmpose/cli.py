@@ -38,15 +38,18 @@ class Task:
 
 TASKS: dict[str, Task] = {
     "fit": Task(
-        "train a model (stage=fm: flow-matching pretraining; stage=ppo: PPO refinement)",
+        "train a model (stage=fm: the flow; stage=scorer: its candidate scorer; stage=ppo: PPO)",
         "Train with Lightning. `rfmpose fit stage=fm` pretrains the flow on the default "
-        "synthetic world; `rfmpose fit stage=ppo init_from=RUN/checkpoints/last.ckpt` refines "
-        "it with PPO. Checkpoints, logs and the config go into the run folder.",
+        "synthetic world; `rfmpose fit stage=scorer init_from=RUN/checkpoints/last.ckpt` fits a "
+        "candidate scorer to its candidates (the bundled model is a flow and a scorer); "
+        "`rfmpose fit stage=ppo init_from=RUN/checkpoints/last.ckpt` refines the flow with PPO "
+        "(not in the bundled model: docs/results.md). `init_from=bundled` starts from the bundled "
+        "model. Checkpoints, logs and the config go into the run folder.",
         "rfmpose.tasks.fit",
     ),
     "eval": Task(
         "evaluate a checkpoint on a test split with the NOCS metrics",
-        "Run `ckpt=PATH` (or ckpt=baseline:centroid) on the test split of `data=...` and "
+        "Run `ckpt=PATH` (or ckpt=bundled, or ckpt=baseline:centroid) on the test split of `data=...` and "
         "write metrics.json and predictions.jsonl into the run folder.",
         "rfmpose.tasks.eval",
     ),
@@ -88,7 +91,8 @@ TASKS: dict[str, Task] = {
     ),
     "export": Task(
         "export a checkpoint's networks for deployment (ONNX or TorchScript graphs + JSON)",
-        "Write the encoder, the velocity field and the critic of CKPT (default: the bundled model) as "
+        "Write the encoder, the velocity field and the scorer or critic of CKPT (default: the bundled "
+        "model, which has a scorer) as "
         "graphs with dynamic batch and candidate axes, and the JSON of the settings that run them "
         "(docs/deployment.md). The graphs are checked against the torch model before anything is written.",
         "rfmpose.tasks.export",
