@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import pytest
 
 from rfmpose import PoseEstimator, registry
 from rfmpose.cli import main
