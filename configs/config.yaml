@@ -1,6 +1,7 @@
 # Primary config of every rfmpose task. Each group below has one file per option, named after
 # the registered component it selects (configs/<group>/<name>.yaml).
 defaults:
+  - rfmpose_settings/sampling@sampling  # the typed sampling section (rfmpose.inference.settings)
   - _self_             # first, so that groups (stage, debug, experiment) override these keys
   - data: synth
   - encoder: pointnet
@@ -28,15 +29,13 @@ ckpt: null
 # or continued stage-1 training (stage=fm).
 init_from: null
 
-# Inference settings shared by validation, eval, predict and track.
-sampling:
-  num_candidates: 50   # K
-  steps: 20            # H
-  keep_ratio: 0.3      # ρ of the ranker (the paper: 0.6; docs/changelog.md, v5)
-  refine:              # refinement passes: the flow restarted from its estimate (docs/concepts.md)
-    passes: 1          # 0: off
-    start: 0.9         # flow time t0 of a pass: x_t0 = t0·estimate + (1 − t0)·noise
-    steps: 2           # integration steps of a pass
+# Inference settings shared by validation, eval, predict, track and export: with the ranker,
+# aggregator and cloud_filter groups, backend and precision, they make one
+# rfmpose.inference.settings.InferenceSettings, where every default lives and is documented
+# (`rfmpose eval --cfg` prints them):
+#   sampling.num_candidates  K                  sampling.steps  H
+#   sampling.keep_ratio      ρ of the ranker    sampling.refine.passes / .start / .steps
+#   (refinement passes: the flow restarted from its estimate, docs/concepts.md; refine=null: off)
 
 # How eval, predict and track run the networks (docs/deployment.md): fused (the default: the
 # reference's poses, faster) | torch (the reference) | compiled (fused through torch.compile) |

@@ -5,7 +5,7 @@ Importing ``rfmpose`` is cheap: torch and the models load only when a component 
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+from rfmpose.version import __version__
 
 __all__ = ["PoseEstimator", "__version__"]
 

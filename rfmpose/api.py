@@ -19,13 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from rfmpose.config import fraction_setting, int_setting
+from rfmpose.config import int_setting
 from rfmpose.categories import CATEGORIES, category_index
 from rfmpose.errors import UserError
-from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
-from rfmpose.inference.backends import DEFAULT_BACKEND
 from rfmpose.inference.named_models import BUNDLED_MODEL
-from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
 
 #: The bundled default model (trained by the maintainers, shipped with the package).
 DEFAULT_MODEL = BUNDLED_MODEL  # ``PoseEstimator.from_checkpoint()`` without a path
@@ -216,94 +213,75 @@ class PoseEstimator:
 
     Args:
         model: A :class:`~rfmpose.models.pose_model.PoseModel` (in eval mode).
+        settings: How it estimates: an :class:`~rfmpose.inference.settings.InferenceSettings`,
+            a mapping of some of its fields (the rest take their defaults) or None (all defaults:
+            K = 50, H = 20, ρ = 0.3, ``auto`` ranking, ``mode``, ``trim``, one refinement pass).
+            A ``cloud_filter`` other than None replaces the model's own everywhere the model runs.
         device: Torch device the model is moved to.
-        num_candidates: K, candidates per object.
-        steps: H, integration steps.
-        keep_ratio: ρ, fraction of candidates the ranker keeps.
-        num_points: Points each cloud is resampled to.
         seed: Seed of the point resampling and of the prior draws.
-        max_batch: Objects per forward pass of :meth:`estimate_batch` (larger inputs are split).
-        ranker: Ranker spec (default ``auto``: by the scorer when the model has one, else by
-            the critic's values, else by the box fit of its size head).
-        aggregator: Aggregator spec (default ``mode``: the mean of the densest mode).
-        cloud_filter: Cloud filter spec (``docs/data.md``), the command line's default
-            ``trim``: it replaces the model's own (the one it was trained with) everywhere the
-            model runs; None keeps the model's.
-        stage: ``"fm"``, ``"ppo"`` or ``"scorer"``.
-        source: Where the model came from (a path), for messages.
+        info: What the checkpoint said of the model (:func:`~rfmpose.inference.checkpoints.load_pose_model`):
+            ``stage``, ``path`` and the training ``num_points`` (used when ``settings.num_points`` is None).
         evaluation: Allow rankers that read ground truth (``rfmpose eval`` ablations only).
-        backend: How the networks run: ``torch`` (the reference), ``fused``, ``compiled`` or
-            ``onnx`` (:mod:`rfmpose.inference.backends`, docs/deployment.md).
-        precision: ``fp32``, or ``bf16``/``fp16`` networks (torch backends, for GPUs).
-        refine: Refinement passes after the first estimate
-            (:class:`~rfmpose.inference.refinement.Refinement`, a mapping of its fields, or None /
-            0: off; docs/concepts.md).
     """
 
-    def __init__(self, model: Any, device: Any = "cpu", num_candidates: int = 50, steps: int = 20,
-                 keep_ratio: float = DEFAULT_KEEP_RATIO, num_points: int = DEFAULT_NUM_POINTS, seed: int = 0,
-                 max_batch: int = 64, ranker: Any = DEFAULT_RANKER, aggregator: Any = DEFAULT_AGGREGATOR,
-                 cloud_filter: Any = "trim", stage: str = "fm", source: str = "", evaluation: bool = False,
-                 backend: str = DEFAULT_BACKEND, precision: str = "fp32", refine: Any = DEFAULT_REFINE) -> None:
+    def __init__(self, model: Any, settings: Any = None, device: Any = "cpu", seed: int = 0,
+                 info: Mapping[str, Any] | None = None, evaluation: bool = False) -> None:
         from rfmpose.inference.backends import make_networks
         from rfmpose.inference.pipeline import build_component, build_ranker
+        from rfmpose.inference.settings import InferenceSettings
 
-        for name, value in (("num_candidates", num_candidates), ("steps", steps), ("num_points", num_points),
-                            ("max_batch", max_batch), ("seed", seed)):
-            int_setting(name, value, minimum=0 if name == "seed" else 1)
-        fraction_setting("keep_ratio", keep_ratio)
-        self.refine = Refinement.of(refine)
+        settings = InferenceSettings.of(settings)
+        info = dict(info or {})
+        self.seed = int_setting("seed", seed, minimum=0)
         self.device = _device(device)
         self.model = model.to(self.device)
-        self.num_candidates, self.steps = int(num_candidates), int(steps)
-        self.keep_ratio, self.num_points = float(keep_ratio), int(num_points)
-        self.seed, self.max_batch = int(seed), int(max_batch)
-        self.ranker = build_ranker(DEFAULT_RANKER if ranker is None else ranker,
-                                   purpose=None if evaluation else "prediction")
-        self.aggregator = build_component("aggregator", DEFAULT_AGGREGATOR if aggregator is None else aggregator)
-        if cloud_filter is not None:
-            self.model.cloud_filter = build_component("cloud_filter", cloud_filter)
-        self.stage, self.source = stage, source
-        self.name = f"{stage}: {Path(source).stem}" if source else "model"
-        self.backend, self.precision = str(backend), str(precision)
-        self.networks = make_networks(self.model, self.backend, self.precision, num_points=self.num_points)
+        if settings.cloud_filter is not None:
+            self.model.cloud_filter = build_component("cloud_filter", settings.cloud_filter)
+        num_points = settings.num_points or info.get("num_points") or DEFAULT_NUM_POINTS
+        self.settings = settings.replace(
+            num_points=num_points, cloud_filter=None,  # the model's filter is now the one to run
+            ranker=build_ranker(settings.ranker, purpose=None if evaluation else "prediction"),
+            aggregator=build_component("aggregator", settings.aggregator))
+        self.stage, self.source = str(info.get("stage", "fm")), str(info.get("path", ""))
+        self.name = f"{self.stage}: {Path(self.source).stem}" if self.source else "model"
+        self.networks = make_networks(self.model, settings.backend, settings.precision, num_points=num_points)
+
+    @property
+    def ranker(self) -> Any:
+        """The ranker instance the estimates use."""
+        return self.settings.ranker
+
+    @property
+    def keep_ratio(self) -> float:
+        """ρ."""
+        return self.settings.keep_ratio
+
+    @property
+    def num_points(self) -> int:
+        """Points each cloud is resampled to."""
+        return int(self.settings.num_points)
 
     # -- construction ------------------------------------------------------------------------
     @classmethod
-    def from_checkpoint(cls, path: str | Path | None = None, device: Any = "cpu", num_candidates: int = 50,
-                        steps: int = 20, keep_ratio: float = DEFAULT_KEEP_RATIO, num_points: int | None = None,
-                        seed: int = 0, max_batch: int = 64, ranker: Any = DEFAULT_RANKER,
-                        aggregator: Any = DEFAULT_AGGREGATOR, cloud_filter: Any = "trim",
-                        evaluation: bool = False, backend: str = DEFAULT_BACKEND,
-                        precision: str = "fp32", refine: Any = DEFAULT_REFINE) -> "PoseEstimator":
-        """An estimator from a checkpoint of ``rfmpose fit`` (stage ``fm`` or ``ppo``).
+    def from_checkpoint(cls, path: str | Path | None = None, settings: Any = None, device: Any = "cpu",
+                        seed: int = 0, evaluation: bool = False) -> "PoseEstimator":
+        """An estimator from a checkpoint of ``rfmpose fit`` (any stage) or a model name.
 
         Args:
-            path: The ``.ckpt`` file; None loads the bundled default model.
+            path: The ``.ckpt`` file or a model name (``bundled``); None loads the bundled model.
+            settings: As in the constructor, e.g. ``{"num_candidates": 30, "backend": "torch"}``.
             device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...
-            num_candidates: K.
-            steps: H.
-            keep_ratio: ρ.
-            num_points: Points per resampled cloud (None: the checkpoint's, else 512).
             seed: Seed of resampling and sampling.
-            max_batch: Objects per forward pass.
-            ranker: Ranker spec (``auto``: the critic's values for a stage-2 model, the box fit
-                for a model with a size head, else all candidates).
-            aggregator: Aggregator spec (``mode``: the mean of the densest mode; ``markley``:
-                Markley's quaternion mean of all kept).
-            cloud_filter: Cloud filter spec (``trim``: drop far points; ``none``; None: the
-                one the checkpoint was trained with, ``none`` for checkpoints older than it).
             evaluation: Allow rankers that read ground truth.
-            backend: ``torch``, ``fused``, ``compiled`` or ``onnx`` (docs/deployment.md).
-            precision: ``fp32``, ``bf16`` or ``fp16`` (torch backends).
-            refine: Refinement passes (as in the constructor).
 
         Raises:
             UserError: The bundled model is not installed, or the checkpoint is missing,
                 unreadable, corrupt or not an rfmpose checkpoint, or a setting is invalid.
         """
-        from rfmpose.inference.loading import load_pose_model
+        from rfmpose.inference.checkpoints import load_pose_model
+        from rfmpose.inference.settings import InferenceSettings
 
+        settings = InferenceSettings.of(settings)  # a bad setting fails before the file is read
         if path is None:
             if not DEFAULT_MODEL.is_file():
                 raise UserError(
@@ -314,12 +292,8 @@ class PoseEstimator:
                 )
             path = DEFAULT_MODEL
         dev = _device(device)
-        n = int_setting("num_points", num_points) if num_points is not None else None
         model, info = load_pose_model(path, device=dev)
-        return cls(model, device=dev, num_candidates=num_candidates, steps=steps, keep_ratio=keep_ratio,
-                   num_points=n or info["num_points"] or DEFAULT_NUM_POINTS, seed=seed, max_batch=max_batch,
-                   ranker=ranker, aggregator=aggregator, cloud_filter=cloud_filter, stage=info["stage"],
-                   source=info["path"], evaluation=evaluation, backend=backend, precision=precision, refine=refine)
+        return cls(model, settings, device=dev, seed=seed, info=info, evaluation=evaluation)
 
     # -- estimation ----------------------------------------------------------------------------
     def estimate(self, points: Any, category: str, return_candidates: bool = False) -> dict[str, Any]:
@@ -371,8 +345,9 @@ class PoseEstimator:
         generators = [torch.Generator().manual_seed(s) for s in seeds]
         cats = np.array([category_index(c) for c in names], dtype=np.int64)
         results: list[dict[str, Any]] = []
-        for start in range(0, len(clouds), self.max_batch):
-            chunk = slice(start, start + self.max_batch)
+        step = self.settings.max_batch
+        for start in range(0, len(clouds), step):
+            chunk = slice(start, start + step)
             batch = {"points": torch.from_numpy(sampled[chunk]).to(self.device),
                      "category": torch.from_numpy(cats[chunk]).to(self.device)}
             out = self._forward(batch, return_candidates, generators[chunk])
@@ -419,16 +394,14 @@ class PoseEstimator:
             clouds = batch["points"].detach().cpu().numpy()
             generator = [torch.Generator().manual_seed(object_seed(self.seed, c)) for c in clouds]
         moved = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-        return self.model.estimate(moved, self.num_candidates, self.steps, ranker=self.ranker,
-                                   aggregator=self.aggregator, keep_ratio=self.keep_ratio,
-                                   return_candidates=return_candidates, generator=generator,
-                                   networks=self.networks, refine=self.refine)
+        return self.model.estimate(moved, self.settings, generator=generator, return_candidates=return_candidates,
+                                   networks=self.networks)
 
     def _forward(self, batch: dict[str, Any], return_candidates: bool, generator: Any) -> dict[str, Any]:
         return self.estimate_samples(batch, return_candidates, generator)
 
     def __repr__(self) -> str:
+        s = self.settings
         return (f"PoseEstimator(stage={self.stage!r}, source={self.source!r}, device={str(self.device)!r}, "
-                f"K={self.num_candidates}, H={self.steps}, keep_ratio={self.keep_ratio}, "
-                f"refine={self.refine.passes}, "
-                f"num_points={self.num_points}, backend={self.backend!r})")
+                f"K={s.num_candidates}, H={s.steps}, keep_ratio={s.keep_ratio}, refine={s.refine.passes}, "
+                f"num_points={s.num_points}, backend={s.backend!r})")

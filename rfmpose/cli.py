@@ -104,7 +104,7 @@ DATA_ACTIONS = ("synth", "info")
 
 
 def _version() -> str:
-    from rfmpose import __version__
+    from rfmpose.version import __version__
 
     return __version__
 

@@ -1,5 +1,6 @@
 """One registry for every swappable component: encoders, pose parameterisations, integrators,
-rankers, aggregators, data modules, estimators and named models (among others: :data:`KINDS`).
+rankers, aggregators, data modules, estimators, named models and training recipes (among others:
+:data:`KINDS`).
 
 Components register by kind and name::
 
@@ -46,6 +47,7 @@ BUILTIN_MODULES: dict[str, tuple[str, ...]] = {
     "cloud_filter": ("rfmpose.inference.filters",),
     "scorer": ("rfmpose.models.scorer",),
     "named_model": ("rfmpose.inference.named_models",),
+    "recipe": ("rfmpose.training.fm", "rfmpose.training.ppo.module", "rfmpose.training.scorer"),
 }
 
 #: Entry-point group of each kind.
@@ -63,6 +65,7 @@ ENTRY_POINT_GROUPS: dict[str, str] = {
     "cloud_filter": "rfmpose.cloud_filters",
     "scorer": "rfmpose.scorers",
     "named_model": "rfmpose.named_models",
+    "recipe": "rfmpose.recipes",
 }
 
 #: Entry-point group under which a plugin names its Hydra config package.

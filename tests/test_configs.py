@@ -95,10 +95,10 @@ def test_ppo_config_defaults_are_the_modules():
     OmegaConf.resolve(cfg)
     section = OmegaConf.to_container(cfg.ppo)
     assert set(section) == {f.name for f in dataclasses.fields(PPOSettings)}
-    assert section["rollout_steps"] == cfg.sampling.steps
+    assert section["rollout_steps"] is None  # the H of inference, resolved by the module
     assert PPOSettings(**section) == PPOSettings()
     module = PPOModule({"encoder": {"name": "pointnet", "widths": [16, 32]}})
-    assert module.settings == PPOSettings(**section)
+    assert module.settings == PPOSettings(**{**section, "rollout_steps": module.validation.steps})
 
 
 def test_fm_config_defaults_are_the_modules():
@@ -114,27 +114,40 @@ def test_fm_config_defaults_are_the_modules():
 
 
 def test_inference_config_defaults_are_the_apis():
-    """`rfmpose eval/predict/track` and `PoseEstimator` rank and aggregate alike by default."""
+    """`rfmpose eval/predict/track` and `PoseEstimator` estimate alike by default: the config's
+    groups choose the components InferenceSettings names, and its sampling section is the schema."""
+    from rfmpose.inference.settings import InferenceSettings, from_config
+    from rfmpose.registry import split_spec
+    from rfmpose.tracking.module import TrackSettings
+
+    default = InferenceSettings()
+    read = from_config(compose_config("eval", []))
+    for name in ("ranker", "aggregator", "cloud_filter"):
+        assert split_spec(getattr(read, name))[0] == getattr(default, name)
+    same = ("num_candidates", "steps", "keep_ratio", "refine", "backend", "precision", "num_points", "max_batch")
+    assert all(getattr(read, name) == getattr(default, name) for name in same)
+    assert TrackSettings().detect == default
+
+
+def test_k_h_and_rho_have_one_default_in_the_code():
+    """The one grep of the issue: K, H and ρ are given a default once, in InferenceSettings."""
+    import re
+
+    root = Path(__file__).resolve().parents[1] / "rfmpose"
+    pattern = re.compile(r"\b(num_candidates|steps|keep_ratio)\s*(:\s*\w+\s*)?=\s*(50|20|0\.3)\b")
+    hits = [f"{p.relative_to(root)}:{i}" for p in root.rglob("*.py")
+            for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1) if pattern.search(line)]
+    assert hits == ["inference/settings.py:" + str(i) for i in _lines_of_defaults()], hits
+
+
+def _lines_of_defaults() -> list[int]:
     import inspect
 
-    from rfmpose import PoseEstimator
-    from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
-    from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
-    from rfmpose.models.pose_model import PoseModel
-    from rfmpose.tracking.module import TrackSettings
-    from rfmpose.training.settings import ValidationSettings
+    from rfmpose.inference import settings
 
-    cfg = compose_config("eval", [])
-    assert (cfg.ranker.name, cfg.aggregator.name) == (DEFAULT_RANKER, DEFAULT_AGGREGATOR)
-    assert cfg.sampling.keep_ratio == DEFAULT_KEEP_RATIO
-    for fn in (PoseEstimator.__init__, PoseEstimator.from_checkpoint, PoseModel.estimate):
-        params = inspect.signature(fn).parameters
-        assert (params["ranker"].default, params["aggregator"].default) == (DEFAULT_RANKER, DEFAULT_AGGREGATOR)
-        assert params["keep_ratio"].default == DEFAULT_KEEP_RATIO
-        assert params["refine"].default == DEFAULT_REFINE
-    assert TrackSettings().keep_ratio == ValidationSettings().keep_ratio == DEFAULT_KEEP_RATIO
-    assert Refinement.from_sampling(cfg.sampling) == DEFAULT_REFINE
-    assert TrackSettings().refine == ValidationSettings().refine == DEFAULT_REFINE.as_dict()
+    lines = inspect.getsource(settings).splitlines()
+    return [i for i, line in enumerate(lines, 1)
+            if line.strip().startswith(("num_candidates: int = 50", "steps: int = 20", "keep_ratio: float = 0.3"))]
 
 
 @pytest.mark.e2e
@@ -165,7 +178,7 @@ def test_wheel_ships_the_config_tree(tmp_path):
 
 
 def test_bundled_preset_is_the_recipe_of_the_bundled_model():
-    from rfmpose.inference.loading import load_pose_model
+    from rfmpose.inference.checkpoints import load_pose_model
 
     cfg = compose_config("fit", ["experiment=bundled"])
     assert (cfg.preset.name, cfg.preset.stage, cfg.data.name) == ("bundled", "fm", "synth")

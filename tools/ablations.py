@@ -29,7 +29,7 @@ import torch
 
 from rfmpose.cli import compose_config
 from rfmpose.fileio import write_text
-from rfmpose.inference.loading import load_pose_model
+from rfmpose.inference.checkpoints import load_pose_model
 from rfmpose.inference.pipeline import learned_scores, rank_and_aggregate
 from rfmpose.metrics.errors import rotation_error_deg
 from rfmpose.metrics.pose_accuracy import PoseAccuracy

@@ -43,13 +43,13 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from rfmpose.inference import DEFAULT_KEEP_RATIO
-from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
+from rfmpose.inference.refinement import Refinement
+from rfmpose.inference.settings import InferenceSettings
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 HS = (5, 10, 20)
-K = 50
+K = InferenceSettings().num_candidates  # the default K
 #: Deviation from the torch backend above which a float32 backend is not timed.
 FP32_TOLERANCE = 1e-4
 
@@ -148,15 +148,16 @@ def clouds(b: int, n: int, device: torch.device, seed: int = 0) -> torch.Tensor:
 
 
 class Pipeline:
-    """The model's ``estimate`` (encoder, sampling, ranking, aggregation) with a given runner."""
+    """The model's ``estimate`` (encoder, sampling, ranking, aggregation) with a given runner and
+    the estimator's settings (``refine`` replaced when given)."""
 
-    def __init__(self, model: Any, ranker: Any, aggregator: Any, refine: Any) -> None:
-        self.model, self.ranker, self.aggregator, self.refine = model, ranker, aggregator, refine
+    def __init__(self, model: Any, settings: InferenceSettings, refine: Any = None) -> None:
+        self.model = model
+        self.settings = settings if refine is None else settings.replace(refine=refine)
 
     def __call__(self, networks: Any, points: torch.Tensor, h: int, seed: int = 0) -> dict[str, torch.Tensor]:
-        return self.model.estimate({"points": points}, K, h, ranker=self.ranker, aggregator=self.aggregator,
-                                   keep_ratio=DEFAULT_KEEP_RATIO, generator=torch.Generator().manual_seed(seed),
-                                   networks=networks, refine=self.refine)
+        return self.model.estimate({"points": points}, self.settings.replace(num_candidates=K, steps=h),
+                                   generator=torch.Generator().manual_seed(seed), networks=networks)
 
 
 def deviations(pipe: Pipeline, runners: dict[str, Any], points: torch.Tensor) -> dict[str, tuple[float, float]]:
@@ -219,13 +220,13 @@ def components_section(model: Any, runners: dict[str, Any], api: Any, n_points: 
     many = clouds(batch, n_points, device, 2)
     rounds = max(4, reps // 2)  # four pipelines per backend pair: more rounds than the H table's
     encode = interleaved({k: (lambda n=n: n.encode(many)) for k, n in runners.items()}, rounds, device)
-    with_pass = Pipeline(model, api.ranker, api.aggregator, api.refine)
-    without = Pipeline(model, api.ranker, api.aggregator, Refinement(passes=0))
+    with_pass = Pipeline(model, api.settings)
+    without = Pipeline(model, api.settings, Refinement(passes=0))
     fns = {f"{k} {name}": (lambda n=n, p=p: p(n, many, 20)) for k, n in runners.items()
            for name, p in (("with", with_pass), ("without", without))}
     timed = interleaved(fns, rounds, device)
     lines = [f"### Parts of the pipeline ({batch} per call, K = {K}, H = 20)", "",
-             f"| backend | `encode` ms/object (encoder, size head) | objects/s with {api.refine.passes} refinement pass(es) | "
+             f"| backend | `encode` ms/object (encoder, size head) | objects/s with {api.settings.refine.passes} refinement pass(es) | "
              "objects/s without | time ratio |", "|---|---|---|---|---|"]
     for k in runners:
         e, w, wo = (statistics.median(x) for x in (encode[k], timed[f"{k} with"], timed[f"{k} without"]))
@@ -337,8 +338,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--seq", help="sequence folder for the tracking rows (default: the default world's scene_1; "
                                   "none: no tracking rows)")
     ap.add_argument("--track-frames", type=int, default=60, help="frames of the tracking rows (default 60)")
-    ap.add_argument("--refine", type=int, default=DEFAULT_REFINE.passes,
-                    help=f"refinement passes (default {DEFAULT_REFINE.passes}; docs/concepts.md#refinement-passes)")
+    passes = InferenceSettings().refine.passes
+    ap.add_argument("--refine", type=int, default=passes,
+                    help=f"refinement passes (default {passes}; docs/concepts.md#refinement-passes)")
     ap.add_argument("--output", help="also write the Markdown to this file")
     return ap.parse_args(argv)
 
@@ -349,10 +351,10 @@ def load_model(args: argparse.Namespace) -> tuple[Any, Any, str]:
 
     if args.untrained:
         model, n_points = build_untrained(args.stage, args.device)
-        api = PoseEstimator(model, device=args.device, num_points=n_points, stage=args.stage, source="untrained",
-                            refine=args.refine)
+        api = PoseEstimator(model, {"num_points": n_points, "refine": args.refine}, device=args.device,
+                            info={"stage": args.stage, "path": "untrained"})
         return model, api, f"untrained default config (stage {args.stage})"
-    api = PoseEstimator.from_checkpoint(args.ckpt, device=args.device, refine=args.refine)
+    api = PoseEstimator.from_checkpoint(args.ckpt, {"refine": args.refine}, device=args.device)
     return api.model, api, api.source
 
 
@@ -374,14 +376,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     n_points = api.num_points
     peaks = [matmul_gflops(device, 1024 if args.quick else 2048, 4 if args.quick else 10)]
-    pipe = Pipeline(model, api.ranker, api.aggregator, api.refine)
+    pipe = Pipeline(model, api.settings)
     dev = deviations(pipe, runners, clouds(3, n_points, device, 3))
     out = ["## Inference speed per backend (`tools/bench_speed.py" + (" --quick" if args.quick else "") + "`)", "",
            "| machine | |", "|---|---|", *[f"| {k} | {v} |" for k, v in machine_rows(args.device)],
            f"| model | {source}; {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; N = {n_points} |",
            f"| timing | interleaved rounds, median over {reps} (1 object per call) and {max(2, reps // 3)} "
-           f"({batch} per call) after a warm-up; ρ = {DEFAULT_KEEP_RATIO}; ranker {type(api.ranker).__name__}; "
-           f"refinement passes {api.refine.passes} (start {api.refine.start}, {api.refine.steps} steps) |",
+           f"({batch} per call) after a warm-up; ρ = {api.keep_ratio}; ranker {type(api.ranker).__name__}; "
+           f"refinement passes {api.settings.refine.passes} (start {api.settings.refine.start}, {api.settings.refine.steps} steps) |",
            f"| load average (1/5/15 min) at the start | {load_start} |", "",
            "Deviation from the torch backend (same clouds and prior draws, H = 20; largest rotation-matrix "
            "entry / translation in m): " + ", ".join(f"{k} {r:.1e} / {t:.1e}" for k, (r, t) in dev.items()), ""]

@@ -30,7 +30,7 @@ def convert(src: Path, dst: Path) -> None:
     from rfmpose.config import to_plain
     from rfmpose.errors import UserError
     from rfmpose.fileio import torch_save
-    from rfmpose.inference.loading import read_checkpoint
+    from rfmpose.inference.checkpoints import read_checkpoint
 
     ckpt = dict(torch.load(src, map_location="cpu", weights_only=False))  # the step this tool exists for
     # only the metadata: to_plain would turn the optimiser states' integer keys into strings

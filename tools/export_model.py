@@ -23,7 +23,7 @@ def export(src: str, dst: str, extra: dict | None = None) -> int:
     from pathlib import Path
 
     from rfmpose.fileio import torch_save
-    from rfmpose.inference.loading import read_checkpoint
+    from rfmpose.inference.checkpoints import read_checkpoint
 
     ckpt = read_checkpoint(Path(src))
     out = {k: ckpt[k] for k in KEEP if k in ckpt}

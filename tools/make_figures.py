@@ -32,7 +32,7 @@ from rfmpose.machine import describe  # noqa: E402
 from rfmpose.metrics.errors import pose_errors  # noqa: E402
 from rfmpose.metrics.pose_accuracy import PoseAccuracy  # noqa: E402
 from rfmpose.registry import build  # noqa: E402
-from rfmpose.inference.loading import load_pose_model  # noqa: E402
+from rfmpose.inference.checkpoints import load_pose_model  # noqa: E402
 
 
 def speed_accuracy(fm, batches, out: str) -> None:
@@ -44,7 +44,7 @@ def speed_accuracy(fm, batches, out: str) -> None:
             metric = PoseAccuracy()
             n, t0 = 0, time.perf_counter()
             for i, b in enumerate(batches):
-                est = fm.estimate(b, k, h, ranker="none", aggregator="mean", generator=torch.Generator().manual_seed(i))
+                est = fm.estimate(b, {"num_candidates": k, "steps": h, "ranker": "none", "aggregator": "mean"}, generator=torch.Generator().manual_seed(i))
                 metric.update(est, b)
                 n += b["points"].shape[0]
             xs.append(n / (time.perf_counter() - t0))

@@ -13,7 +13,7 @@ stage:
   save_every_n_batches: 5    # also write checkpoints/last.ckpt every this many batches (0: off)
   resume: null               # a PPO checkpoint (RUN/checkpoints/last.ckpt) to continue from
 ppo:
-  rollout_steps: ${sampling.steps}  # H of the rollouts: the H of inference
+  rollout_steps: null        # H of the rollouts; null: the H of inference (sampling.steps)
 trainer:
   val_check_interval: 1.0    # validate after every epoch (11 updates on the default world)
   log_every_n_steps: 1       # one CSV row per PPO update (tools/plot_ppo_curves.py)

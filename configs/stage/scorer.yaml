@@ -12,7 +12,7 @@ stage:
   save_every_n_batches: 50   # also write checkpoints/last.ckpt every this many batches (0: off)
   resume: null               # a scorer checkpoint (RUN/checkpoints/last.ckpt) to continue from
 scorer:
-  steps: ${sampling.steps}   # H of the candidates: the H of inference
+  steps: null                # H of the candidates; null: the H of inference (sampling.steps)
 trainer:
   max_epochs: 14             # 1,176 steps on the default world (~30 min on 2 CPU cores)
   check_val_every_n_epoch: 2

@@ -65,7 +65,7 @@ def main() -> None:
     parser.add_argument("--noise", default="detector")
     args = parser.parse_args()
     torch.manual_seed(0)
-    est = PoseEstimator.from_checkpoint(args.ckpt, cloud_filter="none")
+    est = PoseEstimator.from_checkpoint(args.ckpt, {"cloud_filter": "none"})
     dm = SynthDataModule(mask_noise={"name": args.noise, "strength": args.strength})
     dm.setup("test")
     filters = {"none": registry.build("cloud_filter", "none"), "trim": registry.build("cloud_filter", "trim"),

@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from rfmpose.data.datamodules import SynthDataModule
-    from rfmpose.inference.loading import read_checkpoint
+    from rfmpose.inference.checkpoints import read_checkpoint
     from rfmpose.inference.pipeline import rank_and_aggregate
     from rfmpose.machine import describe
     from rfmpose.metrics.pose_accuracy import PoseAccuracy

@@ -104,8 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     def accuracy(batches, ranker):
         acc, g = PoseAccuracy(), torch.Generator().manual_seed(1)
         for b in batches:
-            acc.update(module.net.estimate(b, num_candidates=30, steps=20, ranker=ranker, aggregator="mean",
-                                           generator=g), b)
+            acc.update(module.net.estimate(b, {"num_candidates": 30, "steps": 20, "ranker": ranker, "aggregator": "mean"}, generator=g), b)
         return {k: round(100 * float(v), 1) for k, v in zip(acc.threshold_keys, acc.compute()["mean_acc"])}
 
     def stochastic_errors(batches):

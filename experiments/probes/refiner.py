@@ -25,7 +25,7 @@ from torch import nn
 from rfmpose.categories import CATEGORIES
 from rfmpose.cli import compose_config
 from rfmpose.geometry.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_matrix
-from rfmpose.inference.loading import load_pose_model
+from rfmpose.inference.checkpoints import load_pose_model
 from rfmpose.metrics.errors import pose_errors, symmetric_mask
 from rfmpose.registry import build
 
@@ -116,8 +116,7 @@ def evaluate(fm, refiner, strength: float, passes: int, ranker: str, aggregator:
     dm.setup("test")
     rows = {p: [] for p in range(passes + 1)}
     for i, batch in enumerate(dm.test_dataloader()):
-        out = fm.estimate(batch, ranker=ranker, aggregator=aggregator,
-                          generator=torch.Generator().manual_seed(i))
+        out = fm.estimate(batch, {"ranker": ranker, "aggregator": aggregator}, generator=torch.Generator().manual_seed(i))
         points = fm.observe(batch["points"])[0]
         R, t = out["R"], out["t"]
         for p in range(passes + 1):

@@ -25,7 +25,7 @@ from torch import nn
 
 from rfmpose.categories import CATEGORIES
 from rfmpose.cli import compose_config
-from rfmpose.inference.loading import load_pose_model
+from rfmpose.inference.checkpoints import load_pose_model
 from rfmpose.inference.pipeline import build_component, build_ranker, candidate_errors, rank_candidates
 from rfmpose.inference.rankers import keep_count, top_k_mask
 from rfmpose.metrics.errors import pose_errors

@@ -26,8 +26,10 @@ from torch import nn
 
 from rfmpose.categories import CATEGORIES
 from rfmpose.cli import compose_config
-from rfmpose.inference import DEFAULT_KEEP_RATIO
-from rfmpose.inference.loading import load_pose_model
+from rfmpose.inference.settings import InferenceSettings
+
+DEFAULT_KEEP_RATIO = InferenceSettings().keep_ratio
+from rfmpose.inference.checkpoints import load_pose_model
 from rfmpose.inference.pipeline import build_component, candidate_errors
 from rfmpose.inference.rankers import keep_count, top_k_mask
 from rfmpose.metrics.errors import pose_errors

@@ -18,7 +18,7 @@ import torch
 
 from rfmpose.categories import CATEGORIES
 from rfmpose.cli import compose_config
-from rfmpose.inference.loading import load_pose_model
+from rfmpose.inference.checkpoints import load_pose_model
 from rfmpose.metrics.errors import pose_errors
 from rfmpose.registry import build
 
@@ -36,14 +36,13 @@ def run(model, root: str, strength: float, seed: int) -> dict[str, list]:
         points = model.observe(batch["points"])[0]
         b = {**batch, "points": points}
         g = torch.Generator().manual_seed(1000 * seed + i)
-        first = model.estimate(b, generator=g, cloud_filter="none", refine=0)  # the single pass
+        first = model.estimate(b, {"cloud_filter": "none", "refine": 0}, generator=g)  # the single pass
         for name, spec in PASSES.items():
             out = first
             if spec is not None:
                 k, t0, h = spec
                 x = model.encode_pose(first["R"], first["t"], points)
-                out = model.estimate(b, num_candidates=k, steps=h, x_init=x, t0=t0, generator=g, cloud_filter="none",
-                                     refine=0)
+                out = model.estimate(b, {"num_candidates": k, "steps": h, "cloud_filter": "none", "refine": 0}, x_init=x, t0=t0, generator=g)
             rows.setdefault(name, []).append((*pose_errors(out["R"].double(), out["t"].double(), batch["R"].double(),
                                                            batch["t"].double(), batch["category"],
                                                            batch["handle_visible"]), batch["category"]))

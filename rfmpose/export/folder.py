@@ -32,12 +32,13 @@ STEPS = {"euler": "x <- x + dt * v(x, t_h)",
          "heun": "v0 = v(x, t_h); x <- x + dt/2 * (v0 + v(x + dt * v0, t_h + dt))"}
 
 
-def filter_settings(model: Any) -> dict[str, Any]:
-    """What the model's cloud filter does to each cloud before the encoder graph runs."""
+def filter_settings(model: Any, spec: Any = None) -> dict[str, Any]:
+    """What the model's cloud filter (``spec``; None: the one in the model's spec) does to each
+    cloud before the encoder graph runs."""
     from rfmpose.inference.filters import KeepAll, RadialTrim
 
     flt = model.cloud_filter
-    spec = model.spec.get("cloud_filter", "none")
+    spec = model.spec.get("cloud_filter", "none") if spec is None else spec
     if isinstance(flt, KeepAll):
         return {"spec": spec, "run": "nothing: every point goes to the encoder"}
     if isinstance(flt, RadialTrim):
@@ -49,7 +50,7 @@ def filter_settings(model: Any) -> dict[str, Any]:
 
 
 def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str, Any],
-                    sampling: dict[str, Any]) -> dict[str, Any]:
+                    settings: Any = None) -> dict[str, Any]:
     """The content of :data:`SETTINGS_FILE`.
 
     Args:
@@ -57,11 +58,13 @@ def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str
         fmt: ``onnx`` or ``torchscript``.
         shapes: ``{graph: {"inputs", "outputs"}}`` (:meth:`rfmpose.export.graphs.Graph.shapes`).
         info: What the checkpoint says of the model (``stage``, ``num_points``, ``path``).
-        sampling: ``num_candidates``, ``steps``, ``keep_ratio`` (and ``refine``, the
-            :class:`~rfmpose.inference.refinement.Refinement` fields; default: the default).
+        settings: The :class:`~rfmpose.inference.settings.InferenceSettings` written (or a
+            mapping of some of its fields; None: the defaults).
     """
-    from rfmpose import __version__
-    from rfmpose.inference.refinement import Refinement
+    from rfmpose.inference.settings import InferenceSettings
+    from rfmpose.version import __version__
+
+    s = InferenceSettings.of(settings)
 
     pose = model.pose
     critic = None
@@ -86,19 +89,19 @@ def export_settings(model: Any, fmt: str, shapes: dict[str, Any], info: dict[str
         "pose": {"spec": model.spec["pose"], "dim": int(pose.dim), "rot_dim": int(pose.rot_dim),
                  "translation_scale": float(pose.translation_scale),
                  "translation": "t = x[rot_dim:] * translation_scale + mean(points)"},
-        "sampling": {"num_candidates": int(sampling["num_candidates"]), "steps": int(sampling["steps"]),
-                     "keep_ratio": float(sampling["keep_ratio"]), "integrator": model.spec["integrator"],
+        "sampling": {"num_candidates": s.num_candidates, "steps": s.steps, "keep_ratio": s.keep_ratio,
+                     "ranker": s.ranker, "aggregator": s.aggregator, "integrator": model.spec["integrator"],
                      "prior": "x_0 ~ N(0, I), shape (batch, num_candidates, dim)",
                      "time_grid": "t_h = h / steps for h = 0 .. steps - 1, passed as t of shape (1, 1)",
                      "step": STEPS.get(_integrator_name(model.spec["integrator"]),
                                        "see the integrator's step in rfmpose.sampling.integrators"),
-                     "refine": {**Refinement.from_sampling(sampling).as_dict(),
+                     "refine": {**s.refine.as_dict(),
                                 "pass": "x_start = start * x_estimate + (1 - start) * x_0 (x_estimate: the current "
                                         "estimate encoded as a pose vector), integrated over t_h = start + h * "
                                         "(1 - start) / steps, then ranked and aggregated again"}},
         "critic": critic,
         "scorer": scorer,
-        "cloud_filter": filter_settings(model),
+        "cloud_filter": filter_settings(model, s.cloud_filter),
         "model": model.spec,
     }
 

@@ -7,7 +7,7 @@ lengths ``size`` in the object frame (NOCS size × scale), so that its corners a
 The IoU is that of the two *axis-aligned boxes in the camera frame* around the transformed
 corners. The NOCS/SPD code takes the min/max of the corners over the wrong axis; CATRE's fix,
 reproduced here, takes it per camera axis over the 8 corners. For y-symmetric objects the
-prediction is rotated about its own y axis in ``steps`` steps of ``360°/steps`` (NOCS: 20 × 18°)
+prediction is rotated about its own y axis in ``symmetry_steps`` steps of ``360°/symmetry_steps`` (NOCS: 20 × 18°)
 and the best IoU is kept.
 """
 
@@ -71,7 +71,7 @@ def iou_3d(
     trans_gt: Tensor,
     size_gt: Tensor,
     symmetric: Tensor | bool = False,
-    steps: int = 20,
+    symmetry_steps: int = 20,
 ) -> Tensor:
     """3D IoU of predicted and ground-truth boxes (CATRE's corrected NOCS IoU).
 
@@ -83,16 +83,16 @@ def iou_3d(
         trans_gt: ``(..., 3)`` ground-truth translations.
         size_gt: ``(..., 3)`` ground-truth metric box sizes.
         symmetric: bool or bool tensor broadcastable to the batch shape; where True the
-            prediction is also rotated about its y axis by ``k · 360°/steps``, ``k < steps``,
+            prediction is also rotated about its y axis by ``k · 360°/symmetry_steps``, ``k < symmetry_steps``,
             and the best IoU is kept (the ground-truth class and handle flag decide it).
-        steps: Number of rotations tried for symmetric objects (NOCS: 20).
+        symmetry_steps: Number of rotations tried for symmetric objects (NOCS: 20).
 
     Returns:
         ``(...)`` IoU in ``[0, 1]``; a box with NaN or Inf in its pose or size overlaps nothing
         (IoU 0).
 
     Raises:
-        ValueError: Wrong shapes or dtypes, batch shapes that do not broadcast, or ``steps < 1``.
+        ValueError: Wrong shapes or dtypes, batch shapes that do not broadcast, or ``symmetry_steps < 1``.
     """
     args = {"rot_pred": (rot_pred, (3, 3)), "trans_pred": (trans_pred, (3,)), "size_pred": (size_pred, (3,)),
             "rot_gt": (rot_gt, (3, 3)), "trans_gt": (trans_gt, (3,)), "size_gt": (size_gt, (3,))}
@@ -102,17 +102,17 @@ def iou_3d(
     if not isinstance(symmetric, bool):
         batch["symmetric"] = torch.as_tensor(symmetric).shape
     _check_broadcast("iou_3d", **batch)
-    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
-        raise ValueError(f"iou_3d: steps={steps!r}; expected an integer >= 1 (NOCS: 20)")
+    if isinstance(symmetry_steps, bool) or not isinstance(symmetry_steps, numbers.Integral) or symmetry_steps < 1:
+        raise ValueError(f"iou_3d: symmetry_steps={symmetry_steps!r}; expected an integer >= 1 (NOCS: 20)")
     gt_min, gt_max = camera_aabb(rot_gt, trans_gt, size_gt)
     pr_min, pr_max = camera_aabb(rot_pred, trans_pred, size_pred)
     plain = aabb_iou(pr_min, pr_max, gt_min, gt_max)
     if isinstance(symmetric, bool) and not symmetric:
         return plain
-    angles = torch.arange(steps, dtype=rot_pred.dtype, device=rot_pred.device) * (
-        2.0 * math.pi / steps
+    angles = torch.arange(symmetry_steps, dtype=rot_pred.dtype, device=rot_pred.device) * (
+        2.0 * math.pi / symmetry_steps
     )
-    ry = rotation_about_y(angles)  # (steps, 3, 3)
+    ry = rotation_about_y(angles)  # (symmetry_steps, 3, 3)
     # Rotate about the object's own y axis: R · Ry(k·Δ), as NOCS does with RT_1 @ Ry.
     rots = rot_pred[..., None, :, :] @ ry
     k_min, k_max = camera_aabb(rots, trans_pred[..., None, :], size_pred[..., None, :])

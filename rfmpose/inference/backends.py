@@ -24,18 +24,14 @@ from rfmpose.errors import UserError
 #: Backend names, in the order of docs/deployment.md's table.
 BACKENDS = ("torch", "fused", "compiled", "onnx")
 
-#: How estimates run unless told otherwise: ``fused`` gives the reference ``torch`` poses (within
-#: 1e-6; the same tracking and test accuracy) faster (docs/deployment.md).
-DEFAULT_BACKEND = "fused"
-
-
-def make_networks(model: Any, backend: str = DEFAULT_BACKEND, precision: str = "fp32", num_points: int = 512,
-                  threads: int | None = None) -> Any:
+def make_networks(model: Any, backend: str, precision: str, num_points: int, threads: int | None = None) -> Any:
     """The runner of ``model``'s networks for ``backend``.
 
     Args:
         model: The :class:`~rfmpose.models.pose_model.PoseModel`, on its device, in eval mode.
-        backend: One of :data:`BACKENDS`.
+        backend: One of :data:`BACKENDS` (the default, ``fused``, is
+            :class:`~rfmpose.inference.settings.InferenceSettings`'s: the reference ``torch``
+            poses within 1e-6, faster; docs/deployment.md).
         precision: ``fp32``, ``bf16`` or ``fp16`` (torch backends only).
         num_points: Points per cloud (the ONNX encoder is traced with them).
         threads: onnxruntime's intra-op threads (default: torch's).

@@ -40,10 +40,29 @@ def build_ranker(spec: Any, purpose: str | None = None) -> Any:
         UserError: A bad spec, or a ground-truth ranker for ``purpose``.
     """
     ranker = build_component("ranker", spec)
-    if purpose is not None and getattr(ranker, "needs_ground_truth", False):
+    if purpose is not None and ranks_by(ranker) == "ground_truth":
         raise UserError(f"ranker {spec!r} reads ground truth: it is for `rfmpose eval` ablations only, "
                         f"not for {purpose}")
     return ranker
+
+
+def ranks_by(ranker: Any) -> str:
+    """A ranker's :attr:`~rfmpose.inference.rankers.Ranker.ranks_by` (``nothing`` for an object
+    that does not say)."""
+    return str(getattr(ranker, "ranks_by", "nothing"))
+
+
+def score_source(ranker: Any, model: Any) -> str | None:
+    """What ``ranker`` ranks ``model``'s candidates by: ``scorer``, ``value``, ``box_fit``,
+    ``ground_truth`` or None (it reads no scores)."""
+    from rfmpose.inference.rankers import model_scores, resolve_source
+
+    return resolve_source(ranks_by(ranker), model_scores(model))
+
+
+def reads_learned_scores(ranker: Any, model: Any) -> bool:
+    """Whether ``ranker`` reads learned scores of ``model`` (so that sampling must compute them)."""
+    return score_source(ranker, model) in ("scorer", "value")
 
 
 def _oracle_scores(rotations: Tensor, translations: Tensor, batch: Mapping[str, Any] | None) -> tuple[Tensor, Tensor]:
@@ -74,7 +93,7 @@ def candidate_errors(rotations: Tensor, translations: Tensor, batch: Mapping[str
 
 def _geometric_scores(ranker: Any, rotations: Tensor, translations: Tensor, batch: Mapping[str, Any] | None,
                       size: Tensor | None) -> tuple[Tensor, Tensor]:
-    """Scores of a ``needs_geometry`` ranker from the observed points and the predicted size."""
+    """Scores of a ``box_fit`` ranker from the observed points and the predicted size."""
     if size is None:
         raise UserError("the box_fit ranker needs the object size, and this model has no size head "
                         "(train one with model.size_head=mlp, the stage=fm default)")
@@ -87,22 +106,27 @@ def _geometric_scores(ranker: Any, rotations: Tensor, translations: Tensor, batc
 def learned_scores(ranker: Any, candidates: Mapping[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:
     """The learned ``(rot, trans)`` scores ``(B, K)`` a ranker reads from a
     :meth:`~rfmpose.models.pose_model.PoseModel.sample` output: the scorer's (``s_rot``,
-    ``s_trans``) for ``scores_from = "scorer"``, the critic's values (``v_rot``, ``v_trans``) for
-    ``"critic"``, the scorer's else the critic's for ``"best"`` (``auto``); None where absent.
-
-    Raises:
-        UserError: ``ranker=scorer`` and the candidates have no scorer scores.
+    ``s_trans``) or the critic's values (``v_rot``, ``v_trans``), as
+    :func:`~rfmpose.inference.rankers.resolve_source` picks them; (None, None) for a ranker
+    that reads neither or when they are absent (:func:`rank_candidates` then says what is missing).
     """
-    source = getattr(ranker, "scores_from", "critic")
-    has_scorer = "s_rot" in candidates and "s_trans" in candidates
-    if source == "scorer" and not has_scorer:
-        raise UserError("ranker=scorer needs a model with a scorer; fit one with "
-                        "`rfmpose fit stage=scorer init_from=FM.ckpt` (docs/training.md)")
-    if source in ("scorer", "best") and has_scorer:
-        return candidates["s_rot"], candidates["s_trans"]
-    if source == "scorer":
+    from rfmpose.inference.rankers import resolve_source
+
+    available = {name for name, key in (("scorer", "s_rot"), ("value", "v_rot")) if key in candidates}
+    source = resolve_source(ranks_by(ranker), available)
+    prefix = {"scorer": "s", "value": "v"}.get(source)
+    if prefix is None or f"{prefix}_rot" not in candidates:
         return None, None
-    return candidates.get("v_rot"), candidates.get("v_trans")
+    return candidates[f"{prefix}_rot"], candidates[f"{prefix}_trans"]
+
+
+#: The error of a ranker whose learned scores the model does not have.
+_MISSING = {
+    "scorer": "ranker=scorer needs a model with a scorer; fit one with `rfmpose fit stage=scorer "
+              "init_from=FM.ckpt` (docs/training.md)",
+    "value": "this ranker needs critic values, which a stage=fm model does not have; use ranker=none or "
+             "random, or a stage=ppo checkpoint",
+}
 
 
 def rank_candidates(rotations: Tensor, translations: Tensor, ranker: Any, keep_ratio: float,
@@ -114,26 +138,28 @@ def rank_candidates(rotations: Tensor, translations: Tensor, ranker: Any, keep_r
 
     Returns:
         ``(rot_scores, trans_scores, rot_keep, trans_keep)``: the scores ``(B, K)`` the ranker
-        ranked by (higher is better; None for a ranker that reads none: ``none``, ``random``,
-        ``auto`` without a critic) and its 0/1 keep-weights ``(B, K)``.
+        ranked by (higher is better; None for a ranker that read none: ``none``, ``random``,
+        ``auto`` with nothing to read) and its 0/1 keep-weights ``(B, K)``.
 
     Raises:
         UserError: As :func:`rank_and_aggregate`.
     """
+    from rfmpose.inference.rankers import resolve_source
+
     b, k = rotations.shape[:2]
-    if getattr(ranker, "needs_ground_truth", False):
+    learned = rot_scores is not None and trans_scores is not None
+    available = ({"scorer", "value"} if learned else set()) | (
+        {"box_fit"} if size is not None and batch is not None and "points" in batch else set())
+    source = resolve_source(ranks_by(ranker), available)
+    if source == "ground_truth":
         rot_scores, trans_scores = _oracle_scores(rotations, translations, batch)
-    elif getattr(ranker, "needs_geometry", False) or (
-            getattr(ranker, "uses_geometry", False) and (rot_scores is None or trans_scores is None)
-            and size is not None and batch is not None and "points" in batch):
+    elif source == "box_fit":
         rot_scores, trans_scores = _geometric_scores(ranker, rotations, translations, batch, size)
-    elif getattr(ranker, "needs_scores", False) and (rot_scores is None or trans_scores is None):
-        raise UserError("this ranker needs critic values, which a stage=fm model does not have; "
-                        "use ranker=none or random, or a stage=ppo checkpoint")
-    rot_w, trans_w = ranker(rot_scores, trans_scores, keep_ratio, num_candidates=k, batch_size=b)
-    if not any(getattr(ranker, flag, False) for flag in ("uses_scores", "needs_scores", "needs_geometry",
-                                                         "uses_geometry")):
+    elif source in _MISSING and not learned:
+        raise UserError(_MISSING[source])
+    elif source is None:
         rot_scores = trans_scores = None  # ranked without them (`none`, `random`): not what it kept by
+    rot_w, trans_w = ranker(rot_scores, trans_scores, keep_ratio, num_candidates=k, batch_size=b)
     return rot_scores, trans_scores, rot_w.to(rotations.device), trans_w.to(rotations.device)
 
 
@@ -145,19 +171,21 @@ def rank_and_aggregate(rotations: Tensor, translations: Tensor, ranker: Any, agg
     Args:
         rotations: Candidate rotations.
         translations: Candidate translations.
-        ranker: A ranker (``needs_scores`` rankers get ``rot_scores``/``trans_scores``;
-            ``needs_ground_truth`` rankers the negative true errors from ``batch``;
-            ``needs_geometry`` rankers score from ``batch["points"]`` and ``size``).
+        ranker: A ranker; what it reads follows from its ``ranks_by``
+            (:class:`~rfmpose.inference.rankers.Ranker`): the learned ``rot_scores`` /
+            ``trans_scores``, the negative true errors from ``batch``, or the box fit of
+            ``batch["points"]`` and ``size``.
         aggregator: An aggregator.
         keep_ratio: ρ.
-        rot_scores: Critic values ``V_rot`` ``(B, K)``, higher is better (None without a critic).
-        trans_scores: Critic values ``V_trans`` ``(B, K)``.
+        rot_scores: Learned rotation scores ``(B, K)`` (the scorer's or the critic's,
+            :func:`learned_scores`), higher is better; None without.
+        trans_scores: Learned translation scores ``(B, K)``.
         batch: The object samples.
         size: Predicted box sides ``(B, 3)`` in metres.
 
     Raises:
-        UserError: If the ranker needs scores the model does not have, or ground truth the
-            batch does not hold.
+        UserError: If the ranker needs scores the model does not have, ground truth the
+            batch does not hold, or (``box_fit``) a size or points that are missing.
     """
     _, _, rot_w, trans_w = rank_candidates(rotations, translations, ranker, keep_ratio, rot_scores, trans_scores,
                                            batch, size)

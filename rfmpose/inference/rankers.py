@@ -54,29 +54,44 @@ def _shape(rot_scores, trans_scores, num_candidates, batch_size) -> tuple[tuple[
     return (int(batch_size or 1), int(num_candidates)), torch.device("cpu")
 
 
+#: What ``ranker=auto`` ranks by, in order of preference: the first score the model has.
+BEST_ORDER = ("scorer", "value", "box_fit")
+
+#: What a ranker may rank by (:attr:`Ranker.ranks_by`).
+SOURCES = ("nothing", "value", "scorer", "box_fit", "ground_truth", "best")
+
+
+def resolve_source(ranks_by: str, available: Any) -> str | None:
+    """The scores a ranker reads, given what is ``available`` (a collection of ``scorer``,
+    ``value``, ``box_fit``): ``best`` (``auto``) takes the first of :data:`BEST_ORDER` there
+    is; ``nothing`` reads none (None); any other source is read as it is (and is an error later
+    when it is missing). The one place where the ``auto`` rule is written."""
+    if ranks_by == "best":
+        return next((source for source in BEST_ORDER if source in available), None)
+    return None if ranks_by == "nothing" else ranks_by
+
+
+def model_scores(model: Any) -> set[str]:
+    """The scores a :class:`~rfmpose.models.pose_model.PoseModel` can give its candidates:
+    ``scorer`` (a scorer), ``value`` (a critic), ``box_fit`` (a size head)."""
+    have = {"scorer": getattr(model, "scorer", None), "value": getattr(model, "critic", None),
+            "box_fit": getattr(model, "size", None)}
+    return {name for name, part in have.items() if part is not None}
+
+
 class Ranker:
     """Base class of rankers.
 
     Attributes:
-        needs_scores: Whether the ranker cannot work without the critic's values.
-        uses_scores: Whether it reads the critic's values when the model has a critic (the
-            model computes them only then).
-        needs_ground_truth: Whether it reads ground truth (evaluation-only oracles).
-        needs_geometry: Whether it scores candidates from the cloud and the predicted size
-            (:meth:`BoxFitRanker.geometric_scores`) instead of the critic.
-        uses_geometry: Whether it scores from the cloud and the size when the model has a size
-            head and no learned scores (``auto``).
-        scores_from: Which learned scores it reads (:func:`rfmpose.inference.pipeline.learned_scores`):
-            ``critic`` (the critic's values), ``scorer`` (the scorer's scores) or ``best`` (the
-            scorer's when the model has one, else the critic's).
+        ranks_by: What the ranker reads, the one statement of its needs: ``nothing`` (``none``,
+            ``random``), ``value`` (the critic's values V_rot, V_trans: a stage-2 model),
+            ``scorer`` (the scorer's s_rot, s_trans: a ``stage=scorer`` model), ``box_fit`` (the
+            cloud and the predicted size, through :meth:`BoxFitRanker.geometric_scores`),
+            ``ground_truth`` (minus the true errors: evaluation-only oracles) or ``best``
+            (``auto``: the first of :data:`BEST_ORDER` the model has, :func:`resolve_source`).
     """
 
-    scores_from = "critic"
-    needs_scores = False
-    uses_scores = False
-    needs_ground_truth = False
-    needs_geometry = False
-    uses_geometry = False
+    ranks_by = "nothing"
 
     def __call__(
         self,
@@ -94,8 +109,7 @@ class Ranker:
 class ValueRanker(Ranker):
     """Keep the top ρ by the critic: rotations by V_rot, translations by V_trans."""
 
-    needs_scores = True
-    uses_scores = True
+    ranks_by = "value"
     #: The error when the model has no such scores.
     missing = "the value ranker needs critic scores; this model has no critic"
 
@@ -111,7 +125,7 @@ class ScorerRanker(ValueRanker):
     """Keep the top ρ by the model's scorer (:mod:`rfmpose.models.scorer`): rotations by
     ``s_rot``, translations by ``s_trans``. Needs a model fitted with ``stage=scorer``."""
 
-    scores_from = "scorer"
+    ranks_by = "scorer"
     missing = "the scorer ranker needs scorer scores; this model has no scorer"
 
 
@@ -129,7 +143,7 @@ class BoxFitRanker(Ranker):
         margin: Relative widening of the box sides (0.2: 20 %).
     """
 
-    needs_geometry = True
+    ranks_by = "box_fit"
 
     def __init__(self, margin: float = 0.2) -> None:
         if not margin >= 0:
@@ -175,26 +189,14 @@ class AutoRanker(Ranker):
         margin: The box fit's margin (:class:`BoxFitRanker`).
     """
 
-    scores_from = "best"
-    uses_scores = True
-    uses_geometry = True
+    ranks_by = "best"
 
     def __init__(self, margin: float = 0.2) -> None:
         self.box_fit = BoxFitRanker(margin)
 
     def geometric_scores(self, rotations: Tensor, translations: Tensor, points: Tensor, size: Tensor) -> tuple[Tensor, Tensor]:
-        """The box-fit scores (:meth:`BoxFitRanker.geometric_scores`), read only without a critic."""
+        """The box-fit scores (:meth:`BoxFitRanker.geometric_scores`), read only without learned scores."""
         return self.box_fit.geometric_scores(rotations, translations, points, size)
-
-    @staticmethod
-    def ranks_by(model: Any) -> str | None:
-        """What this ranker ranks ``model``'s candidates by: ``scorer``, ``value``, ``box_fit`` or
-        None (all kept)."""
-        if getattr(model, "scorer", None) is not None:
-            return "scorer"
-        if getattr(model, "critic", None) is not None:
-            return "value"
-        return "box_fit" if getattr(model, "size", None) is not None else None
 
     def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
         """Top-ρ masks of the scores it was given (scorer, critic or box fit), all-ones masks without."""
@@ -230,8 +232,7 @@ class OracleRanker(Ranker):
     Training and prediction refuse this ranker; only evaluation may use it.
     """
 
-    needs_scores = True
-    needs_ground_truth = True
+    ranks_by = "ground_truth"
 
     def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):
         """Top-ρ masks of the negative errors."""

@@ -64,21 +64,6 @@ class Refinement:
             return cls(**{key: value[key] for key in value})
         raise UserError(f"sampling.refine={value!r}; expected a mapping of passes, start, steps (or an int)")
 
-    @classmethod
-    def from_sampling(cls, sampling: Any) -> "Refinement":
-        """The refinement of a config's ``sampling`` section: its ``refine`` (null: off), the
-        default where the section has none."""
-        if sampling is None or "refine" not in sampling:
-            return DEFAULT_REFINE
-        from rfmpose.config import to_plain
-
-        return cls.of(to_plain(sampling["refine"]))
-
     def as_dict(self) -> dict[str, Any]:
         """The fields as a plain mapping (for configs and saved settings)."""
         return dataclasses.asdict(self)
-
-
-#: Every estimate's refinement unless told otherwise: one pass starting at t = 0.9, two steps
-#: (configs' ``sampling.refine`` says the same, checked by the tests).
-DEFAULT_REFINE = Refinement()

@@ -355,7 +355,7 @@ class NocsMAP(Metric):
         iou = iou_3d(
             t(p_rot)[:, None], t(p_t)[:, None], t(p_size)[:, None],
             t(g_rot)[None], t(g_t)[None], t(g_size)[None],
-            symmetric=sym, steps=self.symmetry_steps,
+            symmetric=sym, symmetry_steps=self.symmetry_steps,
         )
         return iou.numpy()
 

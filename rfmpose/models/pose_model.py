@@ -6,7 +6,7 @@ stage-2 recipe (:mod:`rfmpose.training.ppo`) refines its velocity field and trai
 and inference (:class:`rfmpose.PoseEstimator`, ``rfmpose eval``/``predict``/``track``) calls
 :meth:`PoseModel.sample` and :meth:`PoseModel.estimate`. It is built from a plain ``spec``
 (component names and sizes), which checkpoints store, so loading needs no Hydra
-(:func:`rfmpose.inference.loading.load_pose_model`).
+(:func:`rfmpose.inference.checkpoints.load_pose_model`).
 """
 
 from __future__ import annotations
@@ -19,9 +19,8 @@ import torch
 from torch import Tensor, nn
 
 from rfmpose.config import to_plain
-from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
-from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
-from rfmpose.inference.pipeline import build_component, build_ranker, learned_scores, rank_candidates
+from rfmpose.inference.pipeline import (build_component, build_ranker, learned_scores, rank_candidates,
+                                        reads_learned_scores)
 from rfmpose.models import encoders as _encoders  # noqa: F401  (registers the encoders)
 from rfmpose.models.critic import Critic
 from rfmpose.models.networks import TorchNetworks
@@ -176,7 +175,7 @@ class PoseModel(nn.Module):
         return torch.randn(b, k, d, generator=generator, dtype=points.dtype, device=device).to(points.device)
 
     @torch.no_grad()
-    def sample(self, points: Tensor, num_candidates: int = 50, steps: int = 20, x_init: Tensor | None = None,
+    def sample(self, points: Tensor, num_candidates: int, steps: int, x_init: Tensor | None = None,
                t0: float = 0.0, generator: torch.Generator | None = None, return_path: bool = False,
                score: bool = False, networks: Any = None, encoded: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
         """K pose candidates per object, integrated from the prior (or from a given pose).
@@ -237,55 +236,51 @@ class PoseModel(nn.Module):
         return out
 
     @torch.no_grad()
-    def estimate(self, batch: Mapping[str, Any], num_candidates: int = 50, steps: int = 20, ranker: Any = DEFAULT_RANKER,
-                 aggregator: Any = DEFAULT_AGGREGATOR, keep_ratio: float = DEFAULT_KEEP_RATIO, x_init: Tensor | None = None, t0: float = 0.0,
-                 generator: torch.Generator | None = None, return_candidates: bool = False,
-                 cloud_filter: Any = None, networks: Any = None, refine: Any = DEFAULT_REFINE) -> dict[str, Tensor]:
+    def estimate(self, batch: Mapping[str, Any], settings: Any = None, x_init: Tensor | None = None, t0: float = 0.0,
+                 generator: Any = None, return_candidates: bool = False, networks: Any = None) -> dict[str, Tensor]:
         """Poses of a batch of object samples: K candidates, ranked, aggregated, then refined.
 
         Args:
             batch: Object samples; ``points (B, N, 3)`` is needed (the ``oracle`` ranker also
                 reads ``R``, ``t``, ``category``, ``handle_visible``).
-            num_candidates: K.
-            steps: H (from ``t0``).
-            ranker: Ranker spec or instance (``auto``: by the critic when the model has one,
-                else by the box fit of its size head).
-            aggregator: Aggregator spec or instance.
-            keep_ratio: ρ of the ranker.
+            settings: An :class:`~rfmpose.inference.settings.InferenceSettings` (or a mapping
+                of some of its fields; None: the defaults): K, H (from ``t0``), the ranker and ρ,
+                the aggregator, the cloud filter (None: the model's own) and the refinement
+                passes, each a warm start of the flow from the current estimate with K new
+                candidates. ``backend``, ``precision``, ``num_points`` and ``max_batch`` are the
+                caller's (``networks``, the batch).
             x_init: Start poses of a warm-started flow (see :meth:`sample`).
             t0: Start time of a warm-started flow.
             generator: Torch generator of the prior draws, or one per object.
-            return_candidates: Also return ``candidates_R (B, K, 3, 3)``, ``candidates_t (B, K, 3)``,
-                the ranker's 0/1 keep-weights ``candidates_keep_rot``, ``candidates_keep_trans (B, K)``,
-                the scores it ranked by (``candidates_score_rot``, ``candidates_score_trans``, when
-                it read any) and, with a critic, ``candidates_v_rot``, ``candidates_v_trans (B, K)``,
-                with a scorer ``candidates_s_rot``, ``candidates_s_trans``.
-            cloud_filter: Cloud filter spec or instance (None: the model's own).
+            return_candidates: Also return the last pass's ``candidates_R (B, K, 3, 3)``,
+                ``candidates_t (B, K, 3)``, the ranker's 0/1 keep-weights ``candidates_keep_rot``,
+                ``candidates_keep_trans (B, K)``, the scores it ranked by (``candidates_score_rot``,
+                ``candidates_score_trans``, when it read any) and, with a critic,
+                ``candidates_v_rot``, ``candidates_v_trans (B, K)``, with a scorer
+                ``candidates_s_rot``, ``candidates_s_trans``.
             networks: The runner of the networks (see :meth:`sample`).
-            refine: Refinement passes after the first estimate, each a warm start of the flow
-                from the current estimate with K new candidates
-                (:class:`~rfmpose.inference.refinement.Refinement` or its config value; None or 0:
-                off). The candidates returned are the last pass's.
 
         Returns:
             ``{"R": (B, 3, 3), "t": (B, 3), "inlier_fraction": (B,)}`` (the fraction of points
             the cloud filter kept; + ``"size" (B, 3)`` with a size head, + candidates).
         """
-        points, inliers = self.observe(torch.as_tensor(batch["points"]).to(self.device), cloud_filter)
+        from rfmpose.inference.settings import InferenceSettings
+
+        s = InferenceSettings.of(settings)
+        points, inliers = self.observe(torch.as_tensor(batch["points"]).to(self.device), s.cloud_filter)
         batch = {**batch, "points": points}
-        rank, agg = build_ranker(ranker), build_component("aggregator", aggregator)
-        wants = getattr(rank, "uses_scores", False) or (getattr(rank, "needs_scores", False)
-                                                         and not getattr(rank, "needs_ground_truth", False))
-        score = (self.critic is not None or self.scorer is not None) and (wants or return_candidates)
-        refine = Refinement.of(refine)
+        rank, agg = build_ranker(s.ranker), build_component("aggregator", s.aggregator)
+        score = (self.critic is not None or self.scorer is not None) and (
+            reads_learned_scores(rank, self) or return_candidates)
         nets = TorchNetworks(self) if networks is None else networks
         encoded = nets.encode(points)
-        for i in range(1 + refine.passes):
+        steps = s.steps
+        for i in range(1 + s.refine.passes):
             if i > 0:
-                x_init, t0, steps = self.encode_pose(rotation, translation, points), refine.start, refine.steps
-            c = self.sample(points, num_candidates, steps, x_init=x_init, t0=t0, generator=generator, score=score,
+                x_init, t0, steps = self.encode_pose(rotation, translation, points), s.refine.start, s.refine.steps
+            c = self.sample(points, s.num_candidates, steps, x_init=x_init, t0=t0, generator=generator, score=score,
                             networks=nets, encoded=encoded)
-            ranked = rank_candidates(c["R"], c["t"], rank, float(keep_ratio), *learned_scores(rank, c), batch,
+            ranked = rank_candidates(c["R"], c["t"], rank, s.keep_ratio, *learned_scores(rank, c), batch,
                                      size=c.get("size"))
             rotation, translation = agg(c["R"], c["t"], *ranked[2:])
         out = {"R": rotation, "t": translation, "inlier_fraction": inliers}

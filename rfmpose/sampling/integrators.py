@@ -24,16 +24,17 @@ class Integrator:
     """Base class: a fixed-step explicit scheme.
 
     Args:
-        steps: Default number of steps H (overridable per call).
+        steps: Steps H of a call that gives none (None: every call must give its own; the
+            sampler always does, with the inference H).
     """
 
     #: velocity evaluations per step
     evaluations_per_step = 1
 
-    def __init__(self, steps: int = 20) -> None:
-        if steps < 1:
+    def __init__(self, steps: int | None = None) -> None:
+        if steps is not None and steps < 1:
             raise ValueError(f"steps must be >= 1, got {steps}")
-        self.steps = int(steps)
+        self.steps = None if steps is None else int(steps)
 
     def step(self, velocity_fn: VelocityFn, x: Tensor, t: float, dt: float) -> Tensor:
         """One step from ``x`` at time ``t`` to time ``t + dt``."""
@@ -49,6 +50,8 @@ class Integrator:
         return_path: bool = False,
     ) -> Tensor:
         """Integrate from ``t0`` to ``t1`` in ``steps`` equal steps."""
+        if steps is None and self.steps is None:
+            raise ValueError("no step count: pass steps=H (this integrator was built without a default)")
         n = self.steps if steps is None else int(steps)
         if n < 1:
             raise ValueError(f"steps must be >= 1, got {n}")

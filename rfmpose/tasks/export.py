@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from rfmpose.errors import UserError
-from rfmpose.inference import DEFAULT_KEEP_RATIO
+from rfmpose.inference.settings import InferenceSettings
 
 FORMATS = ("onnx", "torchscript")
 
@@ -28,10 +28,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("ckpt", nargs="?", metavar="CKPT", help="checkpoint (default: the bundled model)")
     parser.add_argument("--format", choices=FORMATS, default="onnx", help="graph format (default: onnx)")
     parser.add_argument("--output", metavar="DIR", help="output folder (default: ./<checkpoint name>-<format>)")
-    parser.add_argument("--num-candidates", type=int, default=50, help="K written to the settings (default 50)")
-    parser.add_argument("--steps", type=int, default=20, help="H written to the settings (default 20)")
-    parser.add_argument("--keep-ratio", type=float, default=DEFAULT_KEEP_RATIO,
-                        help=f"ρ written to the settings (default {DEFAULT_KEEP_RATIO})")
+    d = InferenceSettings()
+    parser.add_argument("--num-candidates", type=int, help=f"K written to the settings (default {d.num_candidates})")
+    parser.add_argument("--steps", type=int, help=f"H written to the settings (default {d.steps})")
+    parser.add_argument("--keep-ratio", type=float, help=f"ρ written to the settings (default {d.keep_ratio})")
     parser.add_argument("--verbose", action="store_true", help="full stack traces on errors")
 
 
@@ -56,8 +56,9 @@ def _check_runs(model: Any, graphs: dict[str, bytes], fmt: str, names: list[str]
         networks = TorchScriptNetworks(graphs, names)
     points = torch.randn(2, num_points, 3, generator=torch.Generator().manual_seed(0)) * 0.05
     points = points + torch.tensor([0.0, 0.0, 0.8])
-    outs = [model.estimate({"points": points}, 8, 4, ranker="auto", networks=n,
-                           generator=torch.Generator().manual_seed(0)) for n in (TorchNetworks(model), networks)]
+    check = InferenceSettings(num_candidates=8, steps=4, cloud_filter=None)
+    outs = [model.estimate({"points": points}, check, networks=n, generator=torch.Generator().manual_seed(0))
+            for n in (TorchNetworks(model), networks)]
     rot = float((outs[0]["R"] - outs[1]["R"]).abs().max())
     trans = float((outs[0]["t"] - outs[1]["t"]).abs().max())
     if not (rot <= ROTATION_TOLERANCE and trans <= TRANSLATION_TOLERANCE_M):
@@ -66,28 +67,31 @@ def _check_runs(model: Any, graphs: dict[str, bytes], fmt: str, names: list[str]
     return rot
 
 
-def export_checkpoint(ckpt: str | None, fmt: str, output: str | None, sampling: dict[str, Any]) -> Path:
-    """Export ``ckpt`` (None: the bundled model) as ``fmt`` graphs into ``output``; returns the folder.
+def export_checkpoint(ckpt: str | None, fmt: str, output: str | None, settings: Any = None) -> Path:
+    """Export ``ckpt`` (None: the bundled model) as ``fmt`` graphs into ``output``, with the
+    inference ``settings`` (:class:`~rfmpose.inference.settings.InferenceSettings` or a mapping
+    of its fields; None: the defaults, as ``predict`` runs); returns the folder.
 
     Raises:
         UserError: A bad checkpoint, format, setting or output, a network that does not export,
             or graphs that do not reproduce the model.
     """
     from rfmpose.api import DEFAULT_MODEL, DEFAULT_NUM_POINTS
-    from rfmpose.config import fraction_setting, int_setting
     from rfmpose.export.folder import SUFFIXES, check_output, export_settings, write_folder
-    from rfmpose.inference.loading import load_pose_model
+    from rfmpose.inference.checkpoints import load_pose_model
     from rfmpose.inference.named_models import checkpoint_path
 
     if fmt not in FORMATS:
         raise UserError(f"--format {fmt!r}; expected one of {', '.join(FORMATS)}")
-    int_setting("--num-candidates", sampling["num_candidates"])
-    int_setting("--steps", sampling["steps"])
-    fraction_setting("--keep-ratio", sampling["keep_ratio"])
+    settings = InferenceSettings.of(settings)
     path = checkpoint_path(ckpt) if ckpt else DEFAULT_MODEL
     folder = Path(output) if output else Path(f"{path.stem}-{fmt}")
     check_output(folder)
     model, info = load_pose_model(path, device="cpu")
+    if settings.cloud_filter is not None:  # the filter predict runs, not only the one it was trained with
+        from rfmpose.inference.pipeline import build_component
+
+        model.cloud_filter = build_component("cloud_filter", settings.cloud_filter)
     info["num_points"] = info["num_points"] or DEFAULT_NUM_POINTS
     if fmt == "onnx":
         from rfmpose.export.onnx import onnx_graphs as make_graphs
@@ -97,8 +101,8 @@ def export_checkpoint(ckpt: str | None, fmt: str, output: str | None, sampling: 
     graphs = {name: data for name, (data, _) in exported.items()}
     names = list(exported["encoder"][1]["outputs"])
     deviation = _check_runs(model, graphs, fmt, names, info["num_points"])
-    settings = export_settings(model, fmt, {n: s for n, (_, s) in exported.items()}, info, sampling)
-    write_folder(folder, {name + SUFFIXES[fmt]: data for name, data in graphs.items()}, settings)
+    written = export_settings(model, fmt, {n: s for n, (_, s) in exported.items()}, info, settings)
+    write_folder(folder, {name + SUFFIXES[fmt]: data for name, data in graphs.items()}, written)
     sizes = ", ".join(f"{name}{SUFFIXES[fmt]} {len(data) / 1e6:.1f} MB" for name, data in graphs.items())
     print(f"rfmpose export: {path} -> {folder}/ ({sizes}; checked: poses within {deviation:.1g} of torch)")
     return folder
@@ -106,6 +110,10 @@ def export_checkpoint(ckpt: str | None, fmt: str, output: str | None, sampling: 
 
 def main(opts: argparse.Namespace) -> int:
     """``rfmpose export``; returns 0."""
-    export_checkpoint(opts.ckpt, opts.format, opts.output,
-                      {"num_candidates": opts.num_candidates, "steps": opts.steps, "keep_ratio": opts.keep_ratio})
+    given = {"num_candidates": opts.num_candidates, "steps": opts.steps, "keep_ratio": opts.keep_ratio}
+    try:
+        settings = InferenceSettings.of({key: value for key, value in given.items() if value is not None})
+    except UserError as exc:  # name the option
+        raise UserError("--" + str(exc).replace("_", "-", 2)) from None
+    export_checkpoint(opts.ckpt, opts.format, opts.output, settings)
     return 0

@@ -3,8 +3,9 @@
 ``stage=fm`` pretrains the flow (:class:`rfmpose.training.fm.FlowMatchingModule`);
 ``stage=ppo init_from=FM.ckpt`` refines it with PPO (:class:`rfmpose.training.ppo.PPOModule`);
 ``stage=scorer init_from=CKPT`` fits a candidate scorer to a frozen model's candidates
-(:class:`rfmpose.training.scorer.ScorerModule`).
-The run folder ``cfg.run_dir`` receives
+(:class:`rfmpose.training.scorer.ScorerModule`). Each stage is a registered recipe (registry kind
+``recipe``, :class:`rfmpose.training.recipe.Recipe`), so a plugin adds ``stage=NAME`` as it adds an
+encoder. The run folder ``cfg.run_dir`` receives
 ``checkpoints/last.ckpt`` and ``checkpoints/best-*.ckpt`` (best by ``val/5deg2cm``, both
 written atomically), CSV logs (``csv/metrics.csv``) and TensorBoard logs (``tb/``).
 ``stage.resume=PATH`` continues an interrupted run from a checkpoint (weights, EMA, optimiser,
@@ -20,9 +21,12 @@ from typing import Any
 
 from rfmpose.errors import UserError
 
-#: The LightningModule of each stage.
-STAGE_MODULES = {"fm": "rfmpose.training.fm.FlowMatchingModule", "ppo": "rfmpose.training.ppo.PPOModule",
-                 "scorer": "rfmpose.training.scorer.ScorerModule"}
+def stage_names() -> list[str]:
+    """The stages ``rfmpose fit`` can train: the registered recipes (kind ``recipe``), built-in
+    and from plugins."""
+    from rfmpose.registry import names
+
+    return names("recipe")
 
 #: Validation metric that picks the best checkpoint.
 MONITOR = "val/5deg2cm"
@@ -53,7 +57,7 @@ def _atomic_checkpoint_class():
 
 def _check_resume(path: Path, stage: str) -> dict[str, Any]:
     """Refuse a missing, unreadable, foreign or other-stage ``stage.resume`` before training."""
-    from rfmpose.inference.loading import read_checkpoint
+    from rfmpose.inference.checkpoints import read_checkpoint
 
     if not path.is_file():
         raise UserError(f"stage.resume={path}: no such checkpoint file")
@@ -125,8 +129,10 @@ def format_table(metrics: dict[str, float]) -> str:
 def _stage(cfg: Any) -> str:
     """The stage to train, refused if unknown or if the config's preset belongs to the other."""
     stage = str(cfg.stage.name)
-    if stage not in STAGE_MODULES:
-        raise UserError(f"unknown stage {stage!r}; expected stage=fm, stage=ppo or stage=scorer")
+    known = stage_names()
+    if stage not in known:
+        raise UserError(f"unknown stage {stage!r}; expected one of {', '.join(f'stage={n}' for n in known)} "
+                        "(the registered recipes)")
     preset = cfg.get("preset") or {}
     if preset.get("stage") and preset.get("stage") != stage:
         raise UserError(f"experiment={preset.get('name')} is a stage={preset.get('stage')} preset, this run is "
@@ -171,12 +177,9 @@ def _build(cfg: Any, stage: str) -> tuple[Any, Any]:
 
 def _build_module(cfg: Any, stage: str) -> Any:
     """The stage's LightningModule of a composed config."""
-    import importlib
+    from rfmpose.registry import RegistryError, get
 
-    from rfmpose.registry import RegistryError
-
-    module_path, name = STAGE_MODULES[stage].rsplit(".", 1)
-    module_class = getattr(importlib.import_module(module_path), name)
+    module_class = get("recipe", stage)
     try:
         return module_class.from_config(cfg)
     except (RegistryError, ValueError, TypeError) as exc:

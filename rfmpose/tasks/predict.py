@@ -383,7 +383,8 @@ def run(cfg: Any) -> int:
     from rfmpose.api import PoseEstimator, validate_inputs
     from rfmpose.config import int_setting
     from rfmpose.fileio import write_json
-    from rfmpose.inference.loading import BASELINE_PREFIX, sampling_options
+    from rfmpose.inference.loading import BASELINE_PREFIX
+    from rfmpose.inference.settings import from_config
 
     output = check_output(cfg)
     clouds, categories = load_inputs(cfg)
@@ -392,10 +393,9 @@ def run(cfg: Any) -> int:
     if str(ckpt or "").startswith(BASELINE_PREFIX):
         raise UserError(f"--ckpt {ckpt}: predict needs a model (a checkpoint or a model name such as "
                         "bundled); baselines score a test split: rfmpose eval ckpt=baseline:centroid")
-    num_candidates, steps, options = sampling_options(cfg)  # the one reading of eval and predict
+    settings = from_config(cfg)  # the one reading of eval, predict and track
     seed = int_setting("seed", cfg.get("seed", 0) or 0, minimum=0)
-    estimator = PoseEstimator.from_checkpoint(ckpt, device=str(_get(cfg, "device", "cpu")),
-                                              num_candidates=num_candidates, steps=steps, seed=seed, **options)
+    estimator = PoseEstimator.from_checkpoint(ckpt, settings, device=str(_get(cfg, "device", "cpu")), seed=seed)
     with_candidates = bool(_get(cfg, "candidates", False))
     poses = estimator.estimate_batch(clouds, categories, return_candidates=with_candidates)
     try:

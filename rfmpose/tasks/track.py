@@ -19,9 +19,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rfmpose.config import to_plain as _plain
 from rfmpose.errors import UserError
-from rfmpose.inference import DEFAULT_RANKER
 
 
 
@@ -61,9 +59,8 @@ def run(cfg) -> int:
     run_dir = Path(str(cfg.run_dir))
     info = {"sequence": str(seq_path), "checkpoint": str(cfg.get("ckpt")),
             "model": getattr(estimator, "name", None),
-            "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__}}
-    callback = track_sequence(model, source, run_dir, settings, ranker=_plain(cfg.get("ranker")) or DEFAULT_RANKER,
-                              aggregator=_plain(cfg.get("aggregator")), device=device, info=info,
+            "settings": settings.as_dict()}
+    callback = track_sequence(model, source, run_dir, settings, device=device, info=info,
                               networks=getattr(estimator, "networks", None), progress=True)
     print(format_summary(callback.summary, title=f"tracking {seq_path.name} ({info['model']}, init={settings.init})"))
     if source.skipped:

@@ -295,12 +295,25 @@ def check_named_model(obj: Any) -> None:
     """The path of a checkpoint file that loads as a pose model."""
     from pathlib import Path
 
-    from rfmpose.inference.loading import load_pose_model
+    from rfmpose.inference.checkpoints import load_pose_model
 
     assert isinstance(obj, Path) and obj.is_file(), f"a named model must return a checkpoint path, got {obj!r}"
     model, info = load_pose_model(obj)
-    assert info["stage"] in ("fm", "ppo", "scorer") and model is not None
+    assert isinstance(info["stage"], str) and model is not None
 
+
+def check_recipe(obj: Any) -> None:
+    """A training recipe: a :class:`~rfmpose.training.recipe.Recipe` subclass (so a
+    LightningModule) with a ``stage`` name and its own ``from_config(cfg)``."""
+    from rfmpose.training.recipe import Recipe
+
+    assert isinstance(obj, type) and issubclass(obj, Recipe), f"a recipe must be a Recipe subclass, got {obj!r}"
+    assert isinstance(obj.stage, str) and obj.stage, "a recipe needs its stage name in the class attribute stage"
+    assert obj.from_config.__func__ is not Recipe.from_config.__func__, "a recipe must implement from_config(cfg)"
+
+
+#: Kinds whose registered object is checked as it is (a class), not built.
+UNBUILT_KINDS = ("recipe",)
 
 CHECKS: dict[str, Callable[[Any], None]] = {
     "size_head": check_size_head,
@@ -316,6 +329,7 @@ CHECKS: dict[str, Callable[[Any], None]] = {
     "cloud_filter": check_cloud_filter,
     "scorer": check_scorer,
     "named_model": check_named_model,
+    "recipe": check_recipe,
 }
 
 
@@ -325,6 +339,6 @@ def check_component(kind: str, name: str, **kwargs: Any) -> Any:
     Returns:
         The built component.
     """
-    obj = registry.build(kind, {"name": name, **kwargs})
+    obj = registry.get(kind, name) if kind in UNBUILT_KINDS else registry.build(kind, {"name": name, **kwargs})
     CHECKS[kind](obj)
     return obj

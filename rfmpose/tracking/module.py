@@ -19,17 +19,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Dict
+from typing import Any
 
 import lightning as L
 import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
-from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
 from rfmpose.inference.pipeline import build_component, build_ranker
+from rfmpose.inference.settings import InferenceSettings
 
 #: Per-instance modes of a frame's plan.
 TRACK, GT_NOISE, DETECT = "track", "gt_noise", "detect"
@@ -45,11 +45,9 @@ class TrackSettings:
         start_time: t0 of the warm-started flow.
         num_candidates: K of a tracked frame.
         steps: H' of a tracked frame (integration steps from t0 to 1).
-        detect_candidates: K of a full single-frame estimate (``init=detect``).
-        detect_steps: H of a full single-frame estimate.
-        keep_ratio: ρ of the ranker.
-        refine: Refinement passes of every estimate, tracked or detected
-            (:class:`~rfmpose.inference.refinement.Refinement` fields; ``sampling.refine``).
+        detect: The :class:`~rfmpose.inference.settings.InferenceSettings` of full single-frame
+            estimates (``init=detect``: K, H), and of every estimate's ranker, ρ, aggregator and
+            refinement passes, tracked or detected (or a mapping of its fields).
         rot_noise_deg: CAPTRA rotation perturbation: |N(0,1)|·this, random axis.
         trans_noise_cm: CAPTRA translation perturbation: N(0,1)·this, random direction.
         seed: Seed of the perturbations and the prior draws.
@@ -59,10 +57,7 @@ class TrackSettings:
     start_time: float = 0.7
     num_candidates: int = 10
     steps: int = 6
-    detect_candidates: int = 50
-    detect_steps: int = 20
-    keep_ratio: float = DEFAULT_KEEP_RATIO
-    refine: Dict[str, Any] = field(default_factory=DEFAULT_REFINE.as_dict)
+    detect: Any = field(default_factory=InferenceSettings)
     rot_noise_deg: float = 5.0
     trans_noise_cm: float = 3.0
     seed: int = 0
@@ -74,7 +69,18 @@ class TrackSettings:
             raise ValueError(f"track.start_time must be in [0, 1), got {self.start_time}")
         if int(self.num_candidates) < 1 or int(self.steps) < 1:
             raise ValueError("track.num_candidates and track.steps must be >= 1")
-        self.refine = Refinement.of(self.refine).as_dict()
+        self.detect = InferenceSettings.of(self.detect)
+
+    @property
+    def tracked(self) -> InferenceSettings:
+        """The settings of a tracked frame: :attr:`detect`'s with this K and H' (the points are
+        filtered before the seed is encoded, so the estimate filters them no more)."""
+        return self.detect.replace(num_candidates=int(self.num_candidates), steps=int(self.steps), cloud_filter="none")
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain data (``summary.json``)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {**out, "detect": self.detect.as_dict()}
 
 
 def collate_frame(frame: Any) -> dict[str, Any]:
@@ -132,21 +138,20 @@ class TrackingModule(L.LightningModule):
 
     Args:
         model: The :class:`~rfmpose.models.pose_model.PoseModel`.
-        settings: :class:`TrackSettings`.
-        ranker: Ranker spec or instance (default ``auto``: critic values if the model has a
-            critic, else the box fit of its size head, else keep all).
-        aggregator: Aggregator spec or instance (default ``mode``).
+        settings: :class:`TrackSettings` (its ``detect`` settings name the ranker and aggregator).
         networks: The runner of the model's networks (an inference backend's,
             :mod:`rfmpose.inference.backends`); None: the model's modules in torch.
     """
 
-    def __init__(self, model: Any, settings: TrackSettings, ranker: Any = DEFAULT_RANKER, aggregator: Any = None,
-                 networks: Any = None) -> None:
+    def __init__(self, model: Any, settings: TrackSettings, networks: Any = None) -> None:
         super().__init__()
         self.model = model
         self.settings = settings
-        self.ranker = build_ranker(ranker, purpose="tracking")
-        self.aggregator = build_component("aggregator", DEFAULT_AGGREGATOR if aggregator is None else aggregator)
+        d = settings.detect
+        components = {"ranker": build_ranker(d.ranker, purpose="tracking"),
+                      "aggregator": build_component("aggregator", d.aggregator)}
+        self.detect_settings = d.replace(**components)  # built once, not per frame
+        self.track_settings = settings.tracked.replace(**components)
         self.generator = torch.Generator().manual_seed(int(settings.seed) + 1)
         self.networks = networks
 
@@ -154,11 +159,8 @@ class TrackingModule(L.LightningModule):
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
 
-    def _estimate(self, batch: Mapping[str, Any], num_candidates: int, steps: int, **start: Any) -> tuple:
-        out = self.model.estimate(batch, int(num_candidates), int(steps), ranker=self.ranker, aggregator=self.aggregator,
-                                  keep_ratio=float(self.settings.keep_ratio), refine=self.settings.refine,
-                                  generator=self.generator,
-                                  networks=self.networks, **start)
+    def _estimate(self, batch: Mapping[str, Any], settings: InferenceSettings, **start: Any) -> tuple:
+        out = self.model.estimate(batch, settings, generator=self.generator, networks=self.networks, **start)
         return out["R"], out["t"], out.get("size")
 
     @torch.no_grad()
@@ -173,13 +175,12 @@ class TrackingModule(L.LightningModule):
         # filtered first, so that the seed is encoded about the centroid the flow decodes with
         points = self.model.observe(batch["points"].to(self.device))[0]
         x_init = self.model.encode_pose(seed_R.to(points), seed_t.to(points), points)
-        return self._estimate({**batch, "points": points}, s.num_candidates, s.steps, x_init=x_init,
-                              t0=float(s.start_time), cloud_filter="none")
+        return self._estimate({**batch, "points": points}, self.track_settings, x_init=x_init, t0=float(s.start_time))
 
     @torch.no_grad()
     def detect(self, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor | None]:
         """Full single-frame estimates, as ``rfmpose eval`` runs them: ``(R, t, size or None)``."""
-        return self._estimate(batch, self.settings.detect_candidates, self.settings.detect_steps)
+        return self._estimate(batch, self.detect_settings)
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int = 0) -> dict[str, Any]:
         """Poses of a frame's instances following ``batch["track"]`` (the callback's plan:

@@ -15,14 +15,14 @@ from typing import Any
 import lightning as L
 from torch.utils.data import DataLoader
 
-from rfmpose.inference import DEFAULT_RANKER
-from rfmpose.inference.refinement import Refinement
+from rfmpose.inference.settings import from_config
 from rfmpose.tracking.callback import TrackingCallback
 from rfmpose.tracking.module import FrameDataset, TrackingModule, TrackSettings
 
 
 def settings_from_config(cfg: Any) -> TrackSettings:
-    """:class:`TrackSettings` of a composed config (``cfg.track``, ``cfg.sampling``, ``seed``).
+    """:class:`TrackSettings` of a composed config (``cfg.track``, its inference settings
+    :func:`~rfmpose.inference.settings.from_config`, ``seed``).
 
     ``track.steps: null`` keeps the single-frame step size: ``round((1 − t0)·sampling.steps)``.
     """
@@ -33,9 +33,7 @@ def settings_from_config(cfg: Any) -> TrackSettings:
         steps = max(1, round((1.0 - t0) * int(sampling.steps)))
     return TrackSettings(
         init=str(tr.init), start_time=t0, num_candidates=int(tr.num_candidates), steps=int(steps),
-        detect_candidates=int(sampling.num_candidates), detect_steps=int(sampling.steps),
-        keep_ratio=float(sampling.keep_ratio), refine=Refinement.from_sampling(sampling).as_dict(),
-        rot_noise_deg=float(tr.get("rot_noise_deg", 5.0)),
+        detect=from_config(cfg), rot_noise_deg=float(tr.get("rot_noise_deg", 5.0)),
         trans_noise_cm=float(tr.get("trans_noise_cm", 3.0)), seed=int(cfg.get("seed", 0)),
     )
 
@@ -62,8 +60,7 @@ class FrameProgress(L.Callback):
         self.bar.close()
 
 
-def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, settings: TrackSettings,
-                   ranker: Any = DEFAULT_RANKER, aggregator: Any = None, device: str = "cpu",
+def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, settings: TrackSettings, device: str = "cpu",
                    info: dict[str, Any] | None = None, callbacks: Sequence[L.Callback] = (),
                    networks: Any = None, progress: bool = False) -> TrackingCallback:
     """Track every instance of ``frames`` with ``model`` (a :class:`~rfmpose.models.pose_model.PoseModel`).
@@ -72,9 +69,7 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
         model: The model.
         frames: A :class:`~rfmpose.data.sequences.FrameSource` or a list of ``SequenceFrame``.
         run_dir: Where ``track.jsonl`` and ``summary.json`` go.
-        settings: Sampling and initialisation settings.
-        ranker: Ranker spec (default ``auto``).
-        aggregator: Aggregator spec (default: ``mode``).
+        settings: Sampling and initialisation settings (with the ranker and aggregator).
         device: ``cpu`` or ``cuda``.
         info: Extra entries of ``summary.json``.
         callbacks: More Lightning callbacks (run after the tracking callback).
@@ -89,7 +84,7 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
         KeyboardInterrupt: On Ctrl-C (after ``track.jsonl`` got every finished frame; no
             ``summary.json``), with the SIGINT handler restored.
     """
-    module = TrackingModule(model, settings, ranker=ranker, aggregator=aggregator, networks=networks)
+    module = TrackingModule(model, settings, networks=networks)
     module.eval()
     callback = TrackingCallback(run_dir, settings, info=info)
     dataset = FrameDataset(frames)

@@ -5,7 +5,7 @@ and keeps an exponential moving average of it (``ema_net``), which validation, c
 inference weights and stage 2 use. It is built from the model's plain ``spec`` and the typed
 settings of :mod:`rfmpose.training.settings`, so ``save_hyperparameters`` stores plain values and
 ``FlowMatchingModule.load_from_checkpoint(path)`` needs no Hydra (for checkpoints of this layout;
-:func:`rfmpose.inference.loading.load_pose_model` reads every version for inference).
+:func:`rfmpose.inference.checkpoints.load_pose_model` reads every version for inference).
 
 Training (docs/concepts.md): straight paths ``x_t = (1 − t) x0 + t x1`` from ``x0 ~ N(0, I)`` to
 the data pose ``x1``, target velocity ``u = x1 − x0``, loss ``E‖Γθ(x_t, t | O) − u‖²``. Each
@@ -20,21 +20,19 @@ Validation samples K candidates per object with the EMA weights, ranks and avera
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
-import lightning as L
 import torch
 from torch import Tensor, nn
 
 from rfmpose.config import to_plain
 from rfmpose.errors import UserError
-from rfmpose.inference.pipeline import build_component, build_ranker
+from rfmpose.inference.settings import from_config
 from rfmpose.models.pose_model import PoseModel
-from rfmpose.registry import split_spec
-from rfmpose.training.settings import LossSettings, OptimSettings, ValidationSettings, as_dict, settings
-from rfmpose.training.validation import checkpoint_entry, log_accuracy, validate_batch, validation_settings
+from rfmpose.registry import register, split_spec
+from rfmpose.training.recipe import Recipe, lr_factor
+from rfmpose.training.settings import LossSettings, OptimSettings, as_dict, settings
 
 _OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
 
@@ -84,57 +82,34 @@ def sample_times(shape: tuple[int, ...], method: str = "uniform", mean: float = 
     raise ValueError(f"unknown time_sampling {method!r}; expected uniform or logit_normal")
 
 
-def lr_factor(step: int, warmup_steps: int = 0, schedule: str = "exponential",
-              decay_rate: float = 0.5, decay_steps: int = 10000, min_lr_ratio: float = 0.0,
-              total_steps: int | None = None) -> float:
-    """Learning-rate multiplier at optimiser step ``step``: linear warm-up from 1/warmup to 1,
-    then ``exponential`` (``decay_rate ** (s / decay_steps)``), ``cosine`` (to ``min_lr_ratio``
-    at ``total_steps``) or ``constant``; never below ``min_lr_ratio``."""
-    if warmup_steps > 0 and step < warmup_steps:
-        return (step + 1) / warmup_steps
-    s = step - max(warmup_steps, 0)
-    if schedule == "constant":
-        return 1.0
-    if schedule == "exponential":
-        return max(min_lr_ratio, decay_rate ** (s / max(decay_steps, 1)))
-    if schedule == "cosine":
-        span = max((total_steps or 1) - max(warmup_steps, 0), 1)
-        progress = min(1.0, s / span)
-        return min_lr_ratio + (1.0 - min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
-    raise ValueError(f"unknown lr schedule {schedule!r}; expected constant, exponential or cosine")
-
-
-
-class FlowMatchingModule(L.LightningModule):
-    """Flow-matching pretraining of a :class:`~rfmpose.models.pose_model.PoseModel`.
+@register("recipe", "fm")
+class FlowMatchingModule(Recipe):
+    """Flow-matching pretraining of a :class:`~rfmpose.models.pose_model.PoseModel` (``stage=fm``).
 
     Args:
         model: Keyword arguments of :class:`~rfmpose.models.pose_model.PoseModel` (its spec:
             ``encoder``, ``pose``, ``velocity``, ``size_head``, ``integrator``, ``cloud_filter``).
         loss: :class:`~rfmpose.training.settings.LossSettings` or a mapping of them.
         optim: :class:`~rfmpose.training.settings.OptimSettings` or a mapping of them.
-        validation: :class:`~rfmpose.training.settings.ValidationSettings` or a mapping.
+        validation: :class:`~rfmpose.inference.settings.InferenceSettings` of validation, or a mapping.
         num_points: Points per cloud of the training data (stored for the Python API).
     """
+
+    stage = "fm"
 
     def __init__(self, model: Mapping[str, Any] | None = None, loss: Any = None, optim: Any = None,
                  validation: Any = None, num_points: int | None = None) -> None:
         super().__init__()
         self.loss_settings = settings(LossSettings, loss, "loss")
         self.optim_settings = settings(OptimSettings, optim, "optim")
-        self.validation = settings(ValidationSettings, validation, "validation")
+        self.setup_validation(validation)
         self.net = PoseModel(**dict(to_plain(model or {})))
         self.ema_net = copy.deepcopy(self.net).requires_grad_(False)
         # Everything stored is plain Python, so checkpoints load with weights_only=True.
         self.save_hyperparameters({"model": self.net.spec, "loss": as_dict(self.loss_settings),
-                                   "optim": as_dict(self.optim_settings), "validation": as_dict(self.validation),
+                                   "optim": as_dict(self.optim_settings), "validation": self.validation.as_dict(),
                                    "num_points": num_points})
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
-        self.val_ranker = build_ranker(self.validation.ranker, purpose="training")
-        self.val_aggregator = build_component("aggregator", self.validation.aggregator)
-        from rfmpose.metrics.pose_accuracy import PoseAccuracy
-
-        self.val_accuracy = PoseAccuracy()
 
     @classmethod
     def from_config(cls, cfg: Any) -> "FlowMatchingModule":
@@ -145,9 +120,9 @@ class FlowMatchingModule(L.LightningModule):
         model = c.get("model") or {}
         spec = dict(encoder=c["encoder"], pose=c["pose"], velocity=model.get("velocity"),
                     size_head=model.get("size_head"), integrator=c.get("integrator", "euler"),
-                    cloud_filter=c.get("cloud_filter", "none"))
+                    cloud_filter=c.get("cloud_filter") or "none")
         val = c.get("val") or {}
-        validation = validation_settings(c, val.get("aggregator", "mean"), val.get("ranker"))
+        validation = from_config(c, **{key: val[key] for key in ("ranker", "aggregator") if val.get(key)})
         module = cls(spec, loss=c.get("loss"), optim=c.get("optim"), validation=validation,
                      num_points=(c.get("data") or {}).get("num_points"))
         if c.get("init_from"):
@@ -161,7 +136,7 @@ class FlowMatchingModule(L.LightningModule):
         Raises:
             UserError: The file is not a stage-1 checkpoint, or its networks have other shapes.
         """
-        from rfmpose.inference.loading import load_pose_model
+        from rfmpose.inference.checkpoints import load_pose_model
 
         source, _ = load_pose_model(path, expect_stage="fm", option="init_from")
         if (source.size is None) != (self.net.size is None):
@@ -179,6 +154,11 @@ class FlowMatchingModule(L.LightningModule):
             first = str(exc).strip().splitlines()[1:2] or [str(exc)]
             raise UserError(f"init_from={path}: its networks do not fit this run's (encoder, pose, velocity "
                             f"and size head must match): {first[0].strip()}") from None
+
+    @property
+    def validated_net(self) -> PoseModel:
+        """Validation scores the weights inference uses (:attr:`inference_net`)."""
+        return self.inference_net
 
     @property
     def inference_net(self) -> PoseModel:
@@ -264,12 +244,4 @@ class FlowMatchingModule(L.LightningModule):
         """The EMA model's loss and estimates (K candidates, ranked, aggregated)."""
         net = self.inference_net
         self.log("val/loss", self.losses(batch, net)["total"], batch_size=batch["points"].shape[0], sync_dist=True)
-        validate_batch(self, net, batch)
-
-    def on_validation_epoch_end(self) -> None:
-        """Log ``val/5deg2cm`` ... and the mean errors."""
-        log_accuracy(self, self.val_accuracy)
-
-    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Mark the checkpoint as an rfmpose stage-1 checkpoint with its model's spec."""
-        checkpoint["rfmpose"] = checkpoint_entry("fm", self)
+        super().validation_step(batch, batch_idx)

@@ -12,26 +12,26 @@ Validation runs the defaults (``ranker=auto``, which ranks by the scorer), as in
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from typing import Any
 
-import lightning as L
 import torch
 
 from rfmpose.config import to_plain
 from rfmpose.errors import UserError
-from rfmpose.inference import DEFAULT_AGGREGATOR
-from rfmpose.inference.pipeline import build_component, build_ranker, candidate_errors, rank_and_aggregate
+from rfmpose.inference.pipeline import candidate_errors, rank_and_aggregate
 from rfmpose.inference.refinement import Refinement
+from rfmpose.inference.settings import from_config
 from rfmpose.models.pose_model import PoseModel
 from rfmpose.models.scorer import listwise_loss
-from rfmpose.training.settings import ScorerSettings, ValidationSettings, as_dict, settings
-from rfmpose.training.validation import checkpoint_entry, log_accuracy, validate_batch, validation_settings
+from rfmpose.registry import register
+from rfmpose.training.recipe import Recipe, lr_factor
+from rfmpose.training.settings import ScorerSettings, as_dict, settings
 
 
-class ScorerModule(L.LightningModule):
-    """Supervised fitting of a model's candidate scorer, the rest of the model frozen.
+@register("recipe", "scorer")
+class ScorerModule(Recipe):
+    """Supervised fitting of a model's candidate scorer, the rest of the model frozen (``stage=scorer``).
 
     Build it with :meth:`from_checkpoint` (or :meth:`from_config`).
 
@@ -39,26 +39,23 @@ class ScorerModule(L.LightningModule):
         model: The :attr:`PoseModel.spec` of the frozen model (any stage); the scorer's spec is
             added from ``scorer.network``.
         scorer: :class:`~rfmpose.training.settings.ScorerSettings` or a mapping of them.
-        validation: :class:`~rfmpose.training.settings.ValidationSettings` or a mapping.
+        validation: :class:`~rfmpose.inference.settings.InferenceSettings` of validation, or a mapping.
         num_points: Points per cloud of the training data (stored for the Python API).
     """
+
+    stage = "scorer"
 
     def __init__(self, model: Mapping[str, Any], scorer: Any = None, validation: Any = None,
                  num_points: int | None = None) -> None:
         super().__init__()
         s = settings(ScorerSettings, scorer, "scorer")
-        val = settings(ValidationSettings, validation, "validation")
+        val = self.setup_validation(validation)
         self.net = PoseModel(**{**to_plain(model), "scorer": s.network})
         self.net.requires_grad_(False)
         self.net.scorer.requires_grad_(True)
-        self.save_hyperparameters({"model": self.net.spec, "scorer": as_dict(s), "validation": as_dict(val),
+        self.save_hyperparameters({"model": self.net.spec, "scorer": as_dict(s), "validation": val.as_dict(),
                                    "num_points": num_points})
-        self.settings, self.validation = s, val
-        self.val_ranker = build_ranker(val.ranker, purpose="training")
-        self.val_aggregator = build_component("aggregator", val.aggregator)
-        from rfmpose.metrics.pose_accuracy import PoseAccuracy
-
-        self.val_accuracy = PoseAccuracy()
+        self.settings = s
 
     @classmethod
     def from_checkpoint(cls, path: str, validation: Any = None, cloud_filter: Any = None,
@@ -70,7 +67,7 @@ class ScorerModule(L.LightningModule):
             UserError: The file is not a readable rfmpose checkpoint, or its model has no size
                 head (the scorer reads the predicted box).
         """
-        from rfmpose.inference.loading import load_pose_model
+        from rfmpose.inference.checkpoints import load_pose_model
 
         source, meta = load_pose_model(path, option="init_from")
         if source.size is None:
@@ -92,8 +89,7 @@ class ScorerModule(L.LightningModule):
         if not c.get("init_from"):
             raise UserError("stage=scorer needs init_from=PATH, the checkpoint whose candidates it learns to rank "
                             "(e.g. RUN/checkpoints/last.ckpt)")
-        validation = validation_settings(c, c.get("aggregator", DEFAULT_AGGREGATOR))
-        return cls.from_checkpoint(str(c["init_from"]), validation=validation, cloud_filter=c.get("cloud_filter"),
+        return cls.from_checkpoint(str(c["init_from"]), validation=from_config(c), cloud_filter=c.get("cloud_filter"),
                                    **(c.get("scorer") or {}))
 
     def train(self, mode: bool = True) -> "ScorerModule":
@@ -108,13 +104,8 @@ class ScorerModule(L.LightningModule):
         s = self.settings
         opt = torch.optim.AdamW(self.net.scorer.parameters(), lr=float(s.lr), weight_decay=float(s.weight_decay))
         total = max(int(self.trainer.estimated_stepping_batches), 1) if self._trainer is not None else 1
-
-        def factor(step: int) -> float:
-            if step < s.warmup_steps:
-                return (step + 1) / (s.warmup_steps + 1)
-            progress = min((step - s.warmup_steps) / max(total - s.warmup_steps, 1), 1.0)
-            return 0.5 * (1.0 + math.cos(math.pi * progress))
-
+        schedule = {"warmup_steps": int(s.warmup_steps), "schedule": "cosine", "total_steps": total}
+        factor = lambda step: lr_factor(step, **schedule)  # noqa: E731
         sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
@@ -125,7 +116,7 @@ class ScorerModule(L.LightningModule):
         s = self.settings
         points = self.net.observe(torch.as_tensor(batch["points"]).to(self.net.device))[0]
         refine = Refinement.of(self.validation.refine if s.fit_refinement else None)
-        k, x_init, t0, steps = int(s.train_candidates), None, 0.0, int(s.steps)
+        k, x_init, t0, steps = int(s.train_candidates), None, 0.0, int(s.steps or self.validation.steps)
         loss, stats = 0.0, {}
         for i in range(1 + refine.passes):
             with torch.no_grad():
@@ -163,15 +154,3 @@ class ScorerModule(L.LightningModule):
         for key, value in stats.items():
             self.log(f"train/{key}", value, batch_size=b, prog_bar=key == "top_rot_err_deg")
         return loss
-
-    def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
-        """Accuracy of the model ranked and aggregated as inference does (``auto``: by the scorer)."""
-        validate_batch(self, self.net, batch)
-
-    def on_validation_epoch_end(self) -> None:
-        """The accuracies, as in the other recipes."""
-        log_accuracy(self, self.val_accuracy)
-
-    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Mark the checkpoint as an rfmpose ``scorer``-stage checkpoint with its model's spec."""
-        checkpoint["rfmpose"] = checkpoint_entry("scorer", self)

@@ -19,8 +19,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, TypeVar
 
-from rfmpose.inference import DEFAULT_AGGREGATOR, DEFAULT_KEEP_RATIO, DEFAULT_RANKER
-from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
+from rfmpose.inference.settings import SamplingSchema
 
 T = TypeVar("T")
 
@@ -105,7 +104,8 @@ class PPOSettings:
 
     Attributes:
         sigma: Standard deviation σ of the Gaussian actions (paper: 0.2).
-        rollout_steps: Integration steps H of the rollouts (paper: 20, the inference H).
+        rollout_steps: Integration steps H of the rollouts (paper: the inference H; None: the
+            validation settings' H, ``sampling.steps``).
         exploration: Registered exploration strategy (kind ``exploration``): ``one_step``
             (default: noise at one step of each trajectory, group baseline) or ``every_step``
             (the paper's: every action drawn, GAE advantages).
@@ -136,7 +136,7 @@ class PPOSettings:
     """
 
     sigma: float = 0.2
-    rollout_steps: int = 20
+    rollout_steps: Optional[int] = None
     exploration: str = "one_step"
     rollouts_per_object: int = 8
     groups_per_object: int = 4
@@ -167,7 +167,9 @@ class PPOSettings:
             raise ValueError(f"ppo.sigma must be > 0, got {self.sigma}")
         _choice("ppo.value_target", self.value_target, ("return", "advantage"))
         _choice("ppo.actor_optimizer", self.actor_optimizer, ("adam", "sgd"))
-        for name in ("rollout_steps", "rollouts_per_object", "groups_per_object", "ppo_epochs", "critic_epochs"):
+        if self.rollout_steps is not None:
+            _at_least("ppo.rollout_steps", self.rollout_steps, 1)
+        for name in ("rollouts_per_object", "groups_per_object", "ppo_epochs", "critic_epochs"):
             _at_least(f"ppo.{name}", getattr(self, name), 1)
         for name in ("minibatch_size", "critic_points", "critic_minibatch_size", "critic_warmup_updates", "target_kl"):
             _at_least(f"ppo.{name}", getattr(self, name), 0)
@@ -180,7 +182,7 @@ class ScorerSettings:
     Attributes:
         network: The scorer's spec (registry kind ``scorer``): name and keyword arguments.
         train_candidates: Candidates the frozen flow draws per training object.
-        steps: Integration steps H of those candidates (the inference H).
+        steps: Integration steps H of those candidates (None: the inference H, ``sampling.steps``).
         lr: Peak learning rate (AdamW).
         weight_decay: Weight decay.
         warmup_steps: Linear warm-up steps, then a cosine decay to 0 at the last step.
@@ -194,7 +196,7 @@ class ScorerSettings:
 
     network: Dict[str, Any] = field(default_factory=lambda: {"name": "frame_pointnet"})
     train_candidates: int = 16
-    steps: int = 20
+    steps: Optional[int] = None
     lr: float = 1e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 60
@@ -204,35 +206,12 @@ class ScorerSettings:
 
     def __post_init__(self) -> None:
         _at_least("scorer.train_candidates", self.train_candidates, 2)
-        _at_least("scorer.steps", self.steps, 1)
+        if self.steps is not None:
+            _at_least("scorer.steps", self.steps, 1)
         _at_least("scorer.warmup_steps", self.warmup_steps, 0)
         for name in ("lr", "tau_rot_deg", "tau_trans_cm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"scorer.{name} must be > 0, got {getattr(self, name)}")
-
-
-@dataclass
-class ValidationSettings:
-    """How a recipe scores its model during training (from the config's ``sampling`` and groups).
-
-    Attributes:
-        num_candidates: K.
-        steps: H.
-        keep_ratio: ρ of the ranker.
-        ranker: Ranker spec (``auto``: the critic's values when the model has one).
-        aggregator: Aggregator spec.
-        refine: Refinement passes (:class:`~rfmpose.inference.refinement.Refinement` fields).
-    """
-
-    num_candidates: int = 50
-    steps: int = 20
-    keep_ratio: float = DEFAULT_KEEP_RATIO
-    ranker: Any = DEFAULT_RANKER
-    aggregator: Any = DEFAULT_AGGREGATOR
-    refine: Dict[str, Any] = field(default_factory=DEFAULT_REFINE.as_dict)
-
-    def __post_init__(self) -> None:
-        self.refine = Refinement.of(self.refine).as_dict()
 
 
 def settings(cls: type[T], values: Any, section: str) -> T:
@@ -260,7 +239,7 @@ def as_dict(value: Any) -> dict[str, Any]:
 
 #: Config sections whose schema is a settings class.
 SCHEMAS: Mapping[str, type] = {"loss": LossSettings, "optim": OptimSettings, "ppo": PPOSettings,
-                               "scorer": ScorerSettings}
+                               "scorer": ScorerSettings, "sampling": SamplingSchema}
 
 
 def register_configs() -> None:

@@ -9,8 +9,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-import rfmpose
-from rfmpose.inference import DEFAULT_RANKER
+from rfmpose.version import __version__
 
 
 def log_size_error(module: Any, out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> None:
@@ -25,11 +24,10 @@ def log_size_error(module: Any, out: Mapping[str, Tensor], batch: Mapping[str, A
 
 def validate_batch(module: Any, net: Any, batch: Mapping[str, Any]) -> None:
     """One validation batch of a recipe: ``net``'s estimates with the recipe's validation settings
-    (``module.validation``: K, H, ρ; ``module.val_ranker``, ``module.val_aggregator``) into
-    ``module.val_accuracy``, and the size error in the logs."""
-    v = module.validation
-    out = net.estimate(batch, int(v.num_candidates), int(v.steps), ranker=module.val_ranker,
-                       aggregator=module.val_aggregator, keep_ratio=float(v.keep_ratio), refine=v.refine)
+    (``module.validation``, with its ranker and aggregator built once: ``module.val_ranker``,
+    ``module.val_aggregator``) into ``module.val_accuracy``, and the size error in the logs."""
+    settings = module.validation.replace(ranker=module.val_ranker, aggregator=module.val_aggregator)
+    out = net.estimate(batch, settings)
     module.val_accuracy.update(out, batch)
     log_size_error(module, out, batch)
 
@@ -48,17 +46,8 @@ def log_accuracy(module: Any, accuracy: Any) -> None:
     accuracy.reset()
 
 
-def validation_settings(cfg: Mapping[str, Any], aggregator: Any, ranker: Any = None) -> dict[str, Any]:
-    """The ``ValidationSettings`` of a plain composed config: K, H, ρ and the refinement of
-    ``sampling``, the given ranker (None: the ``ranker`` group) and aggregator."""
-    sampling = cfg.get("sampling") or {}
-    settings = {key: sampling[key] for key in ("num_candidates", "steps", "keep_ratio", "refine") if key in sampling}
-    return {**settings, "ranker": cfg.get("ranker", DEFAULT_RANKER) if ranker is None else ranker,
-            "aggregator": aggregator}
-
-
 def checkpoint_entry(stage: str, module: Any) -> dict[str, Any]:
     """The ``checkpoint["rfmpose"]`` entry of a recipe's checkpoint: the stage, the version, the
     model's spec and the training point count (what inference reads)."""
-    return {"stage": stage, "version": rfmpose.__version__, "format": 2, "model": module.net.spec,
+    return {"stage": stage, "version": __version__, "format": 2, "model": module.net.spec,
             "num_points": module.hparams.get("num_points")}

@@ -47,19 +47,12 @@ def candidates_path_of_output(output: str | Path) -> Path:
 
 def score_kind(ranker: Any, model: Any = None) -> str | None:
     """What a ranker ranks by: ``box_fit``, ``oracle``, ``value`` (the critic), ``scorer`` or None;
-    for ``auto``, what it ranks ``model``'s candidates by (its scorer, else its critic, else its
-    size head's box)."""
-    if hasattr(ranker, "ranks_by") and model is not None:
-        return ranker.ranks_by(model)
-    if getattr(ranker, "needs_geometry", False):
-        return "box_fit"
-    if getattr(ranker, "needs_ground_truth", False):
-        return "oracle"
-    if getattr(ranker, "scores_from", None) == "scorer":
-        return "scorer"
-    if getattr(ranker, "uses_scores", False) or getattr(ranker, "needs_scores", False):
-        return "value"
-    return None
+    for ``auto``, what it ranks ``model``'s candidates by
+    (:func:`~rfmpose.inference.pipeline.score_source`)."""
+    from rfmpose.inference.pipeline import score_source
+
+    source = score_source(ranker, model)
+    return "oracle" if source == "ground_truth" else source
 
 
 def _numpy(x: Any, dtype: Any = np.float32) -> np.ndarray:

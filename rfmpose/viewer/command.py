@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from rfmpose.errors import UserError
-from rfmpose.viewer.loading import RunView, load_run
+from rfmpose.viewer.loading import RunView
+from rfmpose.viewer.runs import load_run
 
 DEFAULT_PORT = 8080
 ESTIMATE_FLAGS = ("ckpt", "input", "category", "depth", "mask", "intrinsics", "instance", "ranker")

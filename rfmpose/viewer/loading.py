@@ -1,6 +1,6 @@
 """A run folder read into a scene description (NumPy only; nothing here imports viser).
 
-:func:`load_run` reads what ``rfmpose eval`` (``predictions.jsonl`` + ``candidates.npz``),
+:func:`rfmpose.viewer.runs.load_run` reads what ``rfmpose eval`` (``predictions.jsonl`` + ``candidates.npz``),
 ``rfmpose predict --candidates`` (``OUT.json`` + ``OUT.candidates.npz``) and ``rfmpose track``
 (``track.jsonl`` + ``summary.json``, :mod:`rfmpose.viewer.tracks`) write into a :class:`RunView`:
 frames, and in each the objects with their estimated and true poses, errors, clouds and
@@ -254,33 +254,6 @@ def _data_root(run: Path) -> Any:
         cfg = yaml.safe_load(config.read_text(encoding="utf-8")) or {}
         return (cfg.get("data") or {}).get("root")
     return None
-
-
-def load_run(path: str | Path) -> RunView:
-    """Read a run folder of ``rfmpose eval`` or ``rfmpose track``, or the JSON of ``rfmpose
-    predict --candidates``.
-
-    Raises:
-        UserError: Missing, not such a run, a run without candidates (saying how to get them),
-            or files that do not parse.
-    """
-    path = Path(str(path)).expanduser()
-    if not path.exists():
-        raise UserError(f"{path} does not exist; expected a run folder of rfmpose eval or track, or the .json "
-                        "of rfmpose predict --candidates")
-    if path.is_file():
-        if path.suffix.lower() != ".json":
-            raise UserError(f"{path} is a {path.suffix or 'suffix-less'} file; expected a run folder of rfmpose "
-                            "eval or track, or the .json of rfmpose predict --candidates")
-        return load_predict(path)
-    if (path / TRACK_FILE).is_file():
-        from rfmpose.viewer.tracks import load_track
-
-        return load_track(path)
-    if (path / EVAL_FILE).is_file():
-        return load_eval(path)
-    raise UserError(f"{path} is not a run folder of rfmpose eval or track (no {EVAL_FILE} or {TRACK_FILE} in "
-                    "it); pass the folder an `rfmpose eval` or `rfmpose track` run wrote, or predict's .json")
 
 
 def _candidate_file(path: Path, count: int, hint: str) -> Any:

@@ -114,7 +114,7 @@ def _paths_and_events(lines: list[dict[str, Any]]) -> tuple[dict, list]:
 
 
 def load_track(run: Path) -> RunView:
-    """An ``rfmpose track`` run folder (:func:`rfmpose.viewer.loading.load_run`)."""
+    """An ``rfmpose track`` run folder (:func:`rfmpose.viewer.runs.load_run`)."""
     lines = read_jsonl(run / TRACK_FILE)
     for n, r in enumerate(lines, 1):
         if not all(k in r for k in ("frame", "frame_id", "instance", "R", "t")):

@@ -24,7 +24,7 @@ def test_import_rfmpose_stays_cheap_and_exports_pose_estimator():
 
 
 def test_two_line_api_fm(fm_ckpt):
-    est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
+    est = PoseEstimator.from_checkpoint(fm_ckpt, SMALL)
     pts = cloud(300, centre=(0.1, -0.05, 0.8))
     pose = est.estimate(pts, "mug")
     assert set(pose) == {"category", "R", "t", "inlier_fraction"}  # no size: the model does not predict one
@@ -37,7 +37,7 @@ def test_two_line_api_fm(fm_ckpt):
 
 
 def test_batch_of_different_sizes_keeps_input_order(fm_ckpt):
-    est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
+    est = PoseEstimator.from_checkpoint(fm_ckpt, SMALL)
     centres = [(0.0, 0.0, 0.5), (0.6, 0.2, 1.5), (-0.5, 0.3, 3.0)]
     clouds = [cloud(n, c, seed=i) for i, (n, c) in enumerate(zip((50, 700, 4000), centres))]
     out = est.estimate_batch(clouds, ["can", "laptop", "bowl"])
@@ -53,7 +53,7 @@ def test_batch_of_different_sizes_keeps_input_order(fm_ckpt):
 
 def test_clouds_are_resampled_to_the_models_point_count(tmp_path):
     path = save_module(tiny_fm(), tmp_path / "n128.ckpt", "fm", num_points=128)
-    est = PoseEstimator.from_checkpoint(path, **SMALL)
+    est = PoseEstimator.from_checkpoint(path, SMALL)
     assert est.num_points == 128
     seen = []
     inner = est.model.estimate
@@ -65,20 +65,20 @@ def test_clouds_are_resampled_to_the_models_point_count(tmp_path):
     est.model.estimate = spy
     est.estimate_batch([cloud(60), cloud(3000, seed=1)], ["mug", "mug"])
     assert seen == [(2, 128, 3)]
-    assert PoseEstimator.from_checkpoint(path, num_points=64, **SMALL).num_points == 64
+    assert PoseEstimator.from_checkpoint(path, {**SMALL, "num_points": 64}).num_points == 64
 
 
 def test_seeded_and_reproducible(fm_ckpt):
     pts = cloud(1000)
-    a = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL).estimate(pts, "bottle", return_candidates=True)
-    b = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL).estimate(pts, "bottle", return_candidates=True)
-    c = PoseEstimator.from_checkpoint(fm_ckpt, seed=1, **SMALL).estimate(pts, "bottle", return_candidates=True)
+    a = PoseEstimator.from_checkpoint(fm_ckpt, SMALL).estimate(pts, "bottle", return_candidates=True)
+    b = PoseEstimator.from_checkpoint(fm_ckpt, SMALL).estimate(pts, "bottle", return_candidates=True)
+    c = PoseEstimator.from_checkpoint(fm_ckpt, SMALL, seed=1).estimate(pts, "bottle", return_candidates=True)
     assert np.array_equal(a["candidates_t"], b["candidates_t"]) and np.array_equal(a["R"], b["R"])
     assert not np.allclose(a["candidates_t"], c["candidates_t"])
 
 
 def test_ppo_candidates_carry_critic_values(ppo_ckpt):
-    est = PoseEstimator.from_checkpoint(ppo_ckpt, num_candidates=6, steps=3)
+    est = PoseEstimator.from_checkpoint(ppo_ckpt, {"num_candidates": 6, "steps": 3})
     assert est.stage == "ppo"
     out = est.estimate_batch([cloud(200), cloud(80, seed=3)], ["camera", "mug"], return_candidates=True)
     for o in out:
@@ -89,14 +89,14 @@ def test_ppo_candidates_carry_critic_values(ppo_ckpt):
         assert_rotation(o["R"])
     # keep_ratio=1/6 keeps only the best V_trans candidate: t is exactly that candidate's (with
     # markley; the default mode takes the translation of the rotation's mode)
-    top = PoseEstimator.from_checkpoint(ppo_ckpt, num_candidates=6, steps=3, keep_ratio=1 / 6, aggregator="markley")
+    top = PoseEstimator.from_checkpoint(ppo_ckpt, {"num_candidates": 6, "steps": 3, "keep_ratio": 1 / 6, "aggregator": "markley"})
     o = top.estimate(cloud(200), "camera", return_candidates=True)
     best = int(np.argmax(o["candidates_v_trans"]))
     assert np.allclose(o["t"], o["candidates_t"][best], atol=1e-6)
 
 
 def test_fm_candidates_have_no_values(fm_ckpt):
-    o = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL).estimate(cloud(100), "can", return_candidates=True)
+    o = PoseEstimator.from_checkpoint(fm_ckpt, SMALL).estimate(cloud(100), "can", return_candidates=True)
     assert o["candidates_R"].shape == (8, 3, 3) and "candidates_v_rot" not in o
 
 
@@ -124,7 +124,7 @@ def _with_nan(i):
     ([cloud(100)], 3, r"categories: .* got int"),
 ])
 def test_bad_inputs_name_the_problem_and_the_object(fm_ckpt, clouds, cats, message):
-    est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
+    est = PoseEstimator.from_checkpoint(fm_ckpt, SMALL)
     with pytest.raises(UserError, match=message) as info:
         est.estimate_batch(clouds, cats)
     assert isinstance(info.value, ValueError)
@@ -132,7 +132,7 @@ def test_bad_inputs_name_the_problem_and_the_object(fm_ckpt, clouds, cats, messa
 
 
 def test_single_object_errors(fm_ckpt):
-    est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
+    est = PoseEstimator.from_checkpoint(fm_ckpt, SMALL)
     with pytest.raises(ValueError, match=r"^points: 10 points"):
         est.estimate(cloud(10), "mug")
     with pytest.raises(ValueError, match=r"^category: unknown category 'Mug'"):
@@ -155,7 +155,7 @@ def test_bundled_model_is_loaded_without_a_path(monkeypatch, fm_ckpt):
     import rfmpose.api as api
 
     monkeypatch.setattr(api, "DEFAULT_MODEL", fm_ckpt)
-    est = PoseEstimator.from_checkpoint(**SMALL)
+    est = PoseEstimator.from_checkpoint(settings=SMALL)
     assert est.source == str(fm_ckpt)
 
 
@@ -175,19 +175,21 @@ def test_bad_checkpoints(tmp_path):
 
 def test_bad_settings(fm_ckpt):
     with pytest.raises(UserError, match="keep_ratio=0"):
-        PoseEstimator.from_checkpoint(fm_ckpt, keep_ratio=0)
+        PoseEstimator.from_checkpoint(fm_ckpt, {"keep_ratio": 0})
     with pytest.raises(UserError, match="device 'tpu9'"):
         PoseEstimator.from_checkpoint(fm_ckpt, device="tpu9")
-    for kwargs, message in [({"num_candidates": "abc"}, "num_candidates='abc'; expected an integer >= 1"),
-                            ({"steps": 2.5}, "steps=2.5"), ({"num_points": 0}, "num_points=0"),
-                            ({"keep_ratio": "most"}, "keep_ratio='most'"), ({"seed": -1}, "seed=-1")]:
+    for settings, message in [({"num_candidates": "abc"}, "num_candidates='abc'; expected an integer >= 1"),
+                              ({"steps": 2.5}, "steps=2.5"), ({"num_points": 0}, "num_points=0"),
+                              ({"keep_ratio": "most"}, "keep_ratio='most'"), ({"cap": 3}, "unknown inference setting 'cap'")]:
         with pytest.raises(UserError, match=message):
-            PoseEstimator.from_checkpoint(fm_ckpt, **kwargs)
+            PoseEstimator.from_checkpoint(fm_ckpt, settings)
+    with pytest.raises(UserError, match="seed=-1"):
+        PoseEstimator.from_checkpoint(fm_ckpt, seed=-1)
 
 
 def test_two_million_points_are_resampled_not_refused(fm_ckpt):
     """A huge cloud is subsampled to the model's point count (no copy of it goes to the model)."""
-    est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
+    est = PoseEstimator.from_checkpoint(fm_ckpt, SMALL)
     seen = []
     inner = est.model.estimate
     est.model.estimate = lambda batch, *args, **kw: seen.append(tuple(batch["points"].shape)) or inner(batch, *args, **kw)
@@ -199,7 +201,7 @@ def test_two_million_points_are_resampled_not_refused(fm_ckpt):
 
 def test_a_non_finite_pose_from_the_model_is_refused(fm_ckpt):
     """Never a NaN pose passed off as a result: the object is named instead."""
-    est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
+    est = PoseEstimator.from_checkpoint(fm_ckpt, SMALL)
     inner = est.model.estimate
 
     def poisoned(batch, *args, **kw):
@@ -215,7 +217,7 @@ def test_a_non_finite_pose_from_the_model_is_refused(fm_ckpt):
 @pytest.mark.parametrize("which", ["fm", "ppo"])
 def test_a_cloud_gets_the_same_pose_alone_in_any_batch_and_order(fm_ckpt, ppo_ckpt, which):
     """The prior draws and the resampling of an object depend on the seed and its cloud only."""
-    est = PoseEstimator.from_checkpoint(fm_ckpt if which == "fm" else ppo_ckpt, max_batch=3, **SMALL)
+    est = PoseEstimator.from_checkpoint(fm_ckpt if which == "fm" else ppo_ckpt, {**SMALL, "max_batch": 3})
     clouds = [cloud(200 + 40 * i, centre=(0.05 * i, 0.0, 0.7), seed=i) for i in range(5)]
     cats = ["mug", "camera", "bowl", "laptop", "can"]
     alone = [est.estimate(c, k) for c, k in zip(clouds, cats)]
@@ -224,12 +226,12 @@ def test_a_cloud_gets_the_same_pose_alone_in_any_batch_and_order(fm_ckpt, ppo_ck
         for pose, i in zip(batch, order):
             np.testing.assert_allclose(pose["R"], alone[i]["R"], atol=1e-5)
             np.testing.assert_allclose(pose["t"], alone[i]["t"], atol=1e-6)
-    other_seed = PoseEstimator.from_checkpoint(fm_ckpt if which == "fm" else ppo_ckpt, seed=1, **SMALL)
+    other_seed = PoseEstimator.from_checkpoint(fm_ckpt if which == "fm" else ppo_ckpt, SMALL, seed=1)
     assert not np.allclose(other_seed.estimate(clouds[0], cats[0])["t"], alone[0]["t"], atol=1e-6)
 
 
 def test_implausible_clouds_are_refused(fm_ckpt):
-    est = PoseEstimator.from_checkpoint(fm_ckpt, **SMALL)
+    est = PoseEstimator.from_checkpoint(fm_ckpt, SMALL)
     good = cloud(300, centre=(0.0, 0.0, 0.8))
     line = np.zeros((300, 3), np.float32)
     line[:, 2] = np.linspace(0.7, 0.9, 300)

@@ -13,7 +13,7 @@ from rfmpose.cli import main
 
 
 def test_two_line_api_on_the_bundled_model_returns_a_pose_and_a_size():
-    est = PoseEstimator.from_checkpoint(num_candidates=8, steps=5, seed=0)
+    est = PoseEstimator.from_checkpoint(settings={"num_candidates": 8, "steps": 5}, seed=0)
     out = est.estimate(cloud(700, seed=1), "can")
     R, t, size = np.asarray(out["R"]), np.asarray(out["t"]), np.asarray(out["size"])
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-4) and np.linalg.det(R) > 0

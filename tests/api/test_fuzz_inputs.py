@@ -65,7 +65,7 @@ def test_validate_points_accepts_only_finite_n_by_3(arr):
 
 @pytest.fixture(scope="module")
 def estimator(fm_ckpt):
-    return PoseEstimator.from_checkpoint(fm_ckpt, num_candidates=2, steps=1)
+    return PoseEstimator.from_checkpoint(fm_ckpt, {"num_candidates": 2, "steps": 1})
 
 
 @settings(max_examples=25, deadline=None)

@@ -7,7 +7,7 @@ import json
 
 from rfmpose import PoseEstimator, registry
 from rfmpose.cli import main
-from rfmpose.inference.loading import load_pose_model
+from rfmpose.inference.checkpoints import load_pose_model
 from rfmpose.inference.named_models import BUNDLED_MODEL, checkpoint_path, model_names
 
 
@@ -25,7 +25,7 @@ def test_a_plugin_model_name_loads_everywhere_a_checkpoint_is_taken(fm_ckpt):
     try:
         model, info = load_pose_model("test_flow")
         assert info["path"] == str(fm_ckpt) and info["stage"] == "fm"
-        est = PoseEstimator.from_checkpoint("test_flow", num_candidates=4, steps=2)
+        est = PoseEstimator.from_checkpoint("test_flow", {"num_candidates": 4, "steps": 2})
         assert est.source == str(fm_ckpt)
     finally:
         registry.REGISTRY.unregister("named_model", "test_flow")

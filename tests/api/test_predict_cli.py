@@ -34,7 +34,7 @@ def test_npz_matches_the_api(tmp_path, fm_ckpt, capsys):
     assert [r["index"] for r in recs] == [0, 1, 2]
     assert [r["category"] for r in recs] == ["mug", "bottle", "laptop"]
     assert all(set(r) == {"index", "category", "R", "t", "inlier_fraction"} for r in recs)
-    api = PoseEstimator.from_checkpoint(fm_ckpt, num_candidates=8, steps=4).estimate_batch(list(clouds), list(cats))
+    api = PoseEstimator.from_checkpoint(fm_ckpt, {"num_candidates": 8, "steps": 4}).estimate_batch(list(clouds), list(cats))
     for r, a in zip(recs, api):
         assert_rotation(r["R"])
         assert np.allclose(r["R"], a["R"], atol=1e-6) and np.allclose(r["t"], a["t"], atol=1e-6)
@@ -72,7 +72,7 @@ def test_ply_cloud(tmp_path, fm_ckpt):
     out = tmp_path / "p.json"
     assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.ply", "--category", "bowl", "--output", out) == 0
     (rec,) = read(out)
-    api = PoseEstimator.from_checkpoint(fm_ckpt, num_candidates=8, steps=4).estimate(pts, "bowl")
+    api = PoseEstimator.from_checkpoint(fm_ckpt, {"num_candidates": 8, "steps": 4}).estimate(pts, "bowl")
     assert np.allclose(rec["t"], api["t"], atol=1e-5)
 
 

@@ -50,7 +50,7 @@ def scorer_ckpt(tmp_path_factory, fm_ckpt):
 @pytest.fixture(scope="session")
 def models(fm_ckpt, ppo_ckpt, scorer_ckpt):
     """``{"fm": PoseModel, "ppo": PoseModel, "scorer": PoseModel}`` as inference loads them."""
-    from rfmpose.inference.loading import load_pose_model
+    from rfmpose.inference.checkpoints import load_pose_model
 
     return {"fm": load_pose_model(fm_ckpt)[0], "ppo": load_pose_model(ppo_ckpt)[0],
             "scorer": load_pose_model(scorer_ckpt)[0]}

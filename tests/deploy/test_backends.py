@@ -23,8 +23,7 @@ TOLERANCE = {"fused": 1e-5, "onnx": 1e-4}
 def _estimate(model, networks, **kw):
     kw.setdefault("return_candidates", True)
     # 6 objects: more than the backends encode at a time (ENCODER_CHUNK)
-    return model.estimate({"points": clouds(6)}, 12, 5, generator=torch.Generator().manual_seed(3), networks=networks,
-                          **kw)
+    return model.estimate({"points": clouds(6)}, {"num_candidates": 12, "steps": 5}, generator=torch.Generator().manual_seed(3), networks=networks, **kw)
 
 
 def _assert_close(got, ref, atol):
@@ -38,7 +37,7 @@ def _assert_close(got, ref, atol):
 def test_backend_gives_the_torch_poses(models, stage, backend):
     model = models[stage]
     ref = _estimate(model, None)
-    got = _estimate(model, make_networks(model, backend, num_points=128))
+    got = _estimate(model, make_networks(model, backend, "fp32", num_points=128))
     if stage == "ppo":
         assert "candidates_v_rot" in ref  # the critic's values are compared too
     elif stage == "scorer":
@@ -59,7 +58,7 @@ def test_warm_started_flow_matches(models):
     kw = dict(x_init=x_init, t0=0.7, return_candidates=False)
     ref = _estimate(model, None, **kw)
     for backend in ("fused", "onnx"):
-        _assert_close(_estimate(model, make_networks(model, backend, num_points=128), **kw), ref, TOLERANCE[backend])
+        _assert_close(_estimate(model, make_networks(model, backend, "fp32", num_points=128), **kw), ref, TOLERANCE[backend])
 
 
 @pytest.mark.parametrize("integrator", ["midpoint", "heun"])
@@ -81,7 +80,7 @@ def test_a_time_per_candidate_takes_the_general_path(models):
     t = torch.rand(3, 12)
     cond = model.velocity.condition(model.encoder(clouds()))
     ref = model.velocity.velocity(x, t, cond)
-    for nets in (FusedNetworks(model), make_networks(model, "onnx", num_points=128)):
+    for nets in (FusedNetworks(model), make_networks(model, "onnx", "fp32", num_points=128)):
         assert torch.allclose(nets.velocity(x, t, cond), ref, atol=1e-5)
 
 
@@ -98,10 +97,10 @@ def test_estimator_backend_parity(fm_ckpt, ppo_ckpt):
     rng = np.random.default_rng(0)
     batch = [(rng.normal(size=(300, 3)) * 0.05 + [0.1, 0, 0.9]).astype(np.float32) for _ in range(3)]
     for ckpt in (fm_ckpt, ppo_ckpt):
-        ref = PoseEstimator.from_checkpoint(ckpt, num_candidates=10, steps=4).estimate_batch(batch, "mug")
+        ref = PoseEstimator.from_checkpoint(ckpt, {"num_candidates": 10, "steps": 4}).estimate_batch(batch, "mug")
         for backend in ("fused", "onnx"):
-            est = PoseEstimator.from_checkpoint(ckpt, num_candidates=10, steps=4, backend=backend)
-            assert est.backend == backend and f"backend={backend!r}" in repr(est)
+            est = PoseEstimator.from_checkpoint(ckpt, {"num_candidates": 10, "steps": 4, "backend": backend})
+            assert est.settings.backend == backend and f"backend={backend!r}" in repr(est)
             for a, b in zip(est.estimate_batch(batch, "mug"), ref):
                 assert np.allclose(a["R"], b["R"], atol=1e-4) and np.allclose(a["t"], b["t"], atol=1e-4)
 
@@ -114,7 +113,7 @@ def test_tracking_with_a_backend(models, tiny_world, tmp_path):
     frames = list(FrameSource(tiny_world / "seq" / "scene_1", num_points=64))
     settings = TrackSettings(num_candidates=4, steps=3)
     runs = {name: track_sequence(model, frames, tmp_path / name, settings, networks=nets)
-            for name, nets in (("torch", None), ("onnx", make_networks(model, "onnx", num_points=64)))}
+            for name, nets in (("torch", None), ("onnx", make_networks(model, "onnx", "fp32", num_points=64)))}
     ref, got = runs["torch"].records, runs["onnx"].records
     assert len(ref) == len(got) > 0
     for a, b in zip(ref, got):
@@ -128,18 +127,18 @@ def test_tracking_with_a_backend(models, tiny_world, tmp_path):
 ])
 def test_bad_settings_are_one_line_errors(fm_ckpt, backend, precision, message):
     with pytest.raises(UserError, match=message.replace("(", r"\(")):
-        PoseEstimator.from_checkpoint(fm_ckpt, backend=backend, precision=precision)
+        PoseEstimator.from_checkpoint(fm_ckpt, {"backend": backend, "precision": precision})
 
 
 def test_missing_onnxruntime_names_the_extra(models, monkeypatch):
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import onnxruntime fails
     with pytest.raises(UserError, match=r"pip install 'rfmpose\[onnx\]'"):
-        make_networks(models["fm"], "onnx")
+        make_networks(models["fm"], "onnx", "fp32", 128)
 
 
 def test_import_rfmpose_does_not_import_onnxruntime(fm_ckpt):
     code = ("import sys, rfmpose; from rfmpose import PoseEstimator; import rfmpose.inference.backends; "
-            f"PoseEstimator.from_checkpoint({str(fm_ckpt)!r}, backend='fused'); "
+            f"PoseEstimator.from_checkpoint({str(fm_ckpt)!r}, {{'backend': 'fused'}}); "
             "assert 'onnxruntime' not in sys.modules and 'onnx' not in sys.modules, 'imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
 
@@ -158,17 +157,12 @@ def test_half_precision_keeps_the_state_float32(models):
 def test_compiled_backend_gives_the_torch_poses(models):
     # torch.compile takes tens of seconds on a CPU: in the slow tier (pytest -m slow).
     model = models["ppo"]
-    _assert_close(_estimate(model, make_networks(model, "compiled")), _estimate(model, None), TOLERANCE["fused"])
+    _assert_close(_estimate(model, make_networks(model, "compiled", "fp32", 128)), _estimate(model, None), TOLERANCE["fused"])
 
 
 def test_the_default_backend_is_fused_everywhere():
-    import inspect
-
-    from rfmpose import PoseEstimator
     from rfmpose.cli import compose_config
-    from rfmpose.inference.backends import DEFAULT_BACKEND, make_networks
+    from rfmpose.inference.settings import InferenceSettings, from_config
 
-    assert DEFAULT_BACKEND == "fused"
-    assert compose_config("eval").backend == DEFAULT_BACKEND
-    for fn in (PoseEstimator.__init__, PoseEstimator.from_checkpoint, make_networks):
-        assert inspect.signature(fn).parameters["backend"].default == DEFAULT_BACKEND
+    assert InferenceSettings().backend == "fused"
+    assert from_config(compose_config("eval")).backend == "fused"

@@ -16,14 +16,13 @@ from rfmpose.cli import main
 from rfmpose.export.folder import SETTINGS_FILE, read_settings
 from rfmpose.export.onnx import OnnxNetworks
 from rfmpose.export.torchscript import TorchScriptNetworks
-from rfmpose.inference.loading import load_pose_model
+from rfmpose.inference.checkpoints import load_pose_model
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "deployment.md"
 
 
 def _estimate(model, networks, points, **kw):
-    return model.estimate({"points": points}, 10, 4, generator=torch.Generator().manual_seed(2), networks=networks,
-                          return_candidates=True, **kw)
+    return model.estimate({"points": points}, {"num_candidates": 10, "steps": 4}, generator=torch.Generator().manual_seed(2), networks=networks, return_candidates=True, **kw)
 
 
 @pytest.mark.parametrize("which", ["fm", "ppo", "scorer"])
@@ -140,8 +139,7 @@ def test_the_standalone_onnxruntime_snippet_gives_the_torch_poses(tmp_path, fm_c
     exec(compile(code, str(DOCS), "exec"), namespace)
     # the loop runs the filter of the JSON, the checkpoint's own: trim
     assert read_settings(out, "onnx")["cloud_filter"]["spec"] == "trim"
-    est = PoseEstimator.from_checkpoint(fm_ckpt, num_candidates=10, steps=6, ranker="none", aggregator="mean",
-                                        cloud_filter=None)
+    est = PoseEstimator.from_checkpoint(fm_ckpt, {"num_candidates": 10, "steps": 6, "ranker": "none", "aggregator": "mean", "cloud_filter": None})
     points = clouds(1, est.num_points, seed=4)
     points[0, :20] += torch.tensor([0.0, 0.0, 2.0])  # mask bleed onto a wall 2 m behind: trimmed
     assert est.model.observe(points)[1].item() < 1.0
@@ -149,8 +147,7 @@ def test_the_standalone_onnxruntime_snippet_gives_the_torch_poses(tmp_path, fm_c
     passes = 1 + read_settings(out, "onnx")["sampling"]["refine"]["passes"]
     assert passes == 2
     prior = torch.stack([est.model.prior(points, 10, g) for _ in range(passes)])
-    ref = est.model.estimate({"points": points}, 10, 6, ranker="none", aggregator="mean",
-                             generator=torch.Generator().manual_seed(9))
+    ref = est.model.estimate({"points": points}, {"num_candidates": 10, "steps": 6, "ranker": "none", "aggregator": "mean"}, generator=torch.Generator().manual_seed(9))
     R, t, size = namespace["estimate"](points[0].numpy(), x=prior.numpy())
     assert np.allclose(R, ref["R"][0].numpy(), atol=1e-4)
     assert np.allclose(t, ref["t"][0].numpy(), atol=1e-4)

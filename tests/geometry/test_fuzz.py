@@ -166,20 +166,20 @@ def test_iou_3d_is_in_unit_interval_and_zero_for_non_finite_boxes(batch, dtype, 
             torch.rand(*batch, 3, dtype=dtype, generator=g) * 10.0 ** torch.randint(-4, 3, (1,), generator=g).to(dtype)]
     args += [rot.random_rotation(*batch, dtype=dtype, generator=g), torch.randn(*batch, 3, dtype=dtype, generator=g) * 0.1,
              torch.rand(*batch, 3, dtype=dtype, generator=g)]
-    iou = boxes.iou_3d(*args, symmetric=sym, steps=steps)
+    iou = boxes.iou_3d(*args, symmetric=sym, symmetry_steps=steps)
     assert iou.shape == batch and torch.isfinite(iou).all()
     assert (iou >= 0).all() and (iou <= 1 + 1e-6).all()
     which = int(torch.randint(0, 6, (1,), generator=g))
     args[which] = args[which].clone()
     args[which].reshape(-1)[0] = float("nan")
-    assert float(boxes.iou_3d(*args, symmetric=sym, steps=steps).reshape(-1)[0]) == 0.0
+    assert float(boxes.iou_3d(*args, symmetric=sym, symmetry_steps=steps).reshape(-1)[0]) == 0.0
 
 
 @pytest.mark.parametrize("bad, message", [
     (lambda e, z, o: boxes.iou_3d(e, torch.zeros(2), o, e, z, o), r"trans_pred has shape \(2,\)"),
     (lambda e, z, o: boxes.iou_3d(e.expand(2, 3, 3), z.expand(3, 3), o, e, z, o), "batch shapes do not broadcast"),
     (lambda e, z, o: boxes.iou_3d(e, z, o.long(), e, z, o), "size_pred has dtype torch.int64"),
-    (lambda e, z, o: boxes.iou_3d(e, z, o, e, z, o, symmetric=True, steps=0), "steps=0"),
+    (lambda e, z, o: boxes.iou_3d(e, z, o, e, z, o, symmetric=True, symmetry_steps=0), "symmetry_steps=0"),
     (lambda e, z, o: boxes.iou_3d(e.numpy(), z, o, e, z, o), "rot_pred is a ndarray"),
 ])
 def test_iou_3d_wrong_inputs_name_the_argument(bad, message):

@@ -28,7 +28,7 @@ def test_stage_one_aggregation_table(ablations, tiny_world, tmp_path, capsys):
     for r in rows:
         cells = r.strip(" |").split(" | ")[1:]
         assert len(cells) == 3 and all(c.count("±") == 2 for c in cells), r
-    from rfmpose.inference.loading import load_pose_model
+    from rfmpose.inference.checkpoints import load_pose_model
 
     rows = [line for line in ratios.splitlines() if line.startswith("| `")]
     scorer = ["| `scorer`"] if load_pose_model(MODEL)[0].scorer is not None else []

@@ -5,7 +5,7 @@ import torch
 
 from rfmpose.errors import UserError
 from rfmpose.geometry import rotations as rot
-from rfmpose.inference.pipeline import rank_and_aggregate
+from rfmpose.inference.pipeline import rank_and_aggregate, score_source
 from rfmpose.registry import build
 
 
@@ -68,12 +68,12 @@ def test_estimates_of_a_model_with_a_size_head():
                 velocity={"time_embed_dim": 16, "pose_embed_dim": 32, "hidden_dim": 32})
     batch = fake_object_batch(3, 64, seed=0)
     with_size = PoseModel(**tiny, size_head={"name": "mlp", "hidden_dim": 16}).eval()
-    out = with_size.estimate(batch, num_candidates=6, steps=2, ranker="box_fit")
+    out = with_size.estimate(batch, {"num_candidates": 6, "steps": 2, "ranker": "box_fit"})
     assert out["R"].shape == (3, 3, 3)
     assert torch.allclose(torch.linalg.det(out["R"]), torch.ones(3), atol=1e-4)
     without = PoseModel(**tiny, size_head=None).eval()
     with pytest.raises(UserError, match="size head"):
-        without.estimate(batch, num_candidates=6, steps=2, ranker="box_fit")
+        without.estimate(batch, {"num_candidates": 6, "steps": 2, "ranker": "box_fit"})
 
 
 def test_auto_ranks_by_the_box_fit_of_a_model_with_a_size_head_and_keeps_all_without():
@@ -87,8 +87,7 @@ def test_auto_ranks_by_the_box_fit_of_a_model_with_a_size_head_and_keeps_all_wit
     batch = fake_object_batch(3, 64, seed=0)
 
     def estimate(model, ranker):
-        return model.estimate(batch, num_candidates=8, steps=2, ranker=ranker, aggregator="markley",
-                              generator=torch.Generator().manual_seed(0), return_candidates=True)
+        return model.estimate(batch, {"num_candidates": 8, "steps": 2, "ranker": ranker, "aggregator": "markley"}, generator=torch.Generator().manual_seed(0), return_candidates=True)
 
     torch.manual_seed(0)
     with_size = PoseModel(**tiny, size_head={"name": "mlp", "hidden_dim": 16}).eval()
@@ -96,8 +95,8 @@ def test_auto_ranks_by_the_box_fit_of_a_model_with_a_size_head_and_keeps_all_wit
     assert torch.equal(auto["candidates_keep_rot"], box["candidates_keep_rot"])
     assert auto["candidates_keep_rot"].sum(1).tolist() == [3.0] * 3  # the default ρ = 0.3 of 8, rounded up
     assert torch.allclose(auto["R"], box["R"]) and torch.equal(auto["candidates_score_rot"], box["candidates_score_rot"])
-    assert build("ranker", "auto").ranks_by(with_size) == "box_fit"
+    assert score_source(build("ranker", "auto"), with_size) == "box_fit"
     without = PoseModel(**tiny, size_head=None).eval()
     auto, keep_all = estimate(without, "auto"), estimate(without, "none")
     assert (auto["candidates_keep_rot"] == 1).all() and torch.allclose(auto["R"], keep_all["R"])
-    assert build("ranker", "auto").ranks_by(without) is None
+    assert score_source(build("ranker", "auto"), without) is None

@@ -53,7 +53,7 @@ def test_trim_keeps_every_point_of_the_test_objects_and_drops_far_outliers(tiny_
 
 @pytest.fixture(scope="module")
 def bundled():
-    return {name: PoseEstimator.from_checkpoint(cloud_filter=name, num_candidates=20, steps=10)
+    return {name: PoseEstimator.from_checkpoint(settings={"cloud_filter": name, "num_candidates": 20, "steps": 10})
             for name in ("none", "trim")}
 
 

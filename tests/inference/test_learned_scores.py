@@ -7,8 +7,7 @@ import pytest
 import torch
 
 from rfmpose.errors import UserError
-from rfmpose.inference.pipeline import build_ranker, learned_scores
-from rfmpose.inference.rankers import AutoRanker
+from rfmpose.inference.pipeline import build_ranker, learned_scores, rank_candidates, score_source
 
 
 def _candidates(scorer=True, critic=True):
@@ -22,7 +21,7 @@ def _candidates(scorer=True, critic=True):
 
 @pytest.mark.parametrize(("ranker", "scorer", "critic", "expected"), [
     ("auto", True, True, (1.0, 2.0)), ("auto", False, True, (3.0, 4.0)), ("auto", False, False, None),
-    ("scorer", True, True, (1.0, 2.0)), ("value", True, True, (3.0, 4.0)), ("box_fit", True, True, (3.0, 4.0)),
+    ("scorer", True, True, (1.0, 2.0)), ("value", True, True, (3.0, 4.0)), ("box_fit", True, True, None), ("none", True, True, None),
 ])
 def test_the_scores_each_ranker_reads(ranker, scorer, critic, expected):
     rot, trans = learned_scores(build_ranker(ranker), _candidates(scorer, critic))
@@ -33,19 +32,23 @@ def test_the_scores_each_ranker_reads(ranker, scorer, critic, expected):
 
 
 def test_the_scorer_ranker_without_a_scorer_names_the_stage():
+    ranker, c = build_ranker("scorer"), _candidates(scorer=False)
+    assert learned_scores(ranker, c) == (None, None)
     with pytest.raises(UserError, match="stage=scorer"):
-        learned_scores(build_ranker("scorer"), _candidates(scorer=False))
+        rank_candidates(c["R"], c["t"], ranker, 0.5, *learned_scores(ranker, c))
 
 
 def test_auto_says_what_it_ranks_by():
     class Model:
         critic = scorer = size = None
 
-    m = Model()
-    assert AutoRanker.ranks_by(m) is None
+    m, auto = Model(), build_ranker("auto")
+    assert score_source(auto, m) is None
     m.size = object()
-    assert AutoRanker.ranks_by(m) == "box_fit"
+    assert score_source(auto, m) == "box_fit"
     m.critic = object()
-    assert AutoRanker.ranks_by(m) == "value"
+    assert score_source(auto, m) == "value"
     m.scorer = object()
-    assert AutoRanker.ranks_by(m) == "scorer"
+    assert score_source(auto, m) == "scorer"
+    assert score_source(build_ranker("oracle"), m) == "ground_truth"
+    assert score_source(build_ranker("random"), m) is None

@@ -7,7 +7,9 @@ import pytest
 import torch
 
 from rfmpose.errors import UserError
-from rfmpose.inference.refinement import DEFAULT_REFINE, Refinement
+from rfmpose.inference.refinement import Refinement
+
+DEFAULT_REFINE = Refinement()
 from rfmpose.models.networks import TorchNetworks
 from rfmpose.models.pose_model import PoseModel
 
@@ -53,23 +55,20 @@ def test_bad_values_are_one_line_errors(value, match):
     assert "\n" not in str(info.value)
 
 
-def test_from_sampling_absent_is_the_default_and_null_is_off():
-    assert Refinement.from_sampling({}) == DEFAULT_REFINE
-    assert Refinement.from_sampling(None) == DEFAULT_REFINE
-    assert Refinement.from_sampling({"refine": None}).passes == 0
+def test_sampling_section_absent_is_the_default_and_null_is_off():
+    from rfmpose.inference.settings import from_config
 
+    assert from_config({}).refine == DEFAULT_REFINE
+    assert from_config({"sampling": {"refine": None}}).refine.passes == 0
 
 def test_off_is_the_single_pass_and_a_pass_restarts_from_the_estimate():
     """refine=0 is the first pass alone; one pass is the flow warm-started from that estimate with
     the next prior draws of the generator, then ranked and aggregated the same way."""
     model, points = _model(), _points()
-    first = model.estimate({"points": points}, 8, 4, ranker="none", aggregator="mean", refine=0,
-                           generator=torch.Generator().manual_seed(1), cloud_filter="none", return_candidates=True)
+    first = model.estimate({"points": points}, {"num_candidates": 8, "steps": 4, "ranker": "none", "aggregator": "mean", "refine": 0, "cloud_filter": "none"}, generator=torch.Generator().manual_seed(1), return_candidates=True)
     g = torch.Generator().manual_seed(1)
     assert torch.equal(first["candidates_R"], model.sample(points, 8, 4, generator=g)["R"])
-    refined = model.estimate({"points": points}, 8, 4, ranker="none", aggregator="mean", refine={"start": 0.8},
-                             generator=torch.Generator().manual_seed(1), cloud_filter="none",
-                             return_candidates=True)
+    refined = model.estimate({"points": points}, {"num_candidates": 8, "steps": 4, "ranker": "none", "aggregator": "mean", "refine": {"start": 0.8}, "cloud_filter": "none"}, generator=torch.Generator().manual_seed(1), return_candidates=True)
     x = model.encode_pose(first["R"], first["t"], points)
     warm = model.sample(points, 8, 2, x_init=x, t0=0.8, generator=g)  # g continues after the first pass
     assert torch.allclose(refined["candidates_R"], warm["R"], atol=1e-6)
@@ -83,5 +82,5 @@ def test_passes_encode_the_clouds_once():
     calls = []
     encode = nets.encode
     nets.encode = lambda p: calls.append(p.shape) or encode(p)
-    model.estimate({"points": points}, 6, 3, ranker="none", refine=2, networks=nets)
+    model.estimate({"points": points}, {"num_candidates": 6, "steps": 3, "ranker": "none", "refine": 2}, networks=nets)
     assert len(calls) == 1

@@ -79,7 +79,7 @@ def test_missing_directory_corrupt_and_foreign_files(tmp_path):
 
 
 def test_fm_checkpoint_gives_a_pose_estimator_with_the_configs_settings(tmp_path, monkeypatch):
-    from rfmpose.inference import loading
+    from rfmpose.inference import checkpoints
     from rfmpose.inference.aggregators import MeanAggregator
     from rfmpose.inference.rankers import RandomRanker
     from rfmpose.inference.refinement import Refinement
@@ -92,16 +92,16 @@ def test_fm_checkpoint_gives_a_pose_estimator_with_the_configs_settings(tmp_path
         loads.append((str(f), kwargs.get("map_location"), kwargs.get("weights_only")))
         return real_load(f, *args, **kwargs)
 
-    monkeypatch.setattr(loading.torch, "load", spy_load)
+    monkeypatch.setattr(checkpoints.torch, "load", spy_load)
     cfg = {"sampling": {"num_candidates": 7, "steps": 3, "keep_ratio": 0.5, "refine": {"start": 0.8, "steps": 4}},
            "ranker": {"name": "random"}, "aggregator": {"name": "mean"}}
     est = load_estimator(str(path), device="cpu", cfg=cfg)
     assert isinstance(est, PoseEstimator) and est.name == "fm: fm" and est.stage == "fm"
     assert loads == [(str(path), "cpu", True)]  # one read, weights only
     assert not est.model.training  # eval mode
-    assert (est.num_candidates, est.steps, est.keep_ratio) == (7, 3, 0.5)
-    assert est.refine == Refinement(passes=1, start=0.8, steps=4)
-    assert isinstance(est.ranker, RandomRanker) and isinstance(est.aggregator, MeanAggregator)
+    assert (est.settings.num_candidates, est.settings.steps, est.keep_ratio) == (7, 3, 0.5)
+    assert est.settings.refine == Refinement(passes=1, start=0.8, steps=4)
+    assert isinstance(est.ranker, RandomRanker) and isinstance(est.settings.aggregator, MeanAggregator)
     calls = []
     inner = est.model.sample
 
@@ -145,7 +145,7 @@ class Opaque:
 
 
 def test_a_checkpoint_holding_objects_is_refused_not_unpickled(tmp_path):
-    from rfmpose.inference.loading import read_checkpoint
+    from rfmpose.inference.checkpoints import read_checkpoint
 
     path = tmp_path / "hp.ckpt"
     torch.save({"rfmpose": {"stage": "fm"}, "hyper_parameters": {"cfg": Opaque()}}, path)
@@ -161,7 +161,7 @@ def test_a_checkpoint_holding_objects_is_refused_not_unpickled(tmp_path):
 
 
 def test_convert_checkpoint_tool_makes_a_refused_file_loadable(tmp_path, tool):
-    from rfmpose.inference.loading import read_checkpoint
+    from rfmpose.inference.checkpoints import read_checkpoint
 
     tool = tool("convert_checkpoint")
     from omegaconf import OmegaConf
@@ -215,7 +215,7 @@ def test_real_flow_matching_checkpoint(tmp_path):
 
     assert est.keep_ratio == 0.5
     assert isinstance(est.ranker, RandomRanker)
-    assert isinstance(est.aggregator, MeanAggregator)
+    assert isinstance(est.settings.aggregator, MeanAggregator)
     out = est.estimate_samples({"points": torch.randn(2, 64, 3)})
     assert out["R"].shape == (2, 3, 3) and out["t"].shape == (2, 3)
     eye = torch.eye(3).expand(2, 3, 3)
@@ -241,17 +241,17 @@ class _MustNotRun(PoseModel):
 ])
 def test_bad_inference_settings_are_one_line_errors_before_any_work(kwargs, message):
     with pytest.raises(UserError, match=message) as info:
-        PoseEstimator(_MustNotRun(), num_candidates=kwargs.pop("num_candidates", 5), steps=2, **kwargs)
+        PoseEstimator(_MustNotRun(), {"num_candidates": 5, "steps": 2, **kwargs})
     assert "\n" not in str(info.value)
 
 
 def test_the_oracle_ranker_is_for_evaluation_only(tmp_path):
     from rfmpose.inference.rankers import OracleRanker
 
-    assert isinstance(PoseEstimator(_MustNotRun(), ranker="oracle", evaluation=True).ranker, OracleRanker)
+    assert isinstance(PoseEstimator(_MustNotRun(), {"ranker": "oracle"}, evaluation=True).ranker, OracleRanker)
     path = _tiny_fm_checkpoint(tmp_path / "fm.ckpt")
     with pytest.raises(UserError, match="reads ground truth"):
-        PoseEstimator.from_checkpoint(path, ranker="oracle")
+        PoseEstimator.from_checkpoint(path, {"ranker": "oracle"})
     est = load_estimator(str(path), cfg={"sampling": {"num_candidates": 4, "steps": 2}, "ranker": "oracle"})
     assert isinstance(est.ranker, OracleRanker)  # `rfmpose eval` ablations may rank by ground truth
 
@@ -284,7 +284,7 @@ def test_torch_files_that_are_not_checkpoint_dicts(tmp_path, content, message):
 
 def test_checkpoints_are_read_with_weights_only_and_once(tmp_path, monkeypatch):
     """Every read is weights_only=True, once: a refused or broken file is never read again."""
-    from rfmpose.inference import loading
+    from rfmpose.inference import checkpoints
 
     calls = []
     real_load = torch.load
@@ -293,17 +293,17 @@ def test_checkpoints_are_read_with_weights_only_and_once(tmp_path, monkeypatch):
         calls.append(kwargs.get("weights_only"))
         return real_load(path, *args, **kwargs)
 
-    monkeypatch.setattr(loading.torch, "load", spy)
+    monkeypatch.setattr(checkpoints.torch, "load", spy)
     plain = tmp_path / "plain.ckpt"
     torch.save({"rfmpose": {"stage": "fm"}, "state_dict": {"w": torch.zeros(2)}}, plain)
-    loading.read_checkpoint(plain)
+    checkpoints.read_checkpoint(plain)
     opaque = tmp_path / "opaque.ckpt"
     torch.save({"rfmpose": {"stage": "fm"}, "hyper_parameters": {"cfg": Opaque()}}, opaque)
     truncated = tmp_path / "truncated.ckpt"
     truncated.write_bytes(plain.read_bytes()[:300])
     for bad, message in ((opaque, "not plain data"), (truncated, "cannot be read")):
         with pytest.raises(UserError, match=message):
-            loading.read_checkpoint(bad)
+            checkpoints.read_checkpoint(bad)
     assert calls == [True, True, True]
 
 
@@ -341,7 +341,7 @@ def test_checkpoint_that_does_not_fit_its_stage_module(tmp_path):
     ({"rfmpose": {"stage": "fm"}}, None),
 ], ids=["rfmpose", "hparams", "hparams-data", "datamodule", "invalid", "absent"])
 def test_checkpoint_num_points(ckpt, expected):
-    from rfmpose.inference.loading import checkpoint_num_points
+    from rfmpose.inference.checkpoints import checkpoint_num_points
 
     assert checkpoint_num_points(ckpt) == expected
 

@@ -20,7 +20,7 @@ from rfmpose.tracking import (
 )
 from rfmpose.training.ppo import PPOModule
 
-FAST = dict(num_candidates=3, steps=2, detect_candidates=3, detect_steps=3)
+FAST = dict(num_candidates=3, steps=2, detect={"num_candidates": 3, "steps": 3})
 
 
 def _lines(run_dir):
@@ -48,7 +48,7 @@ class _Spy:
 
 def test_each_frame_starts_from_the_previous_estimate(fm, frames, tmp_path, monkeypatch):
     spy = _Spy(monkeypatch, fm, "sample")
-    settings = TrackSettings(start_time=0.7, refine={"passes": 0}, **FAST)  # one pass: one sample per frame
+    settings = TrackSettings(start_time=0.7, **{**FAST, "detect": {**FAST["detect"], "refine": {"passes": 0}}})  # one pass: one sample per frame
     cb = track_sequence(fm, frames, tmp_path, settings)
     lines = _lines(tmp_path)
     keys = list(frames[0].samples)
@@ -78,7 +78,9 @@ def test_each_frame_starts_from_the_previous_estimate(fm, frames, tmp_path, monk
 def test_tracked_frames_are_refined_from_their_own_estimate(fm, frames, tmp_path, monkeypatch):
     """With the default refinement each tracked frame samples twice: from the previous estimate
     at t0, then from this frame's estimate at the refinement's start, with its steps."""
-    from rfmpose.inference.refinement import DEFAULT_REFINE
+    from rfmpose.inference.refinement import Refinement
+
+    DEFAULT_REFINE = Refinement()
 
     spy = _Spy(monkeypatch, fm, "sample")
     track_sequence(fm, frames[:3], tmp_path, TrackSettings(start_time=0.7, **FAST))
@@ -112,7 +114,7 @@ def test_an_instance_back_after_a_gap_is_reinitialised(fm, frames, tmp_path, mon
     tracked = [(args, kwargs) for args, kwargs in est.calls if "x_init" in kwargs]
     detected = [(args, kwargs) for args, kwargs in est.calls if "x_init" not in kwargs]
     assert len(tracked) == len(frames) - 1  # frames 1..5, one batched call each
-    assert all(kwargs["t0"] == 0.7 and args[1:3] == (3, 2) for args, kwargs in tracked)
+    assert all(kwargs["t0"] == 0.7 and (args[1].num_candidates, args[1].steps) == (3, 2) for args, kwargs in tracked)
     lines = _lines(tmp_path)
     last = _by(lines, 1, key)
     for k in (2, 3):  # absent: keeps its last pose, not scored
@@ -130,7 +132,7 @@ def test_an_instance_back_after_a_gap_is_reinitialised(fm, frames, tmp_path, mon
         sizes = [args[0]["points"].shape[0] for args, _ in detected]
         assert sizes == [len(frames[0].samples), 1]
         torch.testing.assert_close(detected[1][0][0]["points"][0], frames[4].samples[key]["points"])
-        assert detected[1][0][1] == 3 and detected[1][0][2] == 3  # detect K, H
+        assert (detected[1][0][1].num_candidates, detected[1][0][1].steps) == (3, 3)  # detect K, H
         assert "t0" not in detected[1][1]
     else:
         assert detected == []
@@ -258,14 +260,14 @@ def test_ppo_ranks_tracked_candidates_by_its_critic(fm_ckpt, frames, tmp_path, m
     auto = build("ranker", "auto")
 
     class Ranker:
-        uses_scores = True  # the model computes the critic's values for rankers that read them
+        ranks_by = "value"  # the model computes the critic's values for rankers that read them
 
         def __call__(self, rot, trans, rho, num_candidates=None, batch_size=None):
             ranked.append(rot is not None and trans is not None)
             return auto(rot, trans, rho, num_candidates, batch_size)
 
     track_sequence(ppo, frames[:3], tmp_path, TrackSettings(start_time=0.5, num_candidates=4, steps=2,
-                                                            refine={"passes": 0}), ranker=Ranker())
+                                                            detect={"refine": {"passes": 0}, "ranker": Ranker()}))
     b = len(frames[0].samples)
     # Two tracked frames, each: critic at s_{H'-1} on the B·K states, t = 1 - (1 - t0)/H', with
     # each state's view of its object's points.
@@ -275,8 +277,8 @@ def test_ppo_ranks_tracked_candidates_by_its_critic(fm_ckpt, frames, tmp_path, m
     assert all(r["status"] == "track" for r in _lines(tmp_path) if r["frame"] > 0)
     # A ranker that reads no scores: the critic is not run at all.
     seen.clear()
-    track_sequence(ppo, frames[:3], tmp_path / "none", TrackSettings(start_time=0.5, num_candidates=4, steps=2),
-                   ranker="none")
+    track_sequence(ppo, frames[:3], tmp_path / "none",
+                   TrackSettings(start_time=0.5, num_candidates=4, steps=2, detect={"ranker": "none"}))
     assert seen == []
     assert all(r["status"] == "track" for r in _lines(tmp_path / "none") if r["frame"] > 0)
 

@@ -144,20 +144,19 @@ def test_fit_checkpoint_load_estimate(tmp_path, fake_dm):
         assert torch.equal(a, b)
     assert loaded.inference_net is loaded.ema_net
     batch = next(iter(fake_dm.val_dataloader()))
-    out = loaded.inference_net.estimate(batch, num_candidates=6, steps=2, return_candidates=True)
+    out = loaded.inference_net.estimate(batch, {"num_candidates": 6, "steps": 2}, return_candidates=True)
     assert out["R"].shape == (4, 3, 3) and out["t"].shape == (4, 3)
     assert out["candidates_R"].shape == (4, 6, 3, 3)
     # The estimate is the aggregate of the candidates (markley of K = 1 is the candidate).
-    one = loaded.inference_net.estimate(batch, num_candidates=1, steps=2, return_candidates=True,
-                                        aggregator="mean", ranker="random")
+    one = loaded.inference_net.estimate(batch, {"num_candidates": 1, "steps": 2, "aggregator": "mean", "ranker": "random"}, return_candidates=True)
     assert torch.allclose(one["R"], one["candidates_R"][:, 0], atol=1e-5)
     assert torch.allclose(one["t"], one["candidates_t"][:, 0], atol=1e-6)
-    oracle = loaded.inference_net.estimate(batch, num_candidates=6, steps=2, ranker="oracle", keep_ratio=0.5)
+    oracle = loaded.inference_net.estimate(batch, {"num_candidates": 6, "steps": 2, "ranker": "oracle", "keep_ratio": 0.5})
     assert oracle["R"].shape == (4, 3, 3)
     with pytest.raises(UserError, match="critic"):
-        loaded.inference_net.estimate(batch, num_candidates=2, steps=1, ranker="value")
+        loaded.inference_net.estimate(batch, {"num_candidates": 2, "steps": 1, "ranker": "value"})
     # inference loads the same EMA weights without Lightning
-    from rfmpose.inference.loading import load_pose_model
+    from rfmpose.inference.checkpoints import load_pose_model
 
     model, info = load_pose_model(path)
     assert info["stage"] == "fm" and model.spec == m.net.spec
@@ -190,7 +189,7 @@ def test_fit_task_writes_loadable_checkpoint(tmp_path, capsys):
     assert list((tmp_path / "run" / "tb").glob("events.*"))
     est = load_estimator(str(last), cfg=cfg)
     assert isinstance(est, rfmpose.PoseEstimator) and est.stage == "fm"
-    assert (est.num_candidates, est.steps) == (3, 2)
+    assert (est.settings.num_candidates, est.settings.steps) == (3, 2)
     batch = next(iter(__import__("rfmpose_tests_training_fakes").FakeDataModule(
         num_points=64, batch_size=2).val_dataloader()))
     res = est.estimate_samples(batch)
@@ -297,7 +296,7 @@ def test_init_from_starts_both_networks_from_a_stage1_checkpoint_and_refuses_ano
     from rfmpose.api import DEFAULT_MODEL
     from rfmpose.cli import compose_config
     from rfmpose.errors import UserError
-    from rfmpose.inference.loading import load_pose_model
+    from rfmpose.inference.checkpoints import load_pose_model
     from rfmpose.training.fm import FlowMatchingModule
 
     # the bundled model's own recipe (its pcn encoder), as a user continuing it would compose it

@@ -10,7 +10,7 @@ import torch
 from rfmpose.categories import CATEGORIES
 from rfmpose.errors import UserError
 from rfmpose.geometry import rotations as rot
-from rfmpose.inference.loading import load_pose_model
+from rfmpose.inference.checkpoints import load_pose_model
 from rfmpose.models.pose_model import PoseModel
 from rfmpose.registry import build
 from rfmpose.training.fm import FlowMatchingModule
@@ -343,20 +343,20 @@ def test_value_guided_estimate_and_candidates(tmp_path):
     def gen():
         return torch.Generator().manual_seed(2)
 
-    out = ppo.net.estimate(batch, num_candidates=6, steps=3, return_candidates=True, generator=gen(), refine=0)
+    out = ppo.net.estimate(batch, {"num_candidates": 6, "steps": 3, "refine": 0}, return_candidates=True, generator=gen())
     assert out["R"].shape == (3, 3, 3) and out["t"].shape == (3, 3)
     assert out["candidates_v_rot"].shape == (3, 6) and out["candidates_R"].shape == (3, 6, 3, 3)
     # the candidates' values are the critic's at s_{H-1}, as sample(score=True) returns them (one pass)
     scored = ppo.net.sample(batch["points"], 6, 3, score=True, generator=gen())
     assert torch.equal(out["candidates_v_rot"], scored["v_rot"]) and torch.equal(out["candidates_R"], scored["R"])
     for ranker in ("value", "none", "random", "oracle", "auto"):
-        o = ppo.net.estimate(batch, num_candidates=6, steps=3, ranker=ranker)
+        o = ppo.net.estimate(batch, {"num_candidates": 6, "steps": 3, "ranker": ranker})
         assert torch.allclose(torch.linalg.det(o["R"]), torch.ones(3), atol=1e-4)
     # auto ranks by the critic when the model has one (Markley: the mean of what was kept shows
     # the ranking; the default mode of 6 untrained candidates may pick the same subset either way)
-    auto = ppo.net.estimate(batch, 6, 3, ranker="auto", aggregator="markley", generator=gen())
-    value = ppo.net.estimate(batch, 6, 3, ranker="value", aggregator="markley", generator=gen())
-    every = ppo.net.estimate(batch, 6, 3, ranker="none", aggregator="markley", generator=gen())
+    auto = ppo.net.estimate(batch, {"num_candidates": 6, "steps": 3, "ranker": "auto", "aggregator": "markley"}, generator=gen())
+    value = ppo.net.estimate(batch, {"num_candidates": 6, "steps": 3, "ranker": "value", "aggregator": "markley"}, generator=gen())
+    every = ppo.net.estimate(batch, {"num_candidates": 6, "steps": 3, "ranker": "none", "aggregator": "markley"}, generator=gen())
     assert torch.equal(auto["R"], value["R"]) and not torch.allclose(auto["R"], every["R"], atol=1e-6)
 
 
@@ -364,8 +364,8 @@ def test_policy_mean_is_deterministic_given_the_noise(tmp_path):
     _, path = _tiny_fm(tmp_path)
     ppo = PPOModule.from_fm_checkpoint(str(path))
     batch = _batch(["camera", "laptop"])
-    a = ppo.net.estimate(batch, 4, 3, generator=torch.Generator().manual_seed(1))
-    b = ppo.net.estimate(batch, 4, 3, generator=torch.Generator().manual_seed(1))
+    a = ppo.net.estimate(batch, {"num_candidates": 4, "steps": 3}, generator=torch.Generator().manual_seed(1))
+    b = ppo.net.estimate(batch, {"num_candidates": 4, "steps": 3}, generator=torch.Generator().manual_seed(1))
     assert torch.equal(a["R"], b["R"]) and torch.equal(a["t"], b["t"])
 
 
@@ -453,9 +453,8 @@ def test_untrained_policy_samples_exactly_what_the_flow_samples(tmp_path):
     _save(fm, path)
     ppo = PPOModule.from_fm_checkpoint(str(path))
     batch = _batch(["camera", "laptop", "mug"])
-    a = fm.inference_net.estimate(batch, 5, 4, ranker="none", aggregator="markley",
-                                  generator=torch.Generator().manual_seed(3))
-    b = ppo.net.estimate(batch, 5, 4, ranker="none", aggregator="markley", generator=torch.Generator().manual_seed(3))
+    a = fm.inference_net.estimate(batch, {"num_candidates": 5, "steps": 4, "ranker": "none", "aggregator": "markley"}, generator=torch.Generator().manual_seed(3))
+    b = ppo.net.estimate(batch, {"num_candidates": 5, "steps": 4, "ranker": "none", "aggregator": "markley"}, generator=torch.Generator().manual_seed(3))
     assert torch.allclose(a["R"], b["R"], atol=1e-5) and torch.allclose(a["t"], b["t"], atol=1e-6)
 
 
@@ -469,7 +468,7 @@ def test_oracle_ranker_is_refused_outside_evaluation(tmp_path):
         PPOModule.from_fm_checkpoint(str(path), validation={"ranker": "oracle"})
     with pytest.raises(UserError, match="not for prediction"):
         build_ranker("oracle", purpose="prediction")
-    assert build_ranker("oracle").needs_ground_truth  # rfmpose eval's ablations may use it
+    assert build_ranker("oracle").ranks_by == "ground_truth"  # rfmpose eval's ablations may use it
 
 
 def test_critic_reads_the_cloud_in_each_states_frame(tmp_path, monkeypatch):

@@ -9,7 +9,7 @@ import torch
 from omegaconf import OmegaConf
 
 from rfmpose.errors import UserError
-from rfmpose.inference.loading import load_pose_model
+from rfmpose.inference.checkpoints import load_pose_model
 from rfmpose.testing.contracts import fake_object_batch
 from rfmpose.training.fm import FlowMatchingModule
 from rfmpose.training.scorer import ScorerModule
@@ -127,9 +127,9 @@ def test_fit_stage_scorer_writes_a_model_that_ranks_by_its_scorer(tmp_path, caps
     for key, value in source.state_dict().items():  # the flow is the init_from model's
         assert torch.equal(model.state_dict()[key], value), key
     batch = fake_object_batch(3, 64, seed=2)
-    out = model.estimate(batch, 6, 2, return_candidates=True, generator=torch.Generator().manual_seed(0))
+    out = model.estimate(batch, {"num_candidates": 6, "steps": 2}, return_candidates=True, generator=torch.Generator().manual_seed(0))
     assert torch.equal(out["candidates_score_rot"], out["candidates_s_rot"])  # auto ranked by the scorer
-    same = model.estimate(batch, 6, 2, ranker="scorer", generator=torch.Generator().manual_seed(0))
+    same = model.estimate(batch, {"num_candidates": 6, "steps": 2, "ranker": "scorer"}, generator=torch.Generator().manual_seed(0))
     assert torch.equal(same["R"], out["R"])
     # a scorer checkpoint initialises another scorer fit (its scorer replaced)
     again = ScorerModule.from_checkpoint(str(last), network=TINY_SCORER)
@@ -147,7 +147,7 @@ def test_refusals(tmp_path):
         fit.run(_compose(tmp_path, _tiny_fm(tmp_path), "scorer.tau_rot_deg=0"))
     model, _ = load_pose_model(_tiny_fm(tmp_path))
     with pytest.raises(UserError, match="ranker=scorer needs a model with a scorer"):
-        model.estimate(fake_object_batch(2, 64), 4, 2, ranker="scorer")
+        model.estimate(fake_object_batch(2, 64), {"num_candidates": 4, "steps": 2, "ranker": "scorer"})
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 import rfmpose
-from rfmpose.inference.loading import load_estimator, load_pose_model
+from rfmpose.inference.checkpoints import load_pose_model
+from rfmpose.inference.loading import load_estimator
 from rfmpose.testing.contracts import fake_object_batch
 from rfmpose.training.fm import FlowMatchingModule
 from rfmpose.training.ppo import PPOModule
@@ -40,14 +41,14 @@ def test_head_shapes_and_joint_loss():
     losses = m.losses(batch)
     assert set(losses) == {"cfm", "size", "total"}
     assert torch.allclose(losses["total"], losses["cfm"] + 0.5 * losses["size"])
-    out = m.inference_net.estimate(batch, num_candidates=4, steps=2)
+    out = m.inference_net.estimate(batch, {"num_candidates": 4, "steps": 2})
     assert out["size"].shape == (3, 3) and (out["size"] > 0).all()
     # Before training the head predicts its prior (0.15 m) for every side.
     assert torch.allclose(out["size"], torch.full((3, 3), 0.15), atol=1e-5)
     # without a head: no size loss, no size
     plain = tiny()
     assert plain.net.size is None and set(plain.losses(batch)) == {"cfm", "total"}
-    assert "size" not in plain.inference_net.estimate(batch, num_candidates=2, steps=1)
+    assert "size" not in plain.inference_net.estimate(batch, {"num_candidates": 2, "steps": 1})
 
 
 def test_the_size_loss_trains_the_head_and_the_encoder():
@@ -129,6 +130,6 @@ def test_ppo_keeps_the_size_head_frozen_and_reports_sizes(tmp_path, train_encode
     assert any(not torch.equal(a, b) for a, b in zip(vel_before, ppo.net.velocity.parameters()))
     encoder_moved = any(not torch.equal(a, b) for a, b in zip(enc_before, ppo.net.encoder.parameters()))
     assert encoder_moved == train_encoder
-    out = ppo.net.estimate(batch, num_candidates=4, steps=3)
+    out = ppo.net.estimate(batch, {"num_candidates": 4, "steps": 3})
     expected = fm.ema_net.size(fm.ema_net.encoder(batch["points"]))
     assert torch.allclose(out["size"], expected, atol=1e-6)

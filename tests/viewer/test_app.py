@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import pytest
 
 from rfmpose.viewer.app import ViewerApp
-from rfmpose.viewer.loading import load_run
+from rfmpose.viewer.runs import load_run
 from viewer_helpers import K
 
 

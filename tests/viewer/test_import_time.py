@@ -18,7 +18,7 @@ STEPS = {
                             "    [main([t, '--help']) for t in TASKS]"),
     "an estimate with candidates": (
         "import numpy as np; from rfmpose import PoseEstimator; import rfmpose.tasks.predict, rfmpose.viewer.candidates; "
-        "est = PoseEstimator.from_checkpoint(num_candidates=4, steps=2); "
+        "est = PoseEstimator.from_checkpoint(settings={'num_candidates': 4, 'steps': 2}); "
         "est.estimate(np.random.default_rng(0).normal(size=(200, 3)).astype('float32') * 0.05 + [0, 0, 1], "
         "'mug', return_candidates=True)"),
 }

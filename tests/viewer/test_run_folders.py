@@ -10,10 +10,13 @@ import numpy as np
 import pytest
 
 from viewer_helpers import K
-from rfmpose.inference import DEFAULT_KEEP_RATIO
+from rfmpose.inference.settings import InferenceSettings
+
+DEFAULT_KEEP_RATIO = InferenceSettings().keep_ratio
 from rfmpose.viewer.app import ordered_objects
 from rfmpose.viewer.candidates import read_candidates
-from rfmpose.viewer.loading import ObjectView, Pose, candidate_modes, load_run
+from rfmpose.viewer.loading import ObjectView, Pose, candidate_modes
+from rfmpose.viewer.runs import load_run
 from rfmpose.viewer.tracks import _paths_and_events, frame_objects
 
 

@@ -9,7 +9,7 @@ import shutil
 import pytest
 
 from rfmpose.viewer.app import legend_html, object_text, panel_markdown
-from rfmpose.viewer.loading import load_run
+from rfmpose.viewer.runs import load_run
 from rfmpose.viewer.safety import markdown_text, origin_refusal
 
 PAYLOADS = ["<img src=x onerror=alert(1)>", "<iframe srcdoc='<script>alert(1)</script>'>",

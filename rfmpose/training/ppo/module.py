@@ -20,24 +20,25 @@ is: candidates from the policy mean, ranked by the critic at ``s_{H−1}``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator, Mapping
 from typing import Any
 
-import lightning as L
 import torch
 from torch import Tensor
 
 from rfmpose.config import to_plain
 from rfmpose.errors import UserError
-from rfmpose.inference import DEFAULT_AGGREGATOR
-from rfmpose.inference.pipeline import build_component, build_ranker
+from rfmpose.inference.pipeline import build_component
+from rfmpose.inference.settings import from_config
 from rfmpose.models.pose_model import PoseModel
+from rfmpose.registry import register
 from rfmpose.training import distributed
 from rfmpose.training.ppo.exploration import Rollout
 from rfmpose.training.ppo.objectives import explained_variance, gaussian_log_prob
-from rfmpose.training.settings import PPOSettings, ValidationSettings, as_dict, settings
-from rfmpose.training.validation import checkpoint_entry, log_accuracy, validate_batch, validation_settings
+from rfmpose.training.recipe import Recipe
+from rfmpose.training.settings import PPOSettings, as_dict, settings
 
 #: PPO settings a resumed run must share with its checkpoint (they shape the weights or the
 #: optimiser state).
@@ -54,8 +55,9 @@ def minibatches(n: int, size: int, epochs: int, device: Any = None) -> Iterator[
             yield epoch == 0 and start == 0, perm[start : start + size]
 
 
-class PPOModule(L.LightningModule):
-    """PPO refinement of a stage-1 model's velocity field, with a two-headed critic.
+@register("recipe", "ppo")
+class PPOModule(Recipe):
+    """PPO refinement of a stage-1 model's velocity field, with a two-headed critic (``stage=ppo``).
 
     Build it with :meth:`from_fm_checkpoint` (or :meth:`from_config`); the constructor takes the
     stage-1 model's ``spec``, so ``PPOModule.load_from_checkpoint(path)`` needs neither Hydra nor
@@ -64,31 +66,30 @@ class PPOModule(L.LightningModule):
     Args:
         model: The stage-1 :attr:`PoseModel.spec`; the critic and Euler integration are added.
         ppo: :class:`~rfmpose.training.settings.PPOSettings` or a mapping of them.
-        validation: :class:`~rfmpose.training.settings.ValidationSettings` or a mapping.
+        validation: :class:`~rfmpose.inference.settings.InferenceSettings` of validation, or a mapping.
         num_points: Points per cloud of the training data (stored for the Python API).
     """
+
+    stage = "ppo"
 
     def __init__(self, model: Mapping[str, Any], ppo: Any = None, validation: Any = None,
                  num_points: int | None = None) -> None:
         super().__init__()
+        val = self.setup_validation(validation)
         s = settings(PPOSettings, ppo, "ppo")
-        val = settings(ValidationSettings, validation, "validation")
+        if s.rollout_steps is None:  # the inference H
+            s = dataclasses.replace(s, rollout_steps=val.steps)
         spec = dict(to_plain(model))
         spec.update(integrator="euler", critic={"hidden_dim": int(s.critic_hidden_dim), "num_points": int(s.critic_points)},
                     size_encoder=bool(s.train_encoder and spec.get("size_head") is not None))
         self.net = PoseModel(**spec)
-        self.save_hyperparameters({"model": self.net.spec, "ppo": as_dict(s), "validation": as_dict(val),
+        self.save_hyperparameters({"model": self.net.spec, "ppo": as_dict(s), "validation": val.as_dict(),
                                    "num_points": num_points})
-        self.settings, self.validation = s, val
+        self.settings = s
         self.exploration = build_component("exploration", s.exploration)
         self.exploration.check(s)
-        self.val_ranker = build_ranker(val.ranker, purpose="training")
-        self.val_aggregator = build_component("aggregator", val.aggregator)
         self.automatic_optimization = False
         self.register_buffer("updates", torch.zeros((), dtype=torch.long))
-        from rfmpose.metrics.pose_accuracy import PoseAccuracy
-
-        self.val_accuracy = PoseAccuracy()
 
     # -- construction ----------------------------------------------------------------------------
     @classmethod
@@ -100,7 +101,7 @@ class PPOModule(L.LightningModule):
         Raises:
             UserError: The file is not a readable stage-1 checkpoint.
         """
-        from rfmpose.inference.loading import load_pose_model
+        from rfmpose.inference.checkpoints import load_pose_model
 
         fm, meta = load_pose_model(path, expect_stage="fm", option="init_from")
         spec = fm.spec if cloud_filter is None else {**fm.spec, "cloud_filter": cloud_filter}
@@ -114,8 +115,7 @@ class PPOModule(L.LightningModule):
         c = to_plain(cfg)
         if not c.get("init_from"):
             raise UserError("stage=ppo needs init_from=PATH, a stage=fm checkpoint (e.g. RUN/checkpoints/last.ckpt)")
-        validation = validation_settings(c, c.get("aggregator", DEFAULT_AGGREGATOR))
-        return cls.from_fm_checkpoint(str(c["init_from"]), validation=validation, cloud_filter=c.get("cloud_filter"),
+        return cls.from_fm_checkpoint(str(c["init_from"]), validation=from_config(c), cloud_filter=c.get("cloud_filter"),
                                       **(c.get("ppo") or {}))
 
     def configure_optimizers(self):
@@ -253,23 +253,15 @@ class PPOModule(L.LightningModule):
             loss.backward(*args, **kwargs)
 
     # -- validation and checkpoints ---------------------------------------------------------------
-    def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
-        """Accuracy of the policy mean, ranked and aggregated as inference does."""
-        validate_batch(self, self.net, batch)
-
     def on_validation_epoch_end(self) -> None:
         """The accuracies (as in stage 1) and ``val/update``, the PPO updates done so far."""
-        log_accuracy(self, self.val_accuracy)
+        super().on_validation_epoch_end()
         self.log("val/update", float(self.updates))
-
-    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Mark the checkpoint as an rfmpose stage-2 checkpoint with its model's spec."""
-        checkpoint["rfmpose"] = checkpoint_entry("ppo", self)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Resuming: refuse settings that do not fit the checkpoint, and read checkpoints written
         before the model/recipe split (their critic was ``critic.*``, their parts other names)."""
-        from rfmpose.inference.loading import legacy_ppo_settings, upgrade_ppo_state
+        from rfmpose.inference.migration import legacy_ppo_settings, upgrade_ppo_state
 
         saved = legacy_ppo_settings(checkpoint.get("hyper_parameters") or {})
         for key in RESUME_FIXED:
