@@ -54,6 +54,20 @@ def test_example_plugin_in_a_short_fit(example_installed, tmp_path):
     assert ckpts, "the fit wrote no checkpoint"
 
 
+def test_example_plugin_adds_a_training_recipe(example_installed, tmp_path):
+    """A recipe from an entry point is a stage of `rfmpose fit`, and its checkpoint runs in eval."""
+    run = tmp_path / "fit"
+    out = rfmpose("fit", "stage=fm_head", "debug=fast", f"run_dir={run}")
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    ckpt = run / "checkpoints" / "last.ckpt"
+    import torch
+
+    assert torch.load(ckpt, weights_only=True)["rfmpose"]["stage"] == "fm_head"
+    done = rfmpose("eval", f"ckpt={ckpt}", "debug=fast", f"run_dir={tmp_path / 'eval'}")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (tmp_path / "eval" / "metrics.json").is_file()
+
+
 def test_example_plugin_own_tests_pass(example_installed):
     out = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", os.path.join(EXAMPLE, "tests")],

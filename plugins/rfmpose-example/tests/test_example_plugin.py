@@ -22,3 +22,16 @@ def test_trimming_ignores_an_outlier():
     cands = torch.cat([near, far])[None]
     R, _ = TrimmedMarkley(trim=0.1)(cands, torch.zeros(1, 10, 3))
     assert torch.rad2deg(rot.geodesic_angle(R, centre[None])).item() < 1.0
+
+
+def test_recipe_contract(rfmpose_contract):
+    rfmpose_contract("recipe", "fm_head")
+
+
+def test_the_recipe_keeps_the_encoder_fixed():
+    from rfmpose.cli import compose_config
+    from rfmpose_example.recipes import FrozenEncoderFlow
+
+    module = FrozenEncoderFlow.from_config(compose_config("fit", ["stage=fm_head", "debug=fast"]))
+    assert not any(p.requires_grad for p in module.net.encoder.parameters())
+    assert all(p.requires_grad for p in module.net.velocity.parameters())
