@@ -46,7 +46,8 @@ precision: fp32        # fp32 | bf16 | fp16: the torch backends' networks under 
 # rfmpose track: sequence folder and tracking settings.
 track:
   seq: null
-  init: gt_noise       # gt_noise (CAPTRA protocol) | detect (full single-frame estimate)
+  init: auto           # auto: gt_noise with label files, detect without | gt_noise (CAPTRA) | detect (full estimate)
+  intrinsics: null     # fx,fy,cx,cy or a file (--intrinsics); null: the folder's intrinsics.json/.txt, else REAL275's
   start_time: 0.7      # t0 of the warm-started flow
   num_candidates: 10   # K of a tracked frame
   steps: null          # H' of a tracked frame; null: round((1 - start_time) * sampling.steps)

@@ -128,7 +128,10 @@ def _task_parser(name: str) -> argparse.ArgumentParser:
     if name == "data":
         parser.add_argument("action", choices=DATA_ACTIONS, help="synth: generate; info: count")
     if name == "track":
-        parser.add_argument("--seq", help="sequence folder (REAL275 test scene or synthetic)")
+        parser.add_argument("--seq", help="sequence folder (REAL275 test scene, synthetic, or your own recording "
+                                          "of depth, mask and meta files without labels)")
+        parser.add_argument("--intrinsics", help="camera intrinsics fx,fy,cx,cy or a .json/.txt file (default: the "
+                                                 "folder's intrinsics.json/.txt, else REAL275's)")
     if name == "view":
         _view_arguments(parser)
         return parser
@@ -497,6 +500,8 @@ def _run(name: str, opts: argparse.Namespace) -> int:
     overrides = list(opts.overrides)
     if name == "track" and opts.seq:
         overrides.append(f"track.seq={_quote(opts.seq)}")
+    if name == "track" and getattr(opts, "intrinsics", None):
+        overrides.append(f"track.intrinsics={_quote(opts.intrinsics)}")
     if name == "data":
         overrides.append(f"+data_action={opts.action}")
     if name == "predict":

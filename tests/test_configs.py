@@ -61,7 +61,7 @@ def test_ppo_defaults_and_the_papers_form():
             paper.ppo.value_target, paper.ppo.train_encoder) == (256, "adam", "every_step", 1024, "advantage", True)
     assert (paper.ppo.sigma, paper.ppo.reward_bonus, paper.ppo.target_kl, paper.ppo.critic_warmup_updates) == (0.2, 1.0, 0.0, 0)
     assert (paper.ppo.actor_lr, paper.ppo.actor_clip_grad_norm, paper.ppo.ppo_epochs, paper.trainer.max_epochs,
-            paper.trainer.val_check_interval) == (1e-4, 1.0, 5, 4, 1.0)
+            paper.trainer.val_check_interval) == (3e-6, 1.0, 5, 4, 1.0)
     # the point-reading critic in its own passes by default; the paper's critic in its form
     assert (cfg.ppo.critic_points, cfg.ppo.critic_epochs, cfg.trainer.max_epochs) == (64, 8, 4)
     assert (paper.ppo.critic_points, paper.ppo.critic_epochs, paper.ppo.critic_minibatch_size) == (0, 5, 1024)

@@ -11,10 +11,14 @@ encoder, so the critic sees exactly the features it was trained on.
     python tools/ablations.py --fm RUN_FM/checkpoints/last.ckpt --seeds 0,1,2   # stage 1 only
     python tools/ablations.py --fm RUN_SCORER/checkpoints/last.ckpt --seeds 0,1,2 --ratios 0.1,0.2,0.3,0.6
 
-The first table is stage 1's ranking × aggregation (mean, Markley, mode of the kept candidates)
-over ``--seeds``; the second, the keep ratio ρ of each ranker the model allows (``box_fit``, the
-scorer of a ``stage=scorer`` model, the oracle as the ceiling) with ``mode``, on the same
-candidates. The clouds go through the model's cloud filter first, as in ``rfmpose eval``.
+Two pipelines, said in every table's title: table 0 is the pipeline users get (``rfmpose eval``'s
+defaults: ρ = 0.3, ``mode``, one refinement pass) for each model and ranker over ``--seeds``;
+tables 1 to 5 (with ``--ppo``) are the paper's (ρ = 0.6, Markley mean, no refinement pass).
+Without ``--ppo``: table 0, stage 1's ranking × aggregation (mean, Markley, mode of the kept
+candidates) over ``--seeds``, and the keep ratio ρ of each ranker the model allows
+(``box_fit``, the scorer of a ``stage=scorer`` model, the oracle as the ceiling) with ``mode``,
+on the same candidates. The clouds go through the model's cloud filter first, as in
+``rfmpose eval``.
 
 Prints the tables (Markdown) and writes them to ``--output`` with the command and the machine.
 """
@@ -52,6 +56,38 @@ def sample(model, batch, steps: int, critic, seed: int):
     ctx = critic.critic_context(critic.encoder(points), points)
     values = critic.critic_values(cands["path"][-2], (steps - 1) * (1.0 / steps), ctx)
     return cands["R"], cands["t"], values[..., 0], values[..., 1], cands.get("size")
+
+
+def pipeline_table(models, batches, seeds) -> str:
+    """Rows of the pipeline users get (``rfmpose eval``'s defaults: K = 50, H = 20, ρ = 0.3,
+    ``mode``, one refinement pass) for each model and ranker, over the evaluation seeds:
+    5°2cm and 10°5cm, mean ± half the range. The batches' clouds are filtered already."""
+    from rfmpose.inference.settings import InferenceSettings
+
+    lines = []
+    for model_name, model in models.items():
+        rankers = [("mean of all candidates", "none", "mean"), ("`auto` (the default)", "auto", "mode"),
+                   *([("`value`", "value", "mode")] if model.critic is not None else []),
+                   *([("`box_fit`", "box_fit", "mode")] if model.size is not None else [])]
+        for label, ranker, aggregator in rankers:
+            settings = InferenceSettings(ranker=ranker, aggregator=aggregator, cloud_filter="none")
+            accs = []
+            for seed in seeds:
+                rows = []
+                for i, b in enumerate(batches):
+                    out = model.estimate(b, settings, generator=torch.Generator().manual_seed(seed + i))
+                    rows.append((out["R"], out["t"], b))
+                accs.append(accuracy(rows))
+            cells = []
+            for key in ("5deg2cm", "10deg5cm"):
+                v = torch.tensor([100 * a[key] for a in accs])
+                cells.append(f"{float(v.mean()):.1f}" + (f" ± {float(v.max() - v.min()) / 2:.1f}" if len(v) > 1 else ""))
+            lines.append(f"| {model_name} | {label} | {cells[0]} | {cells[1]} |")
+    d = InferenceSettings()
+    return (f"### 0. The pipeline users get (`rfmpose eval`'s defaults: K = {d.num_candidates}, H = {d.steps}, "
+            f"ρ = {d.keep_ratio:g}, `mode`, {d.refine.passes} refinement pass; seeds {', '.join(map(str, seeds))}: "
+            "mean ± half the range)\n"
+            "| model | ranking | 5°2cm | 10°5cm |\n|:--|:--|--:|--:|\n" + "\n".join(lines))
 
 
 def accuracy(rows):
@@ -96,8 +132,9 @@ def main(argv=None) -> int:
     tables = [aggregation_table(per_seed, seeds),
               ratio_table(fm, per_seed, seeds, [float(r) for r in args.ratios.split(",") if r])]
     if args.ppo is None:
-        return _finish(args, argv, batches, tables, t_start)
+        return _finish(args, argv, batches, [pipeline_table({"Flow": fm}, batches, seeds), *tables], t_start)
     ppo, _ = load_pose_model(args.ppo, expect_stage="ppo", option="--ppo")
+    tables.insert(0, pipeline_table({"Flow": fm, "RL": ppo}, batches, seeds))
     steps_list = [int(s) for s in args.steps.split(",")]
     markley = build("aggregator", "markley")
     rankers = {name: build("ranker", name) for name in ("none", "value", "random", "oracle", "box_fit")}
@@ -137,7 +174,8 @@ def main(argv=None) -> int:
     if all(c[4] is not None for model in ("Flow", "RL") for c in cands[model, h_main]):  # size heads
         t1 += [("Flow + box fit", variant("Flow", h_main, "box_fit", 0.6)),
                ("RL + box fit", variant("RL", h_main, "box_fit", 0.6))]
-    tables.append(format_table(t1, title=f"### 1. Effect of RL refinement (K = {K_MAX}, H = {h_main}, ρ = 60%, accuracy %)"))
+    tables.append(format_table(t1, title=f"### 1. Effect of RL refinement, the paper's pipeline (K = {K_MAX}, "
+                                         f"H = {h_main}, ρ = 60%, Markley mean, no refinement pass; accuracy %)"))
     t2 = [
         ("random single sample", variant("RL", h_main, "random", 1.0 / K_MAX)),
         ("random single sample, Flow (reference)", variant("Flow", h_main, "random", 1.0 / K_MAX)),

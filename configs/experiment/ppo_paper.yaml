@@ -17,7 +17,7 @@ ppo:
   target_kl: 0.0             # paper: no KL early stop
   critic_warmup_updates: 0   # paper: no critic warm-up
   actor_optimizer: adam      # ours (the paper names no optimiser; Adam is PPO's usual one)
-  actor_lr: 1.0e-4           # ours
+  actor_lr: 3.0e-6           # ours: at 1e-4 the ratio leaves [1/100, 100] within the first update (experiments/findings/ppo.md, "The paper's form")
   actor_clip_grad_norm: 1.0  # ours
   clip_range: 0.1            # ours
   gae_lambda: 0.95           # ours

@@ -34,3 +34,62 @@ def backproject(depth_mm: np.ndarray, select: np.ndarray, intr: Intrinsics) -> n
     x = (u - intr.cx) * z / intr.fx
     y = (v - intr.cy) * z / intr.fy
     return np.stack([x, y, z], 1).astype(np.float32)
+
+
+def parse_intrinsics(value: str) -> "Intrinsics":
+    """Pinhole intrinsics from ``"fx,fy,cx,cy"`` or a file.
+
+    A file is JSON (``{"fx", "fy", "cx", "cy"}`` or ``{"K": 3×3}``) or text holding four numbers
+    ``fx fy cx cy`` or a 3×3 matrix.
+
+    Raises:
+        UserError: Unreadable, or not four positive focal lengths / finite centres.
+    """
+    import json
+    from pathlib import Path
+
+    from rfmpose.errors import UserError
+
+    text = str(value).strip()
+    path = Path(text).expanduser()
+    source = f"--intrinsics {text}"
+    numbers: list[float] | None = None
+    if path.is_file():
+        try:
+            content = path.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise UserError(f"{source}: cannot read the file ({type(exc).__name__}: {exc})") from None
+        if path.suffix.lower() == ".json":
+            try:
+                obj = json.loads(content)
+                if isinstance(obj, dict) and "K" in obj:
+                    k = np.asarray(obj["K"], dtype=float).reshape(3, 3)
+                    numbers = [k[0, 0], k[1, 1], k[0, 2], k[1, 2]]
+                elif isinstance(obj, dict):
+                    numbers = [float(obj[key]) for key in ("fx", "fy", "cx", "cy")]
+                else:
+                    numbers = [float(v) for v in obj]
+            except (ValueError, KeyError, TypeError) as exc:
+                raise UserError(f"{source}: expected JSON with fx, fy, cx, cy or a 3x3 K "
+                                f"({type(exc).__name__}: {exc})") from None
+        else:
+            try:
+                flat = [float(v) for v in content.replace(",", " ").split()]
+            except ValueError:
+                raise UserError(f"{source}: expected 4 numbers (fx fy cx cy) or a 3x3 matrix") from None
+            if len(flat) == 9:
+                numbers = [flat[0], flat[4], flat[2], flat[5]]
+            else:
+                numbers = flat
+    else:
+        try:
+            numbers = [float(v) for v in text.split(",")]
+        except ValueError:
+            raise UserError(f"{source}: expected fx,fy,cx,cy (four numbers) or an existing "
+                            f".txt/.json file") from None
+    if numbers is None or len(numbers) != 4:
+        raise UserError(f"{source}: expected 4 values fx,fy,cx,cy, got {0 if numbers is None else len(numbers)}")
+    fx, fy, cx, cy = numbers
+    if not all(np.isfinite(numbers)) or fx <= 0 or fy <= 0:
+        raise UserError(f"{source}: fx and fy must be positive and all values finite, got {numbers}")
+    return Intrinsics(fx, fy, cx, cy)

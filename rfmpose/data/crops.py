@@ -128,6 +128,33 @@ def _detection_crops(frame: _Frame, prefix: Path, detections: Path,
     return crops, skipped
 
 
+def unlabelled_crops(prefix: Path, fid: str, intr: Intrinsics, min_points: int = MIN_POINTS,
+                     min_pixels: int = 0) -> tuple[list[dict[str, Any]], int]:
+    """Crops of a frame without a label file: the instances its ``_meta.txt`` lists (of the
+    six categories) in its mask, with their cloud, category and instance id, and no pose or size
+    (what a robot's segmenter gives). Returns the crops and the instances skipped for too few points."""
+    from rfmpose.data.readers import read_meta
+
+    depth = read_depth(f"{prefix}_depth.png")
+    mask = read_mask(f"{prefix}_mask.png")
+    if depth.shape != mask.shape:
+        raise UserError(f"{prefix}_depth.png is {depth.shape} but {prefix}_mask.png is {mask.shape}")
+    crops, skipped = [], 0
+    for inst, cls, model in read_meta(f"{prefix}_meta.txt"):
+        if not 1 <= cls <= len(CATEGORIES):
+            continue  # a distractor or background entry
+        sel = mask == int(inst)
+        if min_pixels and sel.sum() < min_pixels:
+            continue
+        pts = backproject(depth, sel, intr)
+        if len(pts) < min_points:
+            skipped += 1
+            continue
+        crops.append({"points": pts, "category": np.int64(cls - 1), "handle_visible": True, "frame_id": fid,
+                      "instance_id": np.int64(inst), "score": np.float32(1.0), "model": model})
+    return crops, skipped
+
+
 def crop_frame(
     prefix: Path,
     kind: str,
@@ -135,6 +162,7 @@ def crop_frame(
     detections: Path | None = None,
     mug_meta: dict | None = None,
     min_pixels: int = 0,
+    intrinsics: Intrinsics | None = None,
 ) -> tuple[list[dict[str, Any]], int]:
     """Object crops of one frame and the number of instances skipped for too few points.
 
@@ -143,9 +171,9 @@ def crop_frame(
     ``instance_id``, ``score``) and ``model``. With ``detections`` (a folder of Mask R-CNN
     ``results_*.pkl``), crops come from the predicted masks; each takes the pose of the
     same-class ground-truth instance its mask overlaps most (IoU > 0.1), else ``instance_id``
-    −1 with an identity pose and zero size.
+    −1 with an identity pose and zero size. ``intrinsics`` replaces the kind's camera.
     """
-    intr = KINDS[kind][1]
+    intr = KINDS[kind][1] if intrinsics is None else intrinsics
     depth, mask, label = _read_frame(prefix)
     frame = _Frame(depth, mask, label, intr, frame_id(prefix, kind), mug_meta)
     if detections is None:

@@ -1,7 +1,8 @@
-"""Ordered per-frame sources for tracking: a REAL275 test scene or a synthetic sequence.
+"""Ordered per-frame sources for tracking: a REAL275 test scene, a synthetic sequence, or a
+recording of your own (depth, mask and meta files, no labels).
 
-A scene folder (``<root>/Real/test/scene_1`` or a synthetic world's ``<root>/seq/scene_1``)
-yields its frames in order; each frame carries the object samples (the contract's dicts) of the
+A scene folder (``<root>/Real/test/scene_1``, a synthetic world's ``<root>/seq/scene_1``, or any
+folder of ``NNNN_depth.png``, ``NNNN_mask.png``, ``NNNN_meta.txt``) yields its frames in order; each frame carries the object samples (the contract's dicts) of the
 instances visible in it with at least ``min_pixels`` mask pixels, keyed by model name (the
 instance's identity across frames; ``model#inst_id`` if a model appears twice in a scene).
 """
@@ -14,9 +15,9 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from rfmpose.data.crops import FIELD_KEYS, MIN_POINTS, crop_frame
+from rfmpose.data.crops import FIELD_KEYS, MIN_POINTS, crop_frame, unlabelled_crops
 from rfmpose.data.dataset import sample_points, to_sample
-from rfmpose.data.frames import detect_kind
+from rfmpose.data.frames import KINDS, detect_kind, frame_id
 from rfmpose.data.readers import read_meta
 from rfmpose.errors import UserError
 
@@ -58,10 +59,18 @@ class FrameSource:
             (CAPTRA's 50).
         min_points: ... and at least this many valid depth points.
         seed: Seed of the per-frame point sampling (deterministic).
+        intrinsics: The camera (:class:`~rfmpose.data.camera.Intrinsics`); None: the folder's
+            ``intrinsics.json`` or ``intrinsics.txt`` (:func:`~rfmpose.data.camera.parse_intrinsics`)
+            if it has one, else the kind's (REAL275's or CAMERA's).
+
+    Frames with a ``_label.pkl`` give samples with the ground truth (``R``, ``t``, ``size``, ...);
+    frames without one (what a robot records: depth, mask and the meta file naming each mask
+    id's category) give samples with the cloud, ``category`` and ``instance_id`` only.
     """
 
     def __init__(self, scene_dir: str | Path, num_points: int = 1024, kind: str | None = None,
-                 min_pixels: int = 50, min_points: int = MIN_POINTS, seed: int = 0) -> None:
+                 min_pixels: int = 50, min_points: int = MIN_POINTS, seed: int = 0,
+                 intrinsics: Any = None) -> None:
         self.scene_dir = Path(scene_dir)
         if not self.scene_dir.is_dir():
             raise UserError(f"sequence folder {self.scene_dir} does not exist")
@@ -74,8 +83,14 @@ class FrameSource:
             _check_world(self.scene_dir)
         self.num_points, self.min_pixels, self.min_points = num_points, min_pixels, min_points
         self.seed = seed
+        self.intrinsics = intrinsics if intrinsics is not None else folder_intrinsics(self.scene_dir)
         self.skipped = 0
         self._keys = self._instance_keys()
+
+    @property
+    def labelled(self) -> bool:
+        """Whether the first frame has a label file (ground truth to score against)."""
+        return Path(f"{self.prefixes[0]}_label.pkl").is_file()
 
     def _instance_keys(self) -> dict[int, str]:
         meta = read_meta(f"{self.prefixes[0]}_meta.txt")
@@ -91,21 +106,50 @@ class FrameSource:
 
     def __getitem__(self, index: int) -> SequenceFrame:
         prefix = self.prefixes[index]
-        crops, skipped = crop_frame(prefix, self.kind, self.min_points, None, None, self.min_pixels)
+        if Path(f"{prefix}_label.pkl").is_file():
+            crops, skipped = crop_frame(prefix, self.kind, self.min_points, None, None, self.min_pixels,
+                                        intrinsics=self.intrinsics)
+        else:
+            intr = self.intrinsics if self.intrinsics is not None else KINDS[self.kind][1]
+            crops, skipped = unlabelled_crops(prefix, frame_id(prefix, self.kind), intr, self.min_points,
+                                              self.min_pixels)
         self.skipped += skipped
         samples = {}
         for c in crops:
             iid = int(c["instance_id"])
             key = self._keys.get(iid, f"{c['model']}#{iid}")
             rng = np.random.default_rng([self.seed, index, iid])
-            crop = {k: c[k] for k in (*FIELD_KEYS, "frame_id")}
-            samples[key] = to_sample(crop, sample_points(c["points"], self.num_points, rng))
+            points = sample_points(c["points"], self.num_points, rng)
+            if "R" in c:
+                samples[key] = to_sample({k: c[k] for k in (*FIELD_KEYS, "frame_id")}, points)
+            else:
+                samples[key] = unlabelled_sample(c, points)
         fid = crops[0]["frame_id"] if crops else f"{self.scene_dir.parent.name}/{self.scene_dir.name}/{prefix.name}"
         return SequenceFrame(index, fid, samples)
 
     def __iter__(self) -> Iterator[SequenceFrame]:
         for i in range(len(self)):
             yield self[i]
+
+
+def folder_intrinsics(scene_dir: Path) -> Any:
+    """The camera of a scene folder's ``intrinsics.json`` or ``intrinsics.txt``, or None."""
+    from rfmpose.data.camera import parse_intrinsics
+
+    for name in ("intrinsics.json", "intrinsics.txt"):
+        if (scene_dir / name).is_file():
+            return parse_intrinsics(str(scene_dir / name))
+    return None
+
+
+def unlabelled_sample(crop: dict[str, Any], points: np.ndarray) -> dict[str, Any]:
+    """The object sample of an unlabelled crop: points, category, instance id, frame id."""
+    import torch
+
+    return {"points": torch.as_tensor(np.ascontiguousarray(points, np.float32)),
+            "category": torch.tensor(int(crop["category"]), dtype=torch.int64),
+            "handle_visible": torch.tensor(True), "frame_id": str(crop["frame_id"]),
+            "instance_id": torch.tensor(int(crop["instance_id"]), dtype=torch.int64)}
 
 
 def list_sequences(split_dir: str | Path) -> list[Path]:

@@ -1,12 +1,17 @@
-"""``rfmpose track --seq PATH ckpt=CKPT [overrides]``: follow every instance of a sequence.
+"""``rfmpose track --seq PATH [--intrinsics K] [ckpt=CKPT] [overrides]``: follow every instance of a sequence.
 
-PATH is a REAL275-layout scene folder (``NNNN_depth.png``, ``_mask.png``, ``_meta.txt``,
-``_label.pkl``) or a synthetic world's sequence (``<world>/seq/scene_N``, the same layout);
-:class:`rfmpose.data.sequences.FrameSource` reads both. CKPT is a ``stage=fm`` or ``stage=ppo``
-checkpoint of ``rfmpose fit``. Writes into ``cfg.run_dir``: ``track.jsonl`` (one line per frame
-and instance, streamed) and ``summary.json`` (atomically), and prints the summary table.
+PATH is a REAL275-layout scene folder (``NNNN_depth.png``, ``_mask.png``, ``_meta.txt``, and
+``_label.pkl`` when there is ground truth), a synthetic world's sequence (``<world>/seq/scene_N``,
+the same layout) or a recording of your own without label files (the meta file names each mask
+id's category: ``inst_id class_id name`` lines); :class:`rfmpose.data.sequences.FrameSource`
+reads all three. Labels are used only for scoring. The camera is ``--intrinsics`` (``fx,fy,cx,cy``
+or a file), else the folder's ``intrinsics.json`` / ``intrinsics.txt``, else the kind's (REAL275's).
+CKPT is any checkpoint of ``rfmpose fit`` or a model name (default: the bundled model). Writes
+into ``cfg.run_dir``: ``track.jsonl`` (one line per frame and instance, streamed) and
+``summary.json`` (atomically, with the frame rates), and prints the summary table.
 
-Settings (``configs/config.yaml``, ``track:``): ``init`` (``gt_noise`` | ``detect``),
+Settings (``configs/config.yaml``, ``track:``): ``init`` (``auto``: ``gt_noise`` with label
+files, ``detect`` without | ``gt_noise`` | ``detect``),
 ``start_time`` (t0), ``num_candidates`` (K of a tracked frame), ``steps`` (H' of a tracked
 frame; null: ``round((1 − t0)·sampling.steps)``), ``min_points`` (an instance with fewer valid
 points counts as absent), ``min_pixels`` (mask pixels, CAPTRA's 50), ``rot_noise_deg`` /
@@ -43,21 +48,26 @@ def run(cfg) -> int:
         raise UserError(f"sequence folder {seq_path} does not exist")
     if not seq_path.is_dir():
         raise UserError(f"sequence {seq_path} is not a folder; expected a scene folder of NNNN_* frames")
-    try:
-        settings = settings_from_config(cfg)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
     device = str(cfg.track.get("device") or "cpu")
+    intrinsics = cfg.track.get("intrinsics")
+    if intrinsics is not None:
+        from rfmpose.data.camera import parse_intrinsics
+
+        intrinsics = parse_intrinsics(str(intrinsics))
     source = FrameSource(seq_path, num_points=int(cfg.data.num_points),
                          min_pixels=int(cfg.track.get("min_pixels", 50)),
-                         min_points=int(cfg.track.min_points), seed=int(cfg.get("seed", 0)))
-    estimator = load_estimator(cfg.get("ckpt"), device=device, cfg=cfg)
+                         min_points=int(cfg.track.min_points), seed=int(cfg.get("seed", 0)), intrinsics=intrinsics)
+    try:
+        settings = settings_from_config(cfg, labelled=source.labelled)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    estimator = load_estimator(cfg.get("ckpt") or "bundled", device=device, cfg=cfg)
     model = getattr(estimator, "model", None)
     if model is None or not hasattr(model, "sample"):
         raise UserError(f"ckpt={cfg.get('ckpt')}: tracking needs a trained stage=fm or stage=ppo "
                         "checkpoint (a model that samples from a given pose), not a baseline")
     run_dir = Path(str(cfg.run_dir))
-    info = {"sequence": str(seq_path), "checkpoint": str(cfg.get("ckpt")),
+    info = {"sequence": str(seq_path), "checkpoint": str(cfg.get("ckpt") or "bundled"), "labelled": source.labelled,
             "model": getattr(estimator, "name", None),
             "settings": settings.as_dict()}
     callback = track_sequence(model, source, run_dir, settings, device=device, info=info,

@@ -17,22 +17,31 @@ from torch.utils.data import DataLoader
 
 from rfmpose.inference.settings import from_config
 from rfmpose.tracking.callback import TrackingCallback
-from rfmpose.tracking.module import FrameDataset, TrackingModule, TrackSettings
+from rfmpose.tracking.module import INIT_MODES, FrameDataset, TrackingModule, TrackSettings
 
 
-def settings_from_config(cfg: Any) -> TrackSettings:
+def settings_from_config(cfg: Any, labelled: bool = True) -> TrackSettings:
     """:class:`TrackSettings` of a composed config (``cfg.track``, its inference settings
     :func:`~rfmpose.inference.settings.from_config`, ``seed``).
 
-    ``track.steps: null`` keeps the single-frame step size: ``round((1 − t0)·sampling.steps)``.
+    ``track.steps: null`` keeps the single-frame step size: ``round((1 − t0)·sampling.steps)``;
+    ``track.init: auto`` is ``gt_noise`` for a ``labelled`` sequence, else ``detect``.
     """
     tr, sampling = cfg.track, cfg.sampling
     t0 = float(tr.start_time)
     steps = tr.get("steps")
     if steps is None:
         steps = max(1, round((1.0 - t0) * int(sampling.steps)))
+    init = str(tr.init)
+    if init not in ("auto", *INIT_MODES):
+        raise ValueError(f"track.init must be one of auto, {', '.join(INIT_MODES)}, got {init!r}")
+    if init == "gt_noise" and not labelled:
+        raise ValueError("track.init=gt_noise starts from the perturbed ground truth, and this sequence has no "
+                         "label files; use track.init=detect (the default without labels)")
+    if init == "auto":
+        init = "gt_noise" if labelled else "detect"
     return TrackSettings(
-        init=str(tr.init), start_time=t0, num_candidates=int(tr.num_candidates), steps=int(steps),
+        init=init, start_time=t0, num_candidates=int(tr.num_candidates), steps=int(steps),
         detect=from_config(cfg), rot_noise_deg=float(tr.get("rot_noise_deg", 5.0)),
         trans_noise_cm=float(tr.get("trans_noise_cm", 3.0)), seed=int(cfg.get("seed", 0)),
     )

@@ -35,4 +35,8 @@ def test_stage_one_aggregation_table(ablations, tiny_world, tmp_path, capsys):
     assert [r.split(" | ")[0] for r in rows] == ["| `box_fit`", *scorer, "| `oracle`"]
     assert all(len(r.strip(" |").split(" | ")[1:]) == 3 for r in rows)  # the default ρ = 0.2, 0.4, 0.6
     assert "Effect of RL refinement" not in text  # no --ppo: stage 1 only
+    pipeline = text.split("### 0. The pipeline users get")[1].split("###")[0]
+    assert "ρ = 0.3, `mode`, 1 refinement pass" in pipeline
+    rows = [line for line in pipeline.splitlines() if line.startswith("| Flow")]
+    assert [r.split(" | ")[1] for r in rows] == ["mean of all candidates", "`auto` (the default)", "`box_fit`"]
     capsys.readouterr()

@@ -62,18 +62,25 @@ def test_bad_sequence_is_a_one_line_error(case, fm_ckpt, tmp_path, capsys):
     assert not (tmp_path / "run" / TRACK_FILE).exists()
 
 
-@pytest.mark.parametrize("ckpt", ["missing", "none", "baseline:centroid"])
+@pytest.mark.parametrize("ckpt", ["missing", "baseline:centroid"])
 def test_bad_checkpoint_is_a_one_line_error(ckpt, seq_dir, tmp_path, capsys):
     path = tmp_path / "missing.ckpt"
     args = ["track", "--seq", str(seq_dir), f"run_dir={tmp_path / 'run'}"]
     if ckpt == "missing":
         args.append(f"ckpt={path}")
-    elif ckpt != "none":
+    else:
         args.append(f"ckpt={ckpt}")
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
-    assert {"missing": str(path), "none": "ckpt=PATH", "baseline:centroid": "baseline"}[ckpt] in err
+    assert {"missing": str(path), "baseline:centroid": "baseline"}[ckpt] in err
+
+
+def test_track_without_ckpt_runs_the_bundled_model(seq_dir, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["track", "--seq", str(seq_dir), f"run_dir={run}", *FAST]) == 0
+    capsys.readouterr()
+    assert json.loads((run / SUMMARY_FILE).read_text())["checkpoint"] == "bundled"
 
 
 @pytest.mark.parametrize("override, named", [("track.init=noisy", "noisy"), ("track.start_time=1.0", "start_time")])
@@ -103,3 +110,59 @@ def test_a_sequence_of_a_world_of_an_unknown_version_is_refused(seq_dir, fm_ckpt
     assert _track(world / "seq" / "scene_1", fm_ckpt, tmp_path / "run") == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"{world / 'world.json'} has version 999; expected version 1" in err
+
+
+def _recording(seq_dir, root):
+    """A recording as a robot makes it: the sequence's depth, masks and meta files, no labels."""
+    scene = root / "my_robot" / "recording_1"
+    scene.mkdir(parents=True)
+    for f in seq_dir.iterdir():
+        if not f.name.endswith("_label.pkl"):
+            shutil.copy(f, scene / f.name)
+    return scene
+
+
+def test_track_a_recording_without_label_files(seq_dir, fm_ckpt, tmp_path, capsys):
+    """Self-initialised (init=auto is detect without labels), nothing scored, the frame rate reported."""
+    scene = _recording(seq_dir, tmp_path)
+    run = tmp_path / "run"
+    assert _track(scene, fm_ckpt, run) == 0
+    capsys.readouterr()
+    lines = [json.loads(x) for x in (run / TRACK_FILE).read_text().splitlines()]
+    summary = json.loads((run / SUMMARY_FILE).read_text())
+    assert [r["init"] for r in lines if r["frame"] == 0] == ["detect"] * 4
+    assert all(r["status"] == "track" for r in lines if r["frame"] > 0)
+    assert summary["scored"] == 0 and not summary["labelled"] and summary["timing"]["fps_end_to_end"] > 0
+    assert all("rot_err" not in r for r in lines)
+    # With the labels the same frames give the same poses: labels are read for scoring only.
+    labelled = tmp_path / "labelled"
+    assert _track(seq_dir, fm_ckpt, labelled, "track.init=detect") == 0
+    capsys.readouterr()
+    with_labels = [json.loads(x) for x in (labelled / TRACK_FILE).read_text().splitlines()]
+    assert [r["R"] for r in lines] == [r["R"] for r in with_labels]
+
+
+def test_intrinsics_of_a_recording(seq_dir, fm_ckpt, tmp_path, capsys):
+    """--intrinsics, else the folder's intrinsics file, change the clouds; a bad one is a one-line error."""
+    scene = _recording(seq_dir, tmp_path)
+    runs = {}
+    for name, extra in (("default", []), ("flag", ["--intrinsics", "400,400,320,240"])):
+        assert _track(scene, fm_ckpt, tmp_path / name, *extra) == 0
+        runs[name] = [json.loads(x)["t"] for x in (tmp_path / name / TRACK_FILE).read_text().splitlines()]
+    (scene / "intrinsics.txt").write_text("400 400 320 240\n")
+    assert _track(scene, fm_ckpt, tmp_path / "file") == 0
+    runs["file"] = [json.loads(x)["t"] for x in (tmp_path / "file" / TRACK_FILE).read_text().splitlines()]
+    assert runs["flag"] == runs["file"] != runs["default"]
+    capsys.readouterr()
+    assert _track(scene, fm_ckpt, tmp_path / "bad", "--intrinsics", "400,0,320,240") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "fx and fy must be positive" in err
+
+
+def test_gt_noise_on_a_recording_without_labels_is_refused_before_any_output(seq_dir, fm_ckpt, tmp_path, capsys):
+    scene = _recording(seq_dir, tmp_path)
+    run = tmp_path / "run"
+    assert _track(scene, fm_ckpt, run, "track.init=gt_noise") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no label files" in err and "track.init=detect" in err
+    assert not (run / TRACK_FILE).exists()
