@@ -32,13 +32,21 @@ def _writable(path: str) -> bool:
 
 
 def check_writable(path: str | os.PathLike) -> None:
-    """Refuse ``path`` if it exists read-only or lies in a read-only folder.
+    """Refuse ``path`` if it exists read-only, is not a regular file (a symlink, a device such as
+    ``/dev/null``, a pipe, a folder: rfmpose replaces regular files only and never writes through
+    a link), or lies in a read-only folder.
 
     Raises:
-        UserError: Naming the read-only file or folder.
+        UserError: Naming the file or folder and what it is.
     """
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
+    if os.path.islink(path):
+        raise UserError(f"{path} is a symbolic link; rfmpose does not replace links or write through them "
+                        "(give the path of a regular file)")
+    if os.path.exists(path) and not os.path.isfile(path):
+        what = "a folder" if os.path.isdir(path) else "not a regular file (a device, a pipe or a socket)"
+        raise UserError(f"{path} is {what}; rfmpose writes regular files only and leaves it as it is")
     if os.path.exists(path) and not _writable(path):
         raise UserError(f"{path} is read-only; not replacing it (make it writable or write elsewhere)")
     if os.path.isdir(directory) and not _writable(directory):

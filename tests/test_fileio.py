@@ -122,3 +122,21 @@ def test_a_read_only_target_or_folder_is_refused_and_left_unchanged(tmp_path):
     finally:
         os.chmod(folder, 0o755)
     assert os.listdir(folder) == ["m.json"] and (folder / "m.json").read_text() == "keep\n"
+
+
+def test_non_regular_targets_are_refused_and_left_as_they_are(tmp_path):
+    """A symlink (to /dev/null or to a file), a device, a pipe, a folder: never replaced or written through."""
+    real = tmp_path / "real.json"
+    real.write_text("keep\n")
+    for name, make in (("to_null", lambda p: os.symlink("/dev/null", p)), ("to_file", lambda p: os.symlink(real, p)),
+                       ("fifo", os.mkfifo), ("folder", os.mkdir)):
+        path = tmp_path / name
+        make(path)
+        with pytest.raises(UserError, match="symbolic link|not a regular file|a folder") as exc:
+            write_json(path, {"a": 1})
+        assert "\n" not in str(exc.value)
+        assert os.path.lexists(path)
+    assert os.path.islink(tmp_path / "to_null") and os.readlink(tmp_path / "to_null") == "/dev/null"
+    assert real.read_text() == "keep\n"
+    with pytest.raises(UserError, match="not a regular file"):
+        write_text("/dev/null", "x")

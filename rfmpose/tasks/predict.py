@@ -285,7 +285,8 @@ def check_output(cfg: Any) -> Path:
 
     Raises:
         UserError: No ``--output``, a folder, an input file (``--input``, ``--depth``,
-            ``--mask``, ``--intrinsics``, ``--ckpt``), a read-only file, or an unwritable folder.
+            ``--mask``, ``--intrinsics``, ``--ckpt``), a read-only file, a symlink or a device,
+            or an unwritable folder; the same for the ``--candidates`` file next to it.
     """
     from rfmpose.fileio import check_writable
 
@@ -295,15 +296,21 @@ def check_output(cfg: Any) -> Path:
     output = Path(str(output)).expanduser()
     if output.is_dir():
         raise UserError(f"--output {output} is a folder; expected a .json file path")
-    for flag in ("input", "depth", "mask", "intrinsics", "ckpt"):
-        value = _get(cfg, flag, cfg.get("ckpt") if flag == "ckpt" else None)
-        try:  # the same file also through a symlink, a hard link or another spelling of the path
-            same = value is not None and os.path.samefile(output, Path(str(value)).expanduser())
-        except OSError:  # either does not exist (or --ckpt is not a path)
-            same = False
-        if same:
-            raise UserError(f"--output {output} is the same file as --{flag} {value}; choose another output "
-                            f"path (writing it would overwrite the input)")
+    from rfmpose.viewer.candidates import candidates_path_of_output
+
+    targets = [("--output", output)]
+    if _get(cfg, "candidates", False):  # both outputs are checked before the first is written
+        targets.append(("--candidates", candidates_path_of_output(output)))
+    for name, target in targets:
+        for flag in ("input", "depth", "mask", "intrinsics", "ckpt"):
+            value = _get(cfg, flag, cfg.get("ckpt") if flag == "ckpt" else None)
+            try:  # the same file also through a symlink, a hard link or another spelling of the path
+                same = value is not None and os.path.samefile(target, Path(str(value)).expanduser())
+            except OSError:  # either does not exist (or --ckpt is not a path)
+                same = False
+            if same:
+                raise UserError(f"{name} {target} is the same file as --{flag} {value}; choose another output "
+                                f"path (writing it would overwrite the input)")
     if output.suffix.lower() != ".json":
         raise UserError(f"--output {output}: predict writes JSON; expected a path ending in .json")
     existing = output.parent
@@ -311,10 +318,11 @@ def check_output(cfg: Any) -> Path:
         existing = existing.parent  # the output's folders are created when it is written
     if not existing.is_dir() or not os.access(existing, os.W_OK):
         raise UserError(f"--output {output}: cannot create it under {existing} (not a writable folder)")
-    try:
-        check_writable(output)
-    except UserError as exc:
-        raise UserError(f"--output {exc}") from None
+    for name, target in targets:
+        try:
+            check_writable(target)
+        except UserError as exc:
+            raise UserError(f"{name} {exc}") from None
     return output
 
 
@@ -342,9 +350,9 @@ def run(cfg: Any) -> int:
     estimator = PoseEstimator.from_checkpoint(ckpt, settings, device=str(_get(cfg, "device", "cpu")), seed=seed)
     with_candidates = bool(_get(cfg, "candidates", False))
     poses = estimator.estimate_batch(clouds, categories, return_candidates=with_candidates)
-    try:
-        write_json(output, records(poses))
+    try:  # the candidates first: a failure there leaves the previous JSON and candidates as they were
         saved = save_candidates(cfg, estimator, clouds, poses, output) if with_candidates else None
+        write_json(output, records(poses))
     except OSError as exc:
         raise UserError(f"--output {output}: cannot write ({exc.strerror or exc})") from None
     print(f"rfmpose predict: {len(poses)} pose(s) -> {output}")

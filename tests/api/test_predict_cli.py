@@ -347,3 +347,29 @@ def test_depth_in_the_wrong_unit_is_refused(tmp_path, fm_ckpt, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "the masked pixels are 14.8 m away (median)" in err and "millimetres" in err
     assert not out.exists()
+
+
+def test_candidates_output_is_checked_with_the_json_before_anything_is_written(tmp_path, fm_ckpt, capsys):
+    """An input named like the candidates file, or a read-only candidates file: refused, and the
+    previous JSON and candidates stay as they were."""
+    import os
+
+    np.save(tmp_path / "c.npy", cloud(300, (0.1, 0.0, 0.8)))
+    out = tmp_path / "p.json"
+    out.write_text("previous\n")
+    clash = tmp_path / "p.candidates.npz"
+    np.save(tmp_path / "in.npy", cloud(300, (0.1, 0.0, 0.8)))
+    os.replace(tmp_path / "in.npy", clash)  # an input that happens to have the candidates file's name
+    assert predict("--ckpt", fm_ckpt, "--input", clash, "--category", "mug", "--output", out, "--candidates") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--candidates" in err and "same file as --input" in err
+    assert out.read_text() == "previous\n"
+    os.chmod(clash, 0o444)
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.npy", "--category", "mug", "--output", out,
+                   "--candidates") == 2
+    err = capsys.readouterr().err.strip()
+    assert "read-only" in err and out.read_text() == "previous\n"
+    os.chmod(clash, 0o644)
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.npy", "--category", "mug", "--output", out,
+                   "--candidates") == 0
+    assert read(out)[0]["category"] == "mug" and np.load(clash)["R"].shape[0] == 1
