@@ -55,8 +55,10 @@ TASKS: dict[str, Task] = {
     ),
     "track": Task(
         "track object poses through a sequence of frames",
-        "Follow every instance of a REAL275-layout scene folder or a synthetic sequence, "
-        "seeding each frame with the previous estimate. --seq PATH is the sequence.",
+        "Follow every instance of a REAL275-layout scene folder, a synthetic sequence or a recording "
+        "of your own (depth, mask and meta files; label files only for scoring), seeding each frame "
+        "with the previous estimate. --seq PATH is the sequence, --intrinsics the camera; the "
+        "bundled model unless ckpt= names another.",
         "rfmpose.tasks.track",
     ),
     "predict": Task(
