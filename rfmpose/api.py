@@ -203,6 +203,23 @@ def _device(device: Any) -> Any:
     return dev
 
 
+def _memory_error(exc: BaseException, settings: Any, objects: int) -> BaseException:
+    """A one-line UserError for an allocation that failed (the size it needed, and what to lower);
+    any other error as it is."""
+    import re
+
+    text = str(exc)
+    if not isinstance(exc, MemoryError) and "out of memory" not in text and "can't allocate memory" not in text:
+        return exc
+    found = re.search(r"allocate (?:memory: you tried to allocate )?(\d+) bytes", text)
+    sized = re.search(r"allocate ([\d.]+ ?[KMGT]i?B)", text)
+    need = (f" (one allocation of {int(found.group(1)) / 2**30:.1f} GiB)" if found
+            else f" (one allocation of {sized.group(1)})" if sized else "")
+    return UserError(f"not enough memory for K = {settings.num_candidates} candidates of {objects} object(s) at once"
+                     f"{need}; lower sampling.num_candidates, or the objects per call (max_batch in Python, "
+                     "data.batch_size for eval)")
+
+
 class PoseEstimator:
     """6D poses of object point clouds with a trained RFM-Pose model: the one inference facade.
 
@@ -394,8 +411,11 @@ class PoseEstimator:
             clouds = batch["points"].detach().cpu().numpy()
             generator = [torch.Generator().manual_seed(object_seed(self.seed, c)) for c in clouds]
         moved = {k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-        return self.model.estimate(moved, self.settings, generator=generator, return_candidates=return_candidates,
-                                   networks=self.networks)
+        try:
+            return self.model.estimate(moved, self.settings, generator=generator, return_candidates=return_candidates,
+                                       networks=self.networks)
+        except (torch.OutOfMemoryError, RuntimeError, MemoryError) as exc:
+            raise _memory_error(exc, self.settings, int(batch["points"].shape[0])) from None
 
     def _forward(self, batch: dict[str, Any], return_candidates: bool, generator: Any) -> dict[str, Any]:
         return self.estimate_samples(batch, return_candidates, generator)

@@ -183,6 +183,23 @@ def _scores(values: np.ndarray) -> np.ndarray | None:
     return None if np.isnan(values).all() else values
 
 
+def _check_shapes(path: Path, arrays: dict[str, np.ndarray], expected: str) -> None:
+    """Refuse arrays that do not fit together (one line naming the first that does not)."""
+    R = arrays["R"]
+    if R.ndim != 4 or R.shape[2:] != (3, 3):
+        raise UserError(f"{path}: R has shape {R.shape}, expected (n, K, 3, 3); expected {expected}")
+    n, k = R.shape[:2]
+    shapes = {"t": (n, k, 3), "keep_rot": (n, k), "keep_trans": (n, k), "score_rot": (n, k), "score_trans": (n, k)}
+    for key, shape in shapes.items():
+        if arrays[key].shape != shape:
+            raise UserError(f"{path}: {key} has shape {arrays[key].shape}, expected {shape}; expected {expected}")
+    offsets, points = arrays["offsets"], arrays["points"]
+    if (offsets.shape != (n + 1,) or points.ndim != 2 or points.shape[1:] != (3,) or int(offsets[0]) != 0
+            or np.any(np.diff(offsets) < 0) or int(offsets[-1]) != len(points)):
+        raise UserError(f"{path}: offsets {offsets.shape} do not index points {points.shape} for {n} objects; "
+                        f"expected {expected}")
+
+
 def read_candidates(path: str | Path) -> CandidateFile:
     """Read a candidates file.
 
@@ -201,7 +218,13 @@ def read_candidates(path: str | Path) -> CandidateFile:
     missing = [key for key in (*ARRAYS, "info") if key not in arrays]
     if missing:
         raise UserError(f"{path} has no {', '.join(missing)}; expected {expected}")
-    info = json.loads(str(arrays["info"]))
+    try:
+        info = json.loads(str(arrays["info"]))
+    except ValueError as exc:
+        raise UserError(f"{path}: its info is not JSON ({exc}); expected {expected}") from None
+    if not isinstance(info, dict):
+        raise UserError(f"{path}: its info is {type(info).__name__}, not a JSON object; expected {expected}")
+    _check_shapes(path, arrays, expected)
     offsets = arrays["offsets"]
     sets = [CandidateSet(arrays["R"][i], arrays["t"][i], arrays["keep_rot"][i], arrays["keep_trans"][i],
                          _scores(arrays["score_rot"][i]), _scores(arrays["score_trans"][i]))

@@ -254,3 +254,11 @@ def test_implausible_clouds_are_refused(fm_ckpt):
     flat = good.copy()
     flat[:, 2] = 0.8  # a planar face is a surface
     assert est.estimate(flat, "mug")["R"].shape == (3, 3)
+
+
+def test_a_k_beyond_memory_is_a_one_line_error_that_says_what_it_needs(fm_ckpt):
+    est = PoseEstimator.from_checkpoint(fm_ckpt, {"num_candidates": 10**9, "steps": 2})
+    with pytest.raises(UserError, match=r"not enough memory for K = 1000000000 candidates of 1 object\(s\) at once "
+                                        r"\(one allocation of [\d.]+ GiB\); lower sampling.num_candidates") as info:
+        est.estimate(cloud(100), "mug")
+    assert "\n" not in str(info.value)

@@ -86,3 +86,29 @@ def test_saving_candidates_of_a_baseline_is_refused(tiny_world, tmp_path, capsys
                            f"run_dir={tmp_path}"], capsys)
     assert "eval.save_candidates=true" in err and "baseline" in err
     assert not (tmp_path / "candidates.npz").exists()
+
+
+@pytest.mark.parametrize("corrupt", ["info_not_json", "info_a_list", "R_shape", "offsets"])
+def test_a_corrupt_candidates_file_is_a_one_line_error(eval_run, tmp_path, corrupt):
+    import json
+
+    import numpy as np
+
+    from rfmpose.errors import UserError
+    from rfmpose.viewer.candidates import read_candidates
+
+    with np.load(eval_run / "candidates.npz", allow_pickle=False) as data:
+        arrays = {key: data[key] for key in data.files}
+    if corrupt == "info_not_json":
+        arrays["info"] = np.array("{not json")
+    elif corrupt == "info_a_list":
+        arrays["info"] = np.array(json.dumps([1, 2]))
+    elif corrupt == "R_shape":
+        arrays["R"] = arrays["R"][:, :, :2]
+    else:
+        arrays["offsets"] = arrays["offsets"][::-1].copy()
+    path = tmp_path / "candidates.npz"
+    np.savez(path, **arrays)
+    with pytest.raises(UserError, match=str(path)) as info:
+        read_candidates(path)
+    assert "\n" not in str(info.value)
