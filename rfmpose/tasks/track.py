@@ -23,32 +23,30 @@ points counts as absent), ``min_pixels`` (mask pixels, CAPTRA's 50), ``rot_noise
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from rfmpose.errors import UserError
 
 
 
-def run(cfg) -> int:
-    """Track every instance of ``cfg.track.seq`` with ``cfg.ckpt``; returns 0.
+def _source_and_settings(cfg) -> tuple[Any, Any, Path]:
+    """The frame source, the tracking settings and the sequence path of a config.
 
     Raises:
-        UserError: No / missing / empty sequence folder, no or a bad checkpoint, a baseline
-            instead of a trained model, or bad ``track`` settings.
+        UserError: No / missing / empty sequence folder, bad intrinsics or bad ``track`` settings.
     """
     from rfmpose.data.sequences import FrameSource
-    from rfmpose.inference.loading import load_estimator
-    from rfmpose.tracking import SUMMARY_FILE, TRACK_FILE, format_summary, settings_from_config, track_sequence
+    from rfmpose.tracking import settings_from_config
 
     seq = cfg.track.get("seq")
     if seq is None or str(seq).strip() == "":
-        raise UserError("no sequence given: use `rfmpose track --seq PATH ckpt=CKPT` with PATH a "
-                        "scene folder (NNNN_meta.txt, _depth.png, _mask.png, _label.pkl)")
+        raise UserError("no sequence given: use `rfmpose track --seq PATH` with PATH a scene folder "
+                        "(NNNN_depth.png, _mask.png, _meta.txt, and _label.pkl where there is ground truth)")
     seq_path = Path(str(seq)).expanduser()
     if not seq_path.exists():
         raise UserError(f"sequence folder {seq_path} does not exist")
     if not seq_path.is_dir():
         raise UserError(f"sequence {seq_path} is not a folder; expected a scene folder of NNNN_* frames")
-    device = str(cfg.track.get("device") or "cpu")
     intrinsics = cfg.track.get("intrinsics")
     if intrinsics is not None:
         from rfmpose.data.camera import parse_intrinsics
@@ -61,6 +59,35 @@ def run(cfg) -> int:
         settings = settings_from_config(cfg, labelled=source.labelled)
     except ValueError as exc:
         raise UserError(str(exc)) from None
+    return source, settings, seq_path
+
+
+def check(cfg) -> None:
+    """Refuse a bad sequence, camera, setting or checkpoint before the run folder gets anything."""
+    from rfmpose.inference.checkpoints import read_checkpoint
+    from rfmpose.inference.loading import BASELINE_PREFIX
+    from rfmpose.inference.named_models import checkpoint_path
+
+    _source_and_settings(cfg)
+    ckpt = str(cfg.get("ckpt") or "bundled")
+    if ckpt.startswith(BASELINE_PREFIX):
+        raise UserError(f"ckpt={ckpt}: tracking needs a trained model (one that samples from a given pose), "
+                        "not a baseline; use ckpt=bundled or a checkpoint of rfmpose fit")
+    read_checkpoint(checkpoint_path(ckpt))
+
+
+def run(cfg) -> int:
+    """Track every instance of ``cfg.track.seq`` with ``cfg.ckpt``; returns 0.
+
+    Raises:
+        UserError: No / missing / empty sequence folder, no or a bad checkpoint, a baseline
+            instead of a trained model, or bad ``track`` settings.
+    """
+    from rfmpose.inference.loading import load_estimator
+    from rfmpose.tracking import SUMMARY_FILE, TRACK_FILE, format_summary, track_sequence
+
+    source, settings, seq_path = _source_and_settings(cfg)
+    device = str(cfg.track.get("device") or "cpu")
     estimator = load_estimator(cfg.get("ckpt") or "bundled", device=device, cfg=cfg)
     model = getattr(estimator, "model", None)
     if model is None or not hasattr(model, "sample"):

@@ -166,3 +166,18 @@ def test_gt_noise_on_a_recording_without_labels_is_refused_before_any_output(seq
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "no label files" in err and "track.init=detect" in err
     assert not (run / TRACK_FILE).exists()
+
+
+@pytest.mark.parametrize("refusal", [["track.init=gt_noise"], ["--intrinsics", "1,2,3"], ["ckpt=missing.ckpt"]])
+def test_a_refused_track_leaves_an_existing_run_folder_as_it_was(refusal, seq_dir, fm_ckpt, tmp_path, capsys):
+    scene = _recording(seq_dir, tmp_path)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text("an earlier run\n")
+    flags = refusal if refusal[0].startswith("--") else []
+    args = ["track", "--seq", str(scene), *flags, f"run_dir={run}", *FAST, *(refusal if not flags else [])]
+    if not any(a.startswith("ckpt=") for a in refusal):
+        args.append(f"ckpt={fm_ckpt}")
+    assert main(args) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert (run / "config.yaml").read_text() == "an earlier run\n" and sorted(p.name for p in run.iterdir()) == ["config.yaml"]
