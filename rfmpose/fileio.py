@@ -16,7 +16,9 @@ import json
 import math
 import os
 import secrets
+import shutil
 from collections.abc import Iterator, Mapping
+from pathlib import Path
 from typing import IO, Any
 
 from rfmpose.errors import UserError
@@ -179,3 +181,32 @@ def torch_save(obj: Any, path: str | os.PathLike) -> None:
 
     with atomic_write(path, "wb") as fh:
         torch.save(obj, fh)
+
+
+# -- staging folders: a folder output is made beside its target, then renamed into place --------
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def staging_folder(target: str | os.PathLike, kind: str = "partial") -> Path:
+    """``.NAME.KIND-PID`` beside ``target``: where this process builds (``partial``) or parks
+    (``old``) a folder output before the renames that put it in place."""
+    target = Path(target)
+    return target.parent / f".{target.name}.{kind}-{os.getpid()}"
+
+
+def remove_stale_staging(target: str | os.PathLike) -> None:
+    """Remove the staging folders of ``target`` (:func:`staging_folder`) that killed processes
+    left behind; those of a live process are its own."""
+    target = Path(target)
+    for folder in target.parent.glob(f".{target.name}.*-*"):
+        kind, _, pid = folder.name[len(target.name) + 2:].rpartition("-")
+        if kind in ("partial", "old") and pid.isdigit() and not _process_alive(int(pid)):
+            shutil.rmtree(folder, ignore_errors=True)
+

@@ -39,6 +39,7 @@ from rfmpose.data.render import (
     place_on_table, render, sample_camera, table_geometry,
 )
 from rfmpose.errors import UserError
+from rfmpose.fileio import remove_stale_staging, staging_folder
 
 WORLD_VERSION = 1
 SPLIT_KEYS = {"train": 0, "test": 1, "seq": 2, "test_seen": 3}
@@ -246,31 +247,12 @@ def _world_jobs(train_scenes, test_scenes, seq_count, seq_frames, frames_per_sce
     return jobs
 
 
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's live process
-        return True
-    return True
-
-
-def _remove_stale_staging(root: Path) -> None:
-    """Remove the staging folders (``.NAME.partial-PID``, ``.NAME.old-PID``) that killed
-    generations of ``root`` left behind; those of a live process are its own."""
-    for folder in root.parent.glob(f".{root.name}.*-*"):
-        kind, _, pid = folder.name[len(root.name) + 2:].rpartition("-")
-        if kind in ("partial", "old") and pid.isdigit() and not _process_alive(int(pid)):
-            shutil.rmtree(folder, ignore_errors=True)
-
-
 def _partial_folder(root: Path) -> Path:
     """A fresh, empty folder next to ``root`` to generate the world in (after removing what
     killed generations left there)."""
     root.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_staging(root)
-    tmp = root.parent / f".{root.name}.partial-{os.getpid()}"
+    remove_stale_staging(root)
+    tmp = staging_folder(root, "partial")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
@@ -321,7 +303,7 @@ def _world_info(params: dict[str, Any], jobs: list[tuple[str, int, int]], counts
 def _replace_world(root: Path, tmp: Path) -> None:
     """Move the finished world ``tmp`` to ``root``, replacing what is there."""
     if root.exists():
-        trash = root.parent / f".{root.name}.old-{os.getpid()}"
+        trash = staging_folder(root, "old")
         os.replace(root, trash)
         os.replace(tmp, root)
         shutil.rmtree(trash)

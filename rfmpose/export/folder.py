@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +24,9 @@ FORMAT_VERSION = 1
 
 #: Graph file suffix per format.
 SUFFIXES = {"onnx": ".onnx", "torchscript": ".pt"}
+
+#: The graphs an export may hold (rfmpose.export.graphs).
+GRAPH_NAMES = ("encoder", "velocity", "critic", "scorer")
 
 #: One step of each built-in integrator from ``x`` at ``t_h``, with ``dt = 1 / steps``.
 STEPS = {"euler": "x <- x + dt * v(x, t_h)",
@@ -147,6 +149,13 @@ def check_output(folder: Path) -> None:
     if folder.is_dir() and any(folder.iterdir()) and not (folder / SETTINGS_FILE).is_file():
         raise UserError(f"--output {folder} is a folder with other files in it; expected a new folder or "
                         "an earlier export (which is replaced)")
+    if folder.is_dir() and (folder / SETTINGS_FILE).is_file():
+        own = {SETTINGS_FILE} | {f"{graph}{suffix}" for graph in GRAPH_NAMES for suffix in SUFFIXES.values()}
+        others = sorted(p.name for p in folder.iterdir() if p.name not in own)
+        if others:
+            raise UserError(f"--output {folder} is an earlier export with other files in it ({', '.join(others[:3])}"
+                            f"{', ...' if len(others) > 3 else ''}), which replacing it would delete; move them "
+                            "or export elsewhere")
     parent = folder.parent if folder.parent != Path("") else Path(".")
     existing = parent
     while not existing.exists() and existing != existing.parent:
@@ -161,17 +170,23 @@ def write_folder(folder: Path, files: dict[str, bytes], settings: dict[str, Any]
     Everything is written into a hidden sibling first and renamed into place, so an interrupted
     export leaves the old folder (or none), never half of one.
     """
+    from rfmpose.fileio import remove_stale_staging, staging_folder
+
     check_output(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    remove_stale_staging(folder)  # what killed exports left
+    staging = staging_folder(folder, "partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir()
     try:
         for name, data in files.items():
             (staging / name).write_bytes(data)
         (staging / SETTINGS_FILE).write_text(json.dumps(settings, indent=2) + "\n", encoding="utf-8")
         os.chmod(staging, 0o755)
         if folder.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=folder.parent))
-            os.replace(folder, old / folder.name)
+            old = staging_folder(folder, "old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(folder, old)
             os.replace(staging, folder)
             shutil.rmtree(old, ignore_errors=True)
         else:

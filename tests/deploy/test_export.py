@@ -72,6 +72,29 @@ def test_a_second_export_replaces_the_first_whole(tmp_path, fm_ckpt, ppo_ckpt):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["deploy"]  # no staging folders
 
 
+def test_re_export_keeps_files_that_are_not_the_exports_and_cleans_killed_staging(tmp_path, fm_ckpt, capsys):
+    """An earlier export holding a file of the user's is refused (replacing it would delete the
+    file); the staging folders a killed export left (a dead process's) are removed by the next."""
+    import subprocess
+
+    out = tmp_path / "deploy"
+    assert main(["export", str(fm_ckpt), "--output", str(out)]) == 0
+    (out / "notes.txt").write_text("mine\n")
+    capsys.readouterr()
+    assert main(["export", str(fm_ckpt), "--output", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "notes.txt" in err and "would delete" in err
+    assert (out / "notes.txt").read_text() == "mine\n"
+    (out / "notes.txt").unlink()
+    dead = subprocess.Popen(["true"])  # a process id that is no longer alive
+    dead.wait()
+    stale = [tmp_path / f".deploy.partial-{dead.pid}", tmp_path / f".deploy.old-{dead.pid}"]
+    for folder in stale:
+        folder.mkdir()
+    assert main(["export", str(fm_ckpt), "--output", str(out)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["deploy"]
+
+
 def test_a_failing_check_writes_nothing(tmp_path, fm_ckpt, monkeypatch, capsys):
     from rfmpose.export import onnx as onnx_export
 
