@@ -394,18 +394,22 @@ def make_run_dir(cfg) -> str:
     return run_dir
 
 
-def save_config(cfg) -> str:
-    """Write the composed config to ``<run_dir>/config.yaml`` (atomically); returns its path."""
+def config_text(cfg) -> str:
+    """The composed config as the YAML of ``<run_dir>/config.yaml``."""
     from omegaconf import OmegaConf
 
+    try:
+        return OmegaConf.to_yaml(cfg, resolve=True)
+    except Exception:  # an interpolation that only resolves later (e.g. a missing env var)
+        return OmegaConf.to_yaml(cfg)
+
+
+def save_config(cfg) -> str:
+    """Write the composed config to ``<run_dir>/config.yaml`` (atomically); returns its path."""
     from rfmpose.fileio import write_text
 
-    try:
-        text = OmegaConf.to_yaml(cfg, resolve=True)
-    except Exception:  # an interpolation that only resolves later (e.g. a missing env var)
-        text = OmegaConf.to_yaml(cfg)
     path = os.path.join(str(cfg.run_dir), "config.yaml")
-    write_text(path, text)
+    write_text(path, config_text(cfg))
     return path
 
 
@@ -540,10 +544,7 @@ def _run(name: str, opts: argparse.Namespace) -> int:
         make_run_dir(cfg)
     if name in ("fit", "track"):
         save_config(cfg)  # at the start: these runs are long and write as they go
-    code = _run_with_threads(module, cfg)
-    if name == "eval" and code == 0:
-        save_config(cfg)  # with its outputs, so a refused eval leaves a run folder as it was
-    return code
+    return _run_with_threads(module, cfg)  # eval writes its config.yaml with its outputs, in one transaction
 
 
 def _quote(value: str) -> str:

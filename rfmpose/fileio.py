@@ -183,6 +183,38 @@ def torch_save(obj: Any, path: str | os.PathLike) -> None:
         torch.save(obj, fh)
 
 
+def write_files(files: Mapping[str | os.PathLike, str | bytes]) -> None:
+    """Write several files as one transaction: each is staged beside its target (a hidden file,
+    synced), and only when all are staged are they renamed into place, so a failure (a full
+    disk, a read-only target) leaves every previous file as it was.
+
+    Raises:
+        UserError: A target that :func:`check_writable` refuses (nothing is written).
+    """
+    targets = [(os.fspath(path), data) for path, data in files.items()]
+    for path, _ in targets:
+        check_writable(path)
+    staged: list[tuple[str, str]] = []
+    try:
+        for path, data in targets:
+            directory, base = os.path.split(os.path.abspath(path))
+            os.makedirs(directory, exist_ok=True)
+            fd, name = _open_named(directory, base)
+            staged.append((name, path))
+            _keep_mode(fd, name, path)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data.encode("utf-8") if isinstance(data, str) else data)
+                fh.flush()
+                os.fsync(fh.fileno())
+    except BaseException:
+        for name, _ in staged:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(name)
+        raise
+    for name, path in staged:
+        os.replace(name, path)
+
+
 # -- staging folders: a folder output is made beside its target, then renamed into place --------
 def _process_alive(pid: int) -> bool:
     try:

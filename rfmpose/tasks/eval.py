@@ -28,6 +28,7 @@ Settings, read from ``cfg.eval`` with these defaults::
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,7 @@ import torch
 
 from rfmpose.categories import CATEGORIES
 from rfmpose.errors import UserError
-from rfmpose.fileio import json_safe, write_json, write_text
+from rfmpose.fileio import json_safe, write_files
 from rfmpose.metrics.errors import pose_errors, relative_size_error
 from rfmpose.metrics.nocs_map import NocsMAP
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
@@ -380,19 +381,39 @@ def run(cfg: Any) -> int:
                "config": _resolved_config(cfg)}
     metrics_path = run_dir / METRICS_FILE
     preds_path = run_dir / PREDICTIONS_FILE
-    write_text(
-        preds_path,
-        "".join(json.dumps(json_safe(r), allow_nan=False) + "\n" for r in result.records),
-    )
-    write_json(metrics_path, metrics)
+    _write_outputs(cfg, run_dir, result.records, metrics, candidates)
     print(eval_tables(metrics, method))
     med = metrics["median"]
     print(f"\nMedian errors: rotation {med['rot_err']:.2f}°, translation {med['trans_err']:.2f} cm")
     print(f"\nmetrics: {metrics_path}")
     print(f"predictions: {preds_path}")
     if candidates is not None:
-        print(f"candidates: {candidates.save(run_dir / 'candidates.npz')} (see them: rfmpose view {run_dir})")
+        print(f"candidates: {run_dir / 'candidates.npz'} (see them: rfmpose view {run_dir})")
     return 0
+
+
+def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candidates: Any) -> None:
+    """``predictions.jsonl``, ``metrics.json``, ``config.yaml`` (and ``candidates.npz``) as one
+    transaction: a failed write leaves the run folder as it was, never half of two runs.
+
+    Raises:
+        UserError: A target that cannot be written, or a write that failed (nothing replaced).
+    """
+    from rfmpose.cli import config_text
+    from rfmpose.viewer.candidates import CANDIDATES_FILE
+
+    outputs = {run_dir / PREDICTIONS_FILE: "".join(json.dumps(json_safe(r), allow_nan=False) + "\n" for r in records),
+               run_dir / METRICS_FILE: json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n",
+               run_dir / "config.yaml": config_text(cfg)}
+    if candidates is not None:
+        outputs[run_dir / CANDIDATES_FILE] = candidates.to_bytes()
+    if (run_dir / METRICS_FILE).exists():
+        print(f"note: replacing the results of an earlier eval in {run_dir}", file=sys.stderr)
+    try:
+        write_files(outputs)
+    except OSError as exc:
+        raise UserError(f"run_dir={run_dir}: cannot write the results ({exc.strerror or exc}); the folder "
+                        "was left as it was") from None
 
 
 def _candidate_recorder(estimator: Any, ckpt: str) -> Any:

@@ -130,14 +130,20 @@ class CandidateRecorder:
             out["frame_points"] = frame
         return out
 
+    def to_bytes(self) -> bytes:
+        """The file's content (a compressed ``.npz``)."""
+        import io
+
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, info=np.array(json.dumps(self.info)), **self.arrays())
+        return buffer.getvalue()
+
     def save(self, path: str | Path) -> Path:
         """Write the file (atomically); returns its path."""
-        from rfmpose.fileio import atomic_write
+        from rfmpose.fileio import write_files
 
         path = Path(path)
-        arrays = self.arrays()
-        with atomic_write(path, "wb") as fh:
-            np.savez_compressed(fh, info=np.array(json.dumps(self.info)), **arrays)
+        write_files({path: self.to_bytes()})
         return path
 
 

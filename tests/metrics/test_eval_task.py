@@ -252,3 +252,35 @@ def test_train_mean_size_needs_every_category_in_training(tiny_world, tmp_path, 
 def test_unknown_size_source_is_a_user_error(tmp_path, fake_datamodule):
     with pytest.raises(UserError, match="eval.size='guess'"):
         eval_task.run(make_cfg(tmp_path, eval={"size": "guess"}))
+
+
+def test_a_failed_write_leaves_the_earlier_run_folder_as_it_was(tiny_world, tmp_path, capsys, monkeypatch):
+    """The results of an eval are one transaction: a write that fails part way (a full disk)
+    replaces none of the earlier run's files; a second eval into the folder replaces them all."""
+    import errno
+    import os
+
+    from rfmpose.cli import main
+
+    run_dir = tmp_path / "run"
+    args = ["eval", "ckpt=baseline:centroid", "data=synth_tiny", f"run_dir={run_dir}"]
+    assert main(args) == 0
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+    assert set(before) == {"config.yaml", "metrics.json", "predictions.jsonl"}
+    real_fsync, calls = os.fsync, []
+
+    def full_disk(fd):
+        calls.append(fd)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", full_disk)
+    assert main([*args, "seed=5"]) == 2
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and "left as it was" in err
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before  # nothing replaced, no temp files
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    assert main([*args, "seed=5"]) == 0
+    assert "replacing the results of an earlier eval" in capsys.readouterr().err
+    assert "seed: 5" in (run_dir / "config.yaml").read_text()
