@@ -158,6 +158,12 @@ def _task_parser(name: str) -> argparse.ArgumentParser:
         parser.add_argument("--device", help="torch device of the model (default: cpu)")
         parser.add_argument("--candidates", action="store_true",
                             help="also write OUT.candidates.npz (the K candidates, for rfmpose view)")
+        parser.add_argument("--format", choices=("json", "bop"),
+                            help="json (default; OUT.json) or bop: the BOP19 results CSV (OUT.csv; t in mm)")
+        parser.add_argument("--bop-scene", type=int, help="bop: the scene_id column (default 0)")
+        parser.add_argument("--bop-image", type=int, help="bop: the im_id column (default 0)")
+        parser.add_argument("--bop-obj-ids", help="bop: obj_id per category, e.g. mug=12,bowl=3 (default: the "
+                                                  "NOCS class ids, bottle 1 ... mug 6)")
     parser.add_argument("--cfg", action="store_true", help="print the composed config and exit")
     parser.add_argument("--verbose", action="store_true", help="full stack traces on errors")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help=OVERRIDES_HELP)
@@ -519,8 +525,8 @@ def _run(name: str, opts: argparse.Namespace) -> int:
         # Keys outside configs/config.yaml's predict section: ++ adds or overrides them.
         overrides += [
             f"++predict.{key}={_quote(value)}"
-            for key in ("instance", "device")
-            if (value := getattr(opts, key)) is not None
+            for key in ("instance", "device", "format", "bop_scene", "bop_image", "bop_obj_ids")
+            if (value := getattr(opts, key, None)) is not None
         ]
         if opts.candidates:
             overrides.append("++predict.candidates=true")

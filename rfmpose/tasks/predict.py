@@ -24,6 +24,7 @@ from __future__ import annotations
 import os
 import re
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -280,6 +281,42 @@ def records(poses: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+#: BOP19's results columns (bop.felk.cvut.cz, "Format of results").
+BOP_COLUMNS = "scene_id,im_id,obj_id,score,R,t,time"
+
+
+def bop_obj_ids(value: Any) -> dict[str, int]:
+    """``category -> obj_id`` of ``--bop-obj-ids`` (``mug=12,bowl=3``); the NOCS class ids
+    (bottle 1, bowl 2, camera 3, can 4, laptop 5, mug 6) for the categories it does not name.
+
+    Raises:
+        UserError: A pair that is not ``category=positive integer``, or an unknown category.
+    """
+    from rfmpose.categories import CATEGORIES
+
+    ids = {name: i + 1 for i, name in enumerate(CATEGORIES)}
+    for pair in [p for p in str(value or "").split(",") if p.strip()]:
+        name, _, number = pair.partition("=")
+        name = name.strip()
+        if name not in ids or not number.strip().isdigit() or int(number) < 1:
+            raise UserError(f"--bop-obj-ids {value}: {pair!r} is not category=id with a category of "
+                            f"{', '.join(CATEGORIES)} and a positive integer id")
+        ids[name] = int(number)
+    return ids
+
+
+def bop_csv(poses: list[dict[str, Any]], scene: int, image: int, obj_ids: dict[str, int], seconds: float) -> str:
+    """The BOP19 results CSV of one image's estimates: ``R`` as 9 numbers (row-major, model →
+    camera), ``t`` in millimetres, ``time`` the seconds the image took. The score is 1 for
+    every estimate: rfmpose has no per-estimate confidence yet."""
+    lines = [BOP_COLUMNS]
+    for p in poses:
+        R = " ".join(f"{v:.6f}" for v in np.asarray(p["R"], np.float64).reshape(-1))
+        t = " ".join(f"{1000.0 * v:.3f}" for v in np.asarray(p["t"], np.float64).reshape(-1))
+        lines.append(f"{int(scene)},{int(image)},{obj_ids[p['category']]},1,{R},{t},{seconds:.4f}")
+    return "\n".join(lines) + "\n"
+
+
 def check_output(cfg: Any) -> Path:
     """The ``--output`` path, refused before any work if it cannot or must not be written.
 
@@ -311,8 +348,18 @@ def check_output(cfg: Any) -> Path:
             if same:
                 raise UserError(f"{name} {target} is the same file as --{flag} {value}; choose another output "
                                 f"path (writing it would overwrite the input)")
-    if output.suffix.lower() != ".json":
-        raise UserError(f"--output {output}: predict writes JSON; expected a path ending in .json")
+    fmt = str(_get(cfg, "format", "json") or "json")
+    suffix = {"json": ".json", "bop": ".csv"}.get(fmt)
+    if suffix is None:
+        raise UserError(f"--format {fmt}: expected json or bop")
+    if output.suffix.lower() != suffix:
+        what = "JSON" if fmt == "json" else "the BOP19 CSV (--format bop)"
+        raise UserError(f"--output {output}: predict writes {what}; expected a path ending in {suffix}"
+                        + (" (or --format bop for a .csv)" if fmt == "json" and output.suffix.lower() == ".csv" else ""))
+    if fmt == "bop" and _get(cfg, "candidates", False):
+        raise UserError("--candidates goes with the JSON output (rfmpose view reads it), not with --format bop")
+    if fmt == "bop":
+        bop_obj_ids(_get(cfg, "bop_obj_ids"))  # a bad mapping is refused before any work
     existing = output.parent
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent  # the output's folders are created when it is written
@@ -334,7 +381,7 @@ def run(cfg: Any) -> int:
     """
     from rfmpose.api import PoseEstimator, validate_inputs
     from rfmpose.config import int_setting
-    from rfmpose.fileio import write_json
+    from rfmpose.fileio import write_json, write_text
     from rfmpose.inference.loading import BASELINE_PREFIX
     from rfmpose.inference.settings import from_config
 
@@ -349,10 +396,17 @@ def run(cfg: Any) -> int:
     seed = int_setting("seed", cfg.get("seed", 0) or 0, minimum=0)
     estimator = PoseEstimator.from_checkpoint(ckpt, settings, device=str(_get(cfg, "device", "cpu")), seed=seed)
     with_candidates = bool(_get(cfg, "candidates", False))
+    obj_ids = bop_obj_ids(_get(cfg, "bop_obj_ids")) if _get(cfg, "format") == "bop" else None
+    start = time.perf_counter()
     poses = estimator.estimate_batch(clouds, categories, return_candidates=with_candidates)
+    seconds = time.perf_counter() - start
     try:  # the candidates first: a failure there leaves the previous JSON and candidates as they were
         saved = save_candidates(cfg, estimator, clouds, poses, output) if with_candidates else None
-        write_json(output, records(poses))
+        if obj_ids is not None:
+            write_text(output, bop_csv(poses, int(_get(cfg, "bop_scene", 0) or 0), int(_get(cfg, "bop_image", 0) or 0),
+                                       obj_ids, seconds))
+        else:
+            write_json(output, records(poses))
     except OSError as exc:
         raise UserError(f"--output {output}: cannot write ({exc.strerror or exc})") from None
     print(f"rfmpose predict: {len(poses)} pose(s) -> {output}")

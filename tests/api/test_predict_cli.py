@@ -373,3 +373,36 @@ def test_candidates_output_is_checked_with_the_json_before_anything_is_written(t
     assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.npy", "--category", "mug", "--output", out,
                    "--candidates") == 0
     assert read(out)[0]["category"] == "mug" and np.load(clash)["R"].shape[0] == 1
+
+
+def test_bop_csv_has_the_bop19_columns_rotations_and_millimetres(tmp_path, fm_ckpt, capsys):
+    clouds = np.stack([cloud(300, (0, 0, 0.7), seed=0), cloud(300, (0.4, 0.1, 1.2), seed=1)])
+    np.savez(tmp_path / "objs.npz", points=clouds, category=np.array(["mug", "bowl"]))
+    as_json, as_bop = tmp_path / "poses.json", tmp_path / "poses.csv"
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "objs.npz", "--output", as_json) == 0
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "objs.npz", "--output", as_bop, "--format", "bop",
+                   "--bop-scene", 48, "--bop-image", 7, "--bop-obj-ids", "mug=12") == 0
+    capsys.readouterr()
+    lines = as_bop.read_text().splitlines()
+    assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time" and len(lines) == 3
+    for line, rec in zip(lines[1:], read(as_json)):
+        scene, image, obj, score, R, t, seconds = line.split(",")
+        assert (scene, image, score) == ("48", "7", "1") and float(seconds) > 0
+        assert obj == {"mug": "12", "bowl": "2"}[rec["category"]]  # mapped, else the NOCS class id
+        assert np.allclose(np.array(R.split(), float).reshape(3, 3), rec["R"], atol=1e-5)
+        assert np.allclose(np.array(t.split(), float), 1000 * np.asarray(rec["t"]), atol=1e-2)  # mm
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--output", "p.json", "--format", "bop"], "expected a path ending in .csv"),
+    (["--output", "p.csv"], "or --format bop for a .csv"),
+    (["--output", "p.csv", "--format", "bop", "--bop-obj-ids", "cup=3"], "'cup=3' is not category=id"),
+    (["--output", "p.csv", "--format", "bop", "--candidates"], "--candidates goes with the JSON output"),
+])
+def test_bop_output_refusals(tmp_path, fm_ckpt, capsys, args, message):
+    np.save(tmp_path / "c.npy", cloud(300, (0.1, 0.0, 0.8)))
+    args = [a if not a.startswith("p.") else str(tmp_path / a) for a in args]
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.npy", "--category", "mug", *args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err
+    assert not list(tmp_path.glob("p.*"))
