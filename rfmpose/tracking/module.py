@@ -173,7 +173,7 @@ class TrackingModule(L.LightningModule):
         """
         s = self.settings
         # filtered first, so that the seed is encoded about the centroid the flow decodes with
-        points = self.model.observe(batch["points"].to(self.device))[0]
+        points = self.model.observe(batch["points"].to(self.device), s.detect.cloud_filter)[0]
         x_init = self.model.encode_pose(seed_R.to(points), seed_t.to(points), points)
         return self._estimate({**batch, "points": points}, self.track_settings, x_init=x_init, t0=float(s.start_time))
 
