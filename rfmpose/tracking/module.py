@@ -3,8 +3,9 @@
 One code path: :class:`TrackingModule` wraps the *same* :class:`~rfmpose.models.pose_model.PoseModel`
 that ``rfmpose eval`` uses and calls only :meth:`~rfmpose.models.pose_model.PoseModel.estimate`:
 
-- a tracked instance: the flow warm-started from the previous pose, ``estimate(batch, K, H',
-  x_init=encode_pose(seed), t0=t0)``, ranked and aggregated as configured (a stage-2 model's
+- a tracked instance: the flow warm-started from the previous pose, ``estimate(batch,
+  settings.tracked, x_init=encode_pose(seed), t0=t0)`` (K and H' of a tracked frame), ranked and
+  aggregated as configured (a stage-2 model's
   critic scores the candidates at ``s_{H'−1}``, as for single frames);
 - ``track.init=detect`` (first appearance / re-appearance): the full single-frame estimate;
 - ``track.init=gt_noise``: no network, the seed (perturbed ground truth) is the pose.
