@@ -52,9 +52,11 @@ def _source_and_settings(cfg) -> tuple[Any, Any, Path]:
         from rfmpose.data.camera import parse_intrinsics
 
         intrinsics = parse_intrinsics(str(intrinsics))
-    source = FrameSource(seq_path, num_points=int(cfg.data.num_points),
-                         min_pixels=int(cfg.track.get("min_pixels", 50)),
-                         min_points=int(cfg.track.min_points), seed=int(cfg.get("seed", 0)), intrinsics=intrinsics)
+    from rfmpose.config import int_setting
+
+    counts = {key: int_setting(f"track.{key}", cfg.track.get(key), minimum=0) for key in ("min_pixels", "min_points")}
+    source = FrameSource(seq_path, num_points=int_setting("data.num_points", cfg.data.num_points), **counts,
+                         seed=int(cfg.get("seed", 0)), intrinsics=intrinsics)
     try:
         settings = settings_from_config(cfg, labelled=source.labelled)
     except ValueError as exc:

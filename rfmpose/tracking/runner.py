@@ -27,11 +27,13 @@ def settings_from_config(cfg: Any, labelled: bool = True) -> TrackSettings:
     ``track.steps: null`` keeps the single-frame step size: ``round((1 − t0)·sampling.steps)``;
     ``track.init: auto`` is ``gt_noise`` for a ``labelled`` sequence, else ``detect``.
     """
-    tr, sampling = cfg.track, cfg.sampling
+    from rfmpose.config import int_setting
+
+    tr = cfg.track
+    detect = from_config(cfg)
     t0 = float(tr.start_time)
     steps = tr.get("steps")
-    if steps is None:
-        steps = max(1, round((1.0 - t0) * int(sampling.steps)))
+    steps = max(1, round((1.0 - t0) * detect.steps)) if steps is None else int_setting("track.steps", steps)
     init = str(tr.init)
     if init not in ("auto", *INIT_MODES):
         raise ValueError(f"track.init must be one of auto, {', '.join(INIT_MODES)}, got {init!r}")
@@ -41,8 +43,8 @@ def settings_from_config(cfg: Any, labelled: bool = True) -> TrackSettings:
     if init == "auto":
         init = "gt_noise" if labelled else "detect"
     return TrackSettings(
-        init=init, start_time=t0, num_candidates=int(tr.num_candidates), steps=int(steps),
-        detect=from_config(cfg), rot_noise_deg=float(tr.get("rot_noise_deg", 5.0)),
+        init=init, start_time=t0, num_candidates=int_setting("track.num_candidates", tr.num_candidates),
+        steps=steps, detect=detect, rot_noise_deg=float(tr.get("rot_noise_deg", 5.0)),
         trans_noise_cm=float(tr.get("trans_noise_cm", 3.0)), seed=int(cfg.get("seed", 0)),
     )
 
