@@ -61,7 +61,8 @@ class FrameSource:
         seed: Seed of the per-frame point sampling (deterministic).
         intrinsics: The camera (:class:`~rfmpose.data.camera.Intrinsics`); None: the folder's
             ``intrinsics.json`` or ``intrinsics.txt`` (:func:`~rfmpose.data.camera.parse_intrinsics`)
-            if it has one, else the kind's (REAL275's or CAMERA's).
+            if it has one, else the kind's (REAL275's or CAMERA's). A frame's own
+            ``NNNN_intrinsics.json`` / ``.txt`` wins over all of them for that frame.
 
     Frames with a ``_label.pkl`` give samples with the ground truth (``R``, ``t``, ``size``, ...);
     frames without one (what a robot records: depth, mask and the meta file naming each mask
@@ -87,6 +88,16 @@ class FrameSource:
         self.skipped = 0
         self._keys = self._instance_keys()
 
+    def frame_intrinsics(self, prefix: Path) -> Any:
+        """The camera of one frame: its ``NNNN_intrinsics.json`` / ``.txt`` if it has one (a
+        camera that zooms or changes resolution), else the sequence's."""
+        from rfmpose.data.camera import parse_intrinsics
+
+        for suffix in ("_intrinsics.json", "_intrinsics.txt"):
+            if Path(f"{prefix}{suffix}").is_file():
+                return parse_intrinsics(f"{prefix}{suffix}")
+        return self.intrinsics if self.intrinsics is not None else KINDS[self.kind][1]
+
     @property
     def labelled(self) -> bool:
         """Whether the first frame has a label file (ground truth to score against)."""
@@ -106,11 +117,11 @@ class FrameSource:
 
     def __getitem__(self, index: int) -> SequenceFrame:
         prefix = self.prefixes[index]
+        intr = self.frame_intrinsics(prefix)
         if Path(f"{prefix}_label.pkl").is_file():
             crops, skipped = crop_frame(prefix, self.kind, self.min_points, None, None, self.min_pixels,
-                                        intrinsics=self.intrinsics)
+                                        intrinsics=intr)
         else:
-            intr = self.intrinsics if self.intrinsics is not None else KINDS[self.kind][1]
             crops, skipped = unlabelled_crops(prefix, frame_id(prefix, self.kind), intr, self.min_points,
                                               self.min_pixels)
         self.skipped += skipped

@@ -184,3 +184,17 @@ def test_a_refused_track_leaves_an_existing_run_folder_as_it_was(refusal, seq_di
     assert main(args) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
     assert (run / "config.yaml").read_text() == "an earlier run\n" and sorted(p.name for p in run.iterdir()) == ["config.yaml"]
+
+
+def test_a_frame_with_its_own_intrinsics(seq_dir, fm_ckpt, tmp_path, capsys):
+    """A camera that changes (zoom, resolution): a frame's NNNN_intrinsics.txt is its camera."""
+    scene = _recording(seq_dir, tmp_path)
+    assert _track(scene, fm_ckpt, tmp_path / "same") == 0
+    frames = sorted(p.name[:4] for p in scene.glob("*_meta.txt"))
+    (scene / f"{frames[3]}_intrinsics.txt").write_text("450 450 320 240\n")
+    assert _track(scene, fm_ckpt, tmp_path / "zoom") == 0
+    capsys.readouterr()
+    same, zoom = ([json.loads(x) for x in (tmp_path / run / TRACK_FILE).read_text().splitlines()]
+                  for run in ("same", "zoom"))
+    assert [r["t"] for r in same if r["frame"] < 3] == [r["t"] for r in zoom if r["frame"] < 3]
+    assert [r["t"] for r in same if r["frame"] == 3] != [r["t"] for r in zoom if r["frame"] == 3]
