@@ -47,12 +47,16 @@ class _Frame(NamedTuple):
     mug_meta: dict | None
 
 
-def _read_frame(prefix: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+def _read_images(prefix: Path) -> tuple[np.ndarray, np.ndarray]:
     depth = read_depth(f"{prefix}_depth.png")
     mask = read_mask(f"{prefix}_mask.png")
     if depth.shape != mask.shape:
         raise UserError(f"{prefix}_depth.png is {depth.shape} but {prefix}_mask.png is {mask.shape}")
-    return depth, mask, read_label(f"{prefix}_label.pkl")
+    return depth, mask
+
+
+def _read_frame(prefix: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    return (*_read_images(prefix), read_label(f"{prefix}_label.pkl"))
 
 
 def _instance_pose(label: dict, j: int, mug_meta: dict | None) -> tuple[np.ndarray, ...]:
@@ -135,10 +139,7 @@ def unlabelled_crops(prefix: Path, fid: str, intr: Intrinsics, min_points: int =
     (what a robot's segmenter gives). Returns the crops and the instances skipped for too few points."""
     from rfmpose.data.readers import read_meta
 
-    depth = read_depth(f"{prefix}_depth.png")
-    mask = read_mask(f"{prefix}_mask.png")
-    if depth.shape != mask.shape:
-        raise UserError(f"{prefix}_depth.png is {depth.shape} but {prefix}_mask.png is {mask.shape}")
+    depth, mask = _read_images(prefix)
     crops, skipped = [], 0
     for inst, cls, model in read_meta(f"{prefix}_meta.txt"):
         if not 1 <= cls <= len(CATEGORIES):
