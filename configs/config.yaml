@@ -55,6 +55,7 @@ track:
   min_pixels: 50       # mask pixels of a tracked instance (CAPTRA)
   rot_noise_deg: 5.0   # gt_noise: |N(0,1)| * this about a random axis
   trans_noise_cm: 3.0  # gt_noise: N(0,1) * this in a random direction
+  reinit_confidence: null  # init=detect, calibrated model: detect afresh below this confidence (null: never)
   device: cpu
 
 # rfmpose predict: filled from its --flags.
@@ -76,3 +77,10 @@ eval:
   strict: false      # < instead of <= (Omni6DPose's convention)
   size: model        # model | train_mean (each category's mean training size: the size baseline)
   save_candidates: false  # also write candidates.npz: the K candidates of each instance (rfmpose view)
+
+# rfmpose calibrate: fit a checkpoint's per-estimate confidence (docs/evaluation.md, "Confidence").
+calibrate:
+  split: test        # test | val: the split of data.root it is fitted on (a world of other shapes than the test's)
+  output: null       # the calibrated checkpoint; null: RUN/calibrated.ckpt
+  l2: 0.01           # penalty on the logistic weights
+  device: cpu

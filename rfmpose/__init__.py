@@ -7,13 +7,18 @@ from __future__ import annotations
 
 from rfmpose.version import __version__
 
-__all__ = ["PoseEstimator", "__version__"]
+__all__ = ["PoseEstimator", "Tracker", "__version__"]
 
 
 def __getattr__(name: str):
-    """Lazy exports: ``rfmpose.PoseEstimator`` imports :mod:`rfmpose.api` on first use."""
+    """Lazy exports: ``rfmpose.PoseEstimator`` imports :mod:`rfmpose.api` on first use,
+    ``rfmpose.Tracker`` :mod:`rfmpose.tracking.tracker`."""
     if name == "PoseEstimator":
         from rfmpose.api import PoseEstimator
 
         return PoseEstimator
+    if name == "Tracker":
+        from rfmpose.tracking.tracker import Tracker
+
+        return Tracker
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -325,7 +325,9 @@ class PoseEstimator:
 
         Returns:
             ``{"category", "R" (3, 3), "t" (3,), "inlier_fraction"}`` (+ ``"size"`` if predicted,
-            + candidates). ``inlier_fraction`` is the share of the (resampled) points the cloud
+            + ``"confidence"``, the estimated probability that the pose is within 5° and 5 cm of the
+            truth, if the model is calibrated: docs/evaluation.md, "Confidence"; + candidates).
+            ``inlier_fraction`` is the share of the (resampled) points the cloud
             filter kept: far below 1, the mask covers much more than the object.
 
         Raises:
@@ -377,6 +379,8 @@ class PoseEstimator:
                                         "inlier_fraction": float(arrays["inlier_fraction"][j])}
                 if "size" in arrays:
                     item["size"] = arrays["size"][j]
+                if "confidence" in arrays:
+                    item["confidence"] = float(arrays["confidence"][j])
                 if return_candidates:
                     for key, value in arrays.items():
                         if key.startswith("candidates_"):

@@ -53,6 +53,14 @@ TASKS: dict[str, Task] = {
         "write metrics.json and predictions.jsonl into the run folder.",
         "rfmpose.tasks.eval",
     ),
+    "calibrate": Task(
+        "fit a checkpoint's per-estimate confidence (the probability of a 5°5cm success)",
+        "Run `ckpt=PATH` (default: the bundled model) over the test split of `data.root=WORLD`, a world of "
+        "other shapes than the ones you test on, fit the map from its candidates' spread to the chance "
+        "that an estimate is within 5° and 5 cm, and write RUN/calibrated.ckpt (every estimate of it has a "
+        "confidence), calibration.json and confidence.png.",
+        "rfmpose.tasks.calibrate",
+    ),
     "track": Task(
         "track object poses through a sequence of frames",
         "Follow every instance of a REAL275-layout scene folder, a synthetic sequence or a recording "
@@ -282,7 +290,7 @@ def compose_config(task: str, overrides: Sequence[str] = (), check: Sequence[str
 
 #: Sections whose keys are all known (no component's free options below them): a key appended
 #: to one with ``+`` is a typo, since the known keys are there already.
-CLOSED_SECTIONS = ("sampling", "sampling.refine", "eval", "track", "data", "data.world", "data.augment")
+CLOSED_SECTIONS = ("sampling", "sampling.refine", "eval", "track", "calibrate", "data", "data.world", "data.augment")
 
 
 def check_appended_keys(task: str, overrides: Sequence[str], check: Sequence[str]) -> None:
@@ -546,7 +554,7 @@ def _run(name: str, opts: argparse.Namespace) -> int:
                             "the CPUs of this machine")
     if hasattr(module, "check"):
         module.check(cfg)  # refusals before the run folder gets anything
-    if name in ("fit", "eval", "track"):
+    if name in ("fit", "eval", "track", "calibrate"):
         make_run_dir(cfg)
     if name in ("fit", "track"):
         save_config(cfg)  # at the start: these runs are long and write as they go

@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, NamedTuple
@@ -140,18 +141,37 @@ def unlabelled_crops(prefix: Path, fid: str, intr: Intrinsics, min_points: int =
     from rfmpose.data.readers import read_meta
 
     depth, mask = _read_images(prefix)
+    instances = [(int(inst), cls - 1, model) for inst, cls, model in read_meta(f"{prefix}_meta.txt")
+                 if 1 <= cls <= len(CATEGORIES)]  # not distractor or background entries
+    return mask_crops(depth, mask, instances, intr, fid, min_points, min_pixels)
+
+
+def mask_crops(depth_mm: np.ndarray, mask: Any, instances: Iterable[tuple[int, int, str]], intr: Intrinsics,
+               fid: str, min_points: int = MIN_POINTS, min_pixels: int = 0) -> tuple[list[dict[str, Any]], int]:
+    """Crops of instances ``(instance id, category index, model name)`` in a frame without labels.
+
+    Args:
+        depth_mm: Depth in millimetres ``(H, W)`` (0: no measurement).
+        mask: An instance-id map ``(H, W)`` or a mapping of instance id → boolean mask ``(H, W)``.
+        instances: The instances to crop.
+        intr: The camera.
+        fid: The frame id of the crops.
+        min_points: An instance with fewer valid depth points is skipped (and counted).
+        min_pixels: An instance with fewer mask pixels is left out (not counted).
+
+    Returns:
+        The crops (points, category, instance id, ...) and the count skipped for too few points.
+    """
     crops, skipped = [], 0
-    for inst, cls, model in read_meta(f"{prefix}_meta.txt"):
-        if not 1 <= cls <= len(CATEGORIES):
-            continue  # a distractor or background entry
-        sel = mask == int(inst)
+    for inst, category, model in instances:
+        sel = (np.asarray(mask.get(inst, False), bool) if isinstance(mask, Mapping) else mask == int(inst))
         if min_pixels and sel.sum() < min_pixels:
             continue
-        pts = backproject(depth, sel, intr)
+        pts = backproject(depth_mm, sel, intr)
         if len(pts) < min_points:
             skipped += 1
             continue
-        crops.append({"points": pts, "category": np.int64(cls - 1), "handle_visible": True, "frame_id": fid,
+        crops.append({"points": pts, "category": np.int64(category), "handle_visible": True, "frame_id": fid,
                       "instance_id": np.int64(inst), "score": np.float32(1.0), "model": model})
     return crops, skipped
 

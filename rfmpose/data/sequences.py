@@ -125,16 +125,8 @@ class FrameSource:
             crops, skipped = unlabelled_crops(prefix, frame_id(prefix, self.kind), intr, self.min_points,
                                               self.min_pixels)
         self.skipped += skipped
-        samples = {}
-        for c in crops:
-            iid = int(c["instance_id"])
-            key = self._keys.get(iid, f"{c['model']}#{iid}")
-            rng = np.random.default_rng([self.seed, index, iid])
-            points = sample_points(c["points"], self.num_points, rng)
-            if "R" in c:
-                samples[key] = to_sample({k: c[k] for k in (*FIELD_KEYS, "frame_id")}, points)
-            else:
-                samples[key] = unlabelled_sample(c, points)
+        samples = {self._keys.get(int(c["instance_id"]), f"{c['model']}#{int(c['instance_id'])}"):
+                   crop_sample(c, self.num_points, self.seed, index) for c in crops}
         fid = crops[0]["frame_id"] if crops else f"{self.scene_dir.parent.name}/{self.scene_dir.name}/{prefix.name}"
         return SequenceFrame(index, fid, samples)
 
@@ -151,6 +143,16 @@ def folder_intrinsics(scene_dir: Path) -> Any:
         if (scene_dir / name).is_file():
             return parse_intrinsics(str(scene_dir / name))
     return None
+
+
+def crop_sample(crop: dict[str, Any], num_points: int, seed: int, index: int) -> dict[str, Any]:
+    """The object sample of frame ``index``'s crop: its cloud resampled to ``num_points`` (seeded
+    by the run seed, the frame and the instance id), with the ground truth where the crop has it."""
+    rng = np.random.default_rng([seed, index, int(crop["instance_id"])])
+    points = sample_points(crop["points"], num_points, rng)
+    if "R" in crop:
+        return to_sample({k: crop[k] for k in (*FIELD_KEYS, "frame_id")}, points)
+    return unlabelled_sample(crop, points)
 
 
 def unlabelled_sample(crop: dict[str, Any], points: np.ndarray) -> dict[str, Any]:

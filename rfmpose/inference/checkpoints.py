@@ -115,7 +115,8 @@ def load_pose_model(path: str | Path, device: Any = "cpu", expect_stage: str | N
         option: The setting that named the file, for messages (``init_from``, ``ckpt``).
 
     Returns:
-        ``(model, {"stage", "num_points", "path"})``.
+        ``(model, {"stage", "num_points", "path"})``; the model's ``confidence`` is the
+        checkpoint's calibration (``rfmpose calibrate``), when it has one and ``expect_stage`` is None.
 
     Raises:
         UserError: Missing, unreadable, foreign or other-stage file, or weights that do not fit
@@ -154,5 +155,10 @@ def load_pose_model(path: str | Path, device: Any = "cpu", expect_stage: str | N
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[0][:200]
         raise UserError(f"{who}: its weights do not fit its own model ({first}); expected {EXPECTED}") from None
+    calibration = ckpt["rfmpose"].get("confidence")
+    if calibration is not None and expect_stage is None:  # a calibration belongs to the model as it is
+        from rfmpose.inference.confidence import Calibrator
+
+        model.confidence = Calibrator.from_dict(calibration, source=who)
     model.eval().to(device)
     return model, {"stage": stage, "num_points": checkpoint_num_points(ckpt), "path": str(path)}

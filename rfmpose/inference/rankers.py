@@ -129,6 +129,15 @@ class ScorerRanker(ValueRanker):
     missing = "the scorer ranker needs scorer scores; this model has no scorer"
 
 
+def box_outside_distances(rotations: Tensor, translations: Tensor, points: Tensor, size: Tensor,
+                          margin: float) -> Tensor:
+    """Distances ``(B, K, N)`` (metres) of clouds ``points (B, N, 3)`` outside the boxes of sides
+    ``size (B, 3)`` widened by ``margin`` at poses ``(B, K, 3, 3)``, ``(B, K, 3)`` (0 inside)."""
+    local = torch.einsum("bkji,bknj->bkni", rotations, points[:, None] - translations[:, :, None])
+    half = size[:, None, None] * (0.5 * (1.0 + margin))
+    return (local.abs() - half).clamp(min=0).norm(dim=-1)
+
+
 @register("ranker", "box_fit", aliases=("box",))
 class BoxFitRanker(Ranker):
     """Keep the top ρ by how well the observed cloud fits each candidate's box.
@@ -154,10 +163,7 @@ class BoxFitRanker(Ranker):
         """Scores ``(B, K)`` (higher is better) of candidates ``(B, K, 3, 3)``, ``(B, K, 3)`` for
         clouds ``points (B, N, 3)`` and box sides ``size (B, 3)``, all in metres; returned for
         rotation and translation alike."""
-        local = torch.einsum("bkji,bknj->bkni", rotations, points[:, None] - translations[:, :, None])
-        half = size[:, None, None] * (0.5 * (1.0 + self.margin))
-        outside = (local.abs() - half).clamp(min=0).norm(dim=-1)
-        score = -outside.mean(-1)
+        score = -box_outside_distances(rotations, translations, points, size, self.margin).mean(-1)
         return score, score
 
     def __call__(self, rot_scores, trans_scores, keep_ratio, num_candidates=None, batch_size=None):

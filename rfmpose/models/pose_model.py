@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from rfmpose.config import to_plain
+from rfmpose.inference.confidence import confidence_features
 from rfmpose.inference.pipeline import (build_component, build_ranker, learned_scores, rank_candidates,
                                         reads_learned_scores)
 from rfmpose.models import encoders as _encoders  # noqa: F401  (registers the encoders)
@@ -80,6 +81,9 @@ class PoseModel(nn.Module):
         self.critic = None if critic is None else Critic(feature_dim, self.pose.dim, **self.spec["critic"])
         self.integrator = build("integrator", self.spec["integrator"])
         self.scorer = None if scorer is None else build("scorer", self.spec["scorer"])
+        #: The confidence calibration (:class:`~rfmpose.inference.confidence.Calibrator`) a
+        #: checkpoint brings (``rfmpose calibrate``), or None: estimates then have no confidence.
+        self.confidence: Any = None
 
     def copy_networks(self, other: "PoseModel") -> None:
         """Load ``other``'s encoder, velocity field and size head (and, where this model has a
@@ -262,7 +266,10 @@ class PoseModel(nn.Module):
 
         Returns:
             ``{"R": (B, 3, 3), "t": (B, 3), "inlier_fraction": (B,)}`` (the fraction of points
-            the cloud filter kept; + ``"size" (B, 3)`` with a size head, + candidates).
+            the cloud filter kept; + ``"size" (B, 3)`` with a size head; + ``"confidence" (B,)``,
+            the estimated probability of a 5°5cm success, with a calibrated model and the
+            batch's ``category``; + candidates, and with them ``confidence_features (B, 9)``,
+            :func:`~rfmpose.inference.confidence.confidence_features`).
         """
         from rfmpose.inference.settings import InferenceSettings
 
@@ -286,9 +293,24 @@ class PoseModel(nn.Module):
         out = {"R": rotation, "t": translation, "inlier_fraction": inliers}
         if "size" in c:
             out["size"] = c["size"]
+        if "category" in batch and (self.confidence is not None or return_candidates):
+            out.update(self._confidence_out(c, ranked[2], out, batch["category"], points, return_candidates))
         if return_candidates:
             out.update(self._candidates_out(c, ranked))
         return out
+
+    def _confidence_out(self, c: Mapping[str, Any], keep: Tensor, out: Mapping[str, Tensor], category: Any,
+                        points: Tensor, features_too: bool) -> dict[str, Tensor]:
+        """``confidence`` (a calibrated model) and, if ``features_too``, ``confidence_features``
+        of estimates ``out`` from one pass's candidates ``c`` and the ranker's keep-weights."""
+        category = torch.as_tensor(category).reshape(-1).cpu()
+        features = confidence_features(c["R"], c["t"], keep, out["R"], out["t"], category, out["inlier_fraction"],
+                                       points, c.get("size"))
+        device = out["R"].device
+        result = {"confidence_features": features.to(device)} if features_too else {}
+        if self.confidence is not None:
+            result["confidence"] = self.confidence(features, category).to(device)
+        return result
 
     @staticmethod
     def _candidates_out(c: Mapping[str, Any], ranked: tuple) -> dict[str, Tensor]:

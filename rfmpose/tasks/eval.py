@@ -7,6 +7,9 @@ Writes into ``cfg.run_dir`` (atomically: temp file, then ``os.replace``):
   category, with the whole AP grid; the resolved config;
 - ``predictions.jsonl``: one line per instance with frame and instance ids, category, score,
   predicted and ground-truth R and t, handle visibility, sizes if any and the two errors;
+- ``confidence.png``, and a ``confidence`` section in ``metrics.json`` (ECE, AUROC, Brier score,
+  reliability bins, accuracy-coverage curve), when the model is calibrated (``rfmpose calibrate``);
+  each prediction then has its ``confidence``;
 - ``candidates.npz`` (with ``eval.save_candidates=true``): each instance's K candidates, their
   scores, what the ranker kept and the cloud, for ``rfmpose view`` (:mod:`rfmpose.viewer.candidates`).
 
@@ -40,6 +43,7 @@ import torch
 from rfmpose.categories import CATEGORIES
 from rfmpose.errors import UserError
 from rfmpose.fileio import json_safe, write_files
+from rfmpose.inference.confidence import calibration_metrics, reliability_figure, success_of
 from rfmpose.metrics.errors import pose_errors, relative_size_error
 from rfmpose.metrics.nocs_map import NocsMAP
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
@@ -59,6 +63,7 @@ SIZE_SOURCES = ("model", "train_mean")
 
 METRICS_FILE = "metrics.json"
 PREDICTIONS_FILE = "predictions.jsonl"
+CONFIDENCE_FIGURE = "confidence.png"
 
 
 @dataclass
@@ -83,7 +88,7 @@ def _listify(x: Any, n: int) -> list[Any]:
 
 
 _COLUMNS = ("frame_id", "category", "score", "R_pred", "t_pred", "size_pred", "R_gt", "t_gt",
-            "size_gt", "handle_visible")
+            "size_gt", "handle_visible", "confidence")
 
 
 def _progress_bar(batches: Any, max_batches: int | None, enabled: bool) -> Any:
@@ -98,15 +103,9 @@ def _progress_bar(batches: Any, max_batches: int | None, enabled: bool) -> Any:
     return progress(total, "evaluating", "batch", enabled)
 
 
-def evaluate(
-    estimator: Any,
-    batches: Iterable[Mapping[str, Any]],
-    max_batches: int | None = None,
-    compute_map: bool = True,
-    strict: bool = False,
-    candidates: Any = None,
-    progress: bool = False,
-) -> EvalResult:
+def evaluate(estimator: Any, batches: Iterable[Mapping[str, Any]], max_batches: int | None = None,
+             compute_map: bool = True, strict: bool = False, candidates: Any = None,
+             progress: bool = False) -> EvalResult:
     """Run ``estimator.estimate_samples`` over batches of object samples and score the poses.
 
     Args:
@@ -156,7 +155,16 @@ def evaluate(
                                       torch.cat(cols["category"]))
     if compute_map:
         metrics["map"] = _map_metrics(cols, sized)
+    if all("confidence" in r for r in records):
+        metrics["confidence"] = _confidence_metrics(records)
     return EvalResult(metrics=metrics, records=records)
+
+
+def _confidence_metrics(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """The ``confidence`` section of ``metrics.json``: how well the records' confidences predict
+    their 5°5cm successes (:func:`~rfmpose.inference.confidence.calibration_metrics`)."""
+    success = success_of([r["rot_err_deg"] for r in records], [r["trans_err_cm"] for r in records])
+    return calibration_metrics([r["confidence"] for r in records], success)
 
 
 def _score_batch(
@@ -181,7 +189,8 @@ def _score_batch(
     inst_ids = [int(i) for i in _listify(batch.get("instance_id", -1), n)]
     col = {"frame_id": frame_ids, "category": cat, "score": score, "R_pred": r_pred,
            "t_pred": t_pred, "size_pred": size_pred, "R_gt": r_gt, "t_gt": t_gt,
-           "size_gt": size_gt, "handle_visible": handle}
+           "size_gt": size_gt, "handle_visible": handle,
+           "confidence": _cpu(out["confidence"]).reshape(-1) if out.get("confidence") is not None else None}
     for key in _COLUMNS:
         cols[key].append(col[key])
     return [_record(col, i, inst_ids[i], float(rot_err[i]), float(trans_err[i]))
@@ -204,6 +213,8 @@ def _record(col: Mapping[str, Any], i: int, instance_id: int, rot_err: float,
         "rot_err_deg": rot_err,
         "trans_err_cm": trans_err,
     }
+    if col["confidence"] is not None:
+        rec["confidence"] = float(col["confidence"][i])
     if col["size_pred"] is not None:
         rec["size_pred"] = col["size_pred"][i].tolist()
     if col["size_gt"] is not None:
@@ -385,6 +396,10 @@ def run(cfg: Any) -> int:
     print(eval_tables(metrics, method))
     med = metrics["median"]
     print(f"\nMedian errors: rotation {med['rot_err']:.2f}°, translation {med['trans_err']:.2f} cm")
+    if "confidence" in metrics:
+        c = metrics["confidence"]
+        print(f"Confidence (of a 5°5cm success): ECE {c['ece']:.3f}, AUROC {c['auroc']:.3f}, mean "
+              f"{c['mean_confidence']:.3f} against {c['success_rate']:.3f} successes ({run_dir / CONFIDENCE_FIGURE})")
     print(f"\nmetrics: {metrics_path}")
     print(f"predictions: {preds_path}")
     if candidates is not None:
@@ -407,6 +422,8 @@ def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candid
                run_dir / "config.yaml": config_text(cfg)}
     if candidates is not None:
         outputs[run_dir / CANDIDATES_FILE] = candidates.to_bytes()
+    if "confidence" in metrics:
+        outputs[run_dir / CONFIDENCE_FIGURE] = reliability_figure(metrics["confidence"], str(metrics.get("method", "")))
     if (run_dir / METRICS_FILE).exists():
         print(f"note: replacing the results of an earlier eval in {run_dir}", file=sys.stderr)
     try:

@@ -277,6 +277,8 @@ def records(poses: list[dict[str, Any]]) -> list[dict[str, Any]]:
             rec["size"] = _as_list(p["size"])
         if "inlier_fraction" in p:
             rec["inlier_fraction"] = round(float(p["inlier_fraction"]), 4)
+        if "confidence" in p:
+            rec["confidence"] = round(float(p["confidence"]), 4)
         out.append(rec)
     return out
 

@@ -52,6 +52,8 @@ class TrackSettings:
         rot_noise_deg: CAPTRA rotation perturbation: |N(0,1)|·this, random axis.
         trans_noise_cm: CAPTRA translation perturbation: N(0,1)·this, random direction.
         seed: Seed of the perturbations and the prior draws.
+        reinit_confidence: With ``init=detect`` and a calibrated model: a tracked instance whose
+            last confidence is below this is detected afresh (None: never for its confidence).
     """
 
     init: str = GT_NOISE
@@ -62,6 +64,7 @@ class TrackSettings:
     rot_noise_deg: float = 5.0
     trans_noise_cm: float = 3.0
     seed: int = 0
+    reinit_confidence: float | None = None
 
     def __post_init__(self) -> None:
         if self.init not in INIT_MODES:
@@ -71,6 +74,8 @@ class TrackSettings:
         if int(self.num_candidates) < 1 or int(self.steps) < 1:
             raise ValueError("track.num_candidates and track.steps must be >= 1")
         self.detect = InferenceSettings.of(self.detect)
+        if self.reinit_confidence is not None and not 0.0 <= float(self.reinit_confidence) <= 1.0:
+            raise ValueError(f"track.reinit_confidence must be in [0, 1] or null, got {self.reinit_confidence}")
 
     @property
     def tracked(self) -> InferenceSettings:
@@ -162,15 +167,16 @@ class TrackingModule(L.LightningModule):
 
     def _estimate(self, batch: Mapping[str, Any], settings: InferenceSettings, **start: Any) -> tuple:
         out = self.model.estimate(batch, settings, generator=self.generator, networks=self.networks, **start)
-        return out["R"], out["t"], out.get("size")
+        return out["R"], out["t"], out.get("size"), out.get("confidence")
 
     @torch.no_grad()
-    def track(self, batch: Mapping[str, Any], seed_R: Tensor, seed_t: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+    def track(self, batch: Mapping[str, Any], seed_R: Tensor, seed_t: Tensor) -> tuple:
         """Poses of tracked instances from their seeds ``(B, 3, 3)``, ``(B, 3)`` (already
         re-centred on this frame's centroids): the warm-started flow, ranked and aggregated.
 
         Returns:
-            ``(R (B, 3, 3), t (B, 3), size (B, 3) or None without a size head)``.
+            ``(R (B, 3, 3), t (B, 3), size (B, 3) or None without a size head, confidence (B,)
+            or None without a calibration)``.
         """
         s = self.settings
         # filtered first, so that the seed is encoded about the centroid the flow decodes with
@@ -179,8 +185,9 @@ class TrackingModule(L.LightningModule):
         return self._estimate({**batch, "points": points}, self.track_settings, x_init=x_init, t0=float(s.start_time))
 
     @torch.no_grad()
-    def detect(self, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor | None]:
-        """Full single-frame estimates, as ``rfmpose eval`` runs them: ``(R, t, size or None)``."""
+    def detect(self, batch: Mapping[str, Any]) -> tuple:
+        """Full single-frame estimates, as ``rfmpose eval`` runs them: ``(R, t, size, confidence)``
+        (None where the model has no size head or calibration)."""
         return self._estimate(batch, self.detect_settings)
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int = 0) -> dict[str, Any]:
@@ -188,7 +195,8 @@ class TrackingModule(L.LightningModule):
         ``mode`` per instance, ``seed_R (B,3,3)``, ``seed_t (B,3)``).
 
         Returns ``{"R": (B,3,3), "t": (B,3), "net_time": seconds, "ran_network": bool}`` on the
-        CPU, plus ``"size" (B,3)`` (NaN for instances not run this frame) with a size head.
+        CPU, plus ``"size" (B,3)`` with a size head and ``"confidence" (B,)`` with a calibrated
+        model (NaN for instances not run this frame).
         """
         plan = batch["track"]
         modes: list[str] = plan["mode"]
@@ -198,6 +206,7 @@ class TrackingModule(L.LightningModule):
         tracked = [i for i, m in enumerate(modes) if m == TRACK]
         detected = [i for i, m in enumerate(modes) if m == DETECT]
         size = torch.full((n, 3), float("nan")) if self.model.size is not None else None
+        confidence = torch.full((n,), float("nan")) if getattr(self.model, "confidence", None) is not None else None
         self._sync()
         start = time.perf_counter()
         results = []
@@ -206,13 +215,17 @@ class TrackingModule(L.LightningModule):
                                                 plan["seed_t"][tracked].to(self.device))))
         if detected:
             results.append((detected, self.detect(_sub(batch, detected, n))))
-        for rows, (r, tt, sz) in results:
+        for rows, (r, tt, sz, conf) in results:
             R[rows], t[rows] = r.float().cpu(), tt.float().cpu()
             if size is not None and sz is not None:
                 size[rows] = sz.float().cpu()
+            if confidence is not None and conf is not None:
+                confidence[rows] = conf.float().cpu()
         self._sync()
         elapsed = time.perf_counter() - start
         out = {"R": R, "t": t, "net_time": elapsed, "ran_network": bool(tracked or detected)}
         if size is not None:
             out["size"] = size
+        if confidence is not None:
+            out["confidence"] = confidence
         return out
