@@ -3,13 +3,12 @@ instances of a frame."""
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
 import numpy as np
 
 from rfmpose.categories import CATEGORIES
-from rfmpose.data.readers import one_line
+from rfmpose.data.readers import one_line, read_data_pickle
 from rfmpose.errors import UserError
 
 #: A detection takes the pose of a same-class labelled instance only above this mask IoU.
@@ -20,16 +19,15 @@ def read_detections(path: Path, image_shape: tuple[int, int]) -> tuple[np.ndarra
     """A Mask R-CNN ``results_*.pkl`` (SPD's layout): masks ``(H, W, N)`` bool, class ids
     ``(N,)`` int64 in 1..6, scores ``(N,)`` float64.
 
-    The pickle is only read from the detections folder the user named (``data.detections``).
+    Read as plain data only (:func:`~rfmpose.data.readers.read_data_pickle`).
 
     Raises:
         UserError: Unreadable, missing keys, masks not the size of the frame, counts that
             disagree, class ids outside 1..6, or NaN scores.
     """
     expected = "expected a dict with pred_masks (H, W, N), pred_class_ids (N,), pred_scores (N,)"
+    det = read_data_pickle(path, "detection file")
     try:
-        with open(path, "rb") as f:
-            det = pickle.load(f)
         masks = np.asarray(det["pred_masks"])
         classes, scores = np.asarray(det["pred_class_ids"]), np.asarray(det["pred_scores"])
     except Exception as exc:

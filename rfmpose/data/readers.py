@@ -170,12 +170,52 @@ def _label_ints(path: Path, label: dict, key: str) -> np.ndarray:
     return arr.astype(np.int64)
 
 
+#: The only Python objects a data pickle (labels, mug meta, detections) may build: numpy arrays,
+#: dtypes and scalars, and the built-in sets, bytes and complex numbers. Anything else a pickle
+#: names (``os.system``, ...) is refused before it is looked up, so no data file can run code.
+_DATA_PICKLE_GLOBALS = frozenset({
+    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+    ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
+    ("numpy", "ndarray"), ("numpy", "dtype"), ("_codecs", "encode"),
+    ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "complex"), ("builtins", "bytearray"),
+    ("__builtin__", "set"), ("__builtin__", "frozenset"), ("__builtin__", "complex"), ("__builtin__", "bytearray"),
+})
+
+
+class _DataUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in _DATA_PICKLE_GLOBALS:
+            raise pickle.UnpicklingError(f"it names the Python object {module}.{name}, which a data file has no "
+                                         "need of (only numpy arrays and built-in values are read)")
+        return super().find_class(module, name)
+
+
+def read_data_pickle(path: str | Path, what: str) -> Any:
+    """The content of a dataset's pickle (``what``: "label file", ...), built from plain data only.
+
+    NOCS, SPD and their detections ship their labels as pickles, so rfmpose reads them, but
+    through an unpickler that builds numpy arrays and built-in values and nothing else: a pickle
+    that names any other Python object (the way a payload runs code) is refused, never run.
+
+    Raises:
+        UserError: Missing, unreadable, or naming a Python object other than plain data.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"missing file {path}")
+    try:
+        with open(path, "rb") as f:
+            return _DataUnpickler(f).load()
+    except Exception as exc:  # UnpicklingError, UnicodeDecodeError, EOFError, ...
+        raise UserError(f"cannot read {what} {path}: {one_line(exc)}") from None
+
+
 def read_label(path: str | Path) -> dict[str, Any]:
     """An SPD ``_label.pkl``: a dict with one entry per instance in every key of
     :data:`LABEL_KEYS` (and ``handle_visibility``, default all visible).
 
-    The pickle is only read from a file the user pointed the reader at (a split folder of
-    ``data.root``). The numeric entries come back as arrays: ``instance_ids`` and ``class_ids``
+    Read as plain data only (:func:`read_data_pickle`). The numeric entries come back as arrays: ``instance_ids`` and ``class_ids``
     ``(n,)`` int64, ``size`` ``(n, 3)``, ``scales`` ``(n,)``, ``rotations`` ``(n, 3, 3)``,
     ``translations`` ``(n, 3)`` float64.
 
@@ -185,13 +225,7 @@ def read_label(path: str | Path) -> dict[str, Any]:
             outside the NOCS classes 1..6.
     """
     path = Path(path)
-    if not path.exists():
-        raise UserError(f"missing file {path}")
-    try:
-        with open(path, "rb") as f:
-            label = pickle.load(f)
-    except Exception as exc:  # UnpicklingError, UnicodeDecodeError, EOFError, ...
-        raise UserError(f"cannot read label file {path}: {one_line(exc)}") from None
+    label = read_data_pickle(path, "label file")
     if not isinstance(label, dict) or any(k not in label for k in LABEL_KEYS):
         missing = [k for k in LABEL_KEYS if not isinstance(label, dict) or k not in label]
         raise UserError(f"label file {path} lacks keys {', '.join(missing)}")
@@ -234,11 +268,7 @@ def load_mug_meta(path: str | Path | None) -> dict | None:
     path = Path(path)
     if not path.exists():
         raise UserError(f"missing file {path} (SPD's obj_models/mug_meta.pkl)")
-    try:
-        with open(path, "rb") as f:
-            meta = pickle.load(f)
-    except Exception as exc:
-        raise UserError(f"cannot read mug meta file {path}: {one_line(exc)}") from None
+    meta = read_data_pickle(path, "mug meta file")
     if not isinstance(meta, dict):
         raise UserError(f"mug meta file {path} holds a {type(meta).__name__}; expected a dict of "
                         f"model name -> (T0, s0)")

@@ -39,17 +39,13 @@ def split_dirs(root: Path) -> list[Path]:
 
 def count_split(split: Path) -> tuple[int, Counter]:
     """Frames and labelled instances per category of a split folder."""
-    import pickle
+    from rfmpose.data.readers import read_data_pickle
 
     counts: Counter = Counter()
     labels = sorted(split.glob("*/*_label.pkl"))
     if labels:
         for p in labels:
-            try:
-                with open(p, "rb") as f:
-                    lab = pickle.load(f)
-            except Exception as exc:
-                raise UserError(f"cannot read label file {p}: {type(exc).__name__}: {exc}") from None
+            lab = read_data_pickle(p, "label file")
             try:
                 ids = [int(c) for c in lab["class_ids"]]
             except (KeyError, TypeError, ValueError):

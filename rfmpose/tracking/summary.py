@@ -35,7 +35,9 @@ def summarize(records: Iterable[Mapping[str, Any]], timing: Mapping[str, Any]) -
         "per_category": {name: {..., count}}} | None}``: FPS are frames per second (a frame's
         instances run as one batch); ``fps_network`` counts only frames in which the network
         ran; ``metrics`` is None when no line has ground truth. Errors in degrees and cm,
-        ``5deg5cm`` as a fraction.
+        ``5deg5cm`` as a fraction. With confidences on every scored line (a calibrated
+        model): ``confidence``, how well they predict the 5°5cm successes (ECE, AUROC, Brier
+        score, mean confidence, success rate).
     """
     records = list(records)
     scored = [r for r in records if r.get("scored") and "rot_err" in r]
@@ -52,8 +54,16 @@ def summarize(records: Iterable[Mapping[str, Any]], timing: Mapping[str, Any]) -
         full = tm.summary()
         metrics = {"mean": full["mean"],
                    "per_category": {k: v for k, v in full["per_category"].items() if v["count"] > 0}}
-    return {"frames": int(t.get("frames", 0)), "lines": len(records), "scored": len(scored),
-            "timing": t, "metrics": metrics}
+    out = {"frames": int(t.get("frames", 0)), "lines": len(records), "scored": len(scored),
+           "timing": t, "metrics": metrics}
+    rated = [r for r in scored if "confidence" in r]
+    if rated and len(rated) == len(scored):
+        from rfmpose.inference.confidence import calibration_metrics, success_of
+
+        success = success_of([r["rot_err"] for r in rated], [r["trans_err"] for r in rated])
+        full = calibration_metrics([r["confidence"] for r in rated], success)
+        out["confidence"] = {k: full[k] for k in ("ece", "auroc", "brier", "mean_confidence", "success_rate", "count")}
+    return out
 
 
 def _fmt(value: Any, digits: int = 1, scale: float = 1.0) -> str:
@@ -72,6 +82,10 @@ def format_summary(summary: Mapping[str, Any], title: str = "tracking") -> str:
         f"(network {_fmt(t.get('network_s'), 2)} s, data {_fmt(t.get('data_s'), 2)} s, "
         f"wall {_fmt(t.get('wall_s'), 2)} s)",
     ]
+    c = summary.get("confidence")
+    if c:
+        lines.append(f"confidence  ECE {c['ece']:.3f}  AUROC {_fmt(c['auroc'], 3)}  mean {c['mean_confidence']:.3f} "
+                     f"against {c['success_rate']:.3f} within 5°5cm")
     m = summary.get("metrics")
     if not m:
         lines.append("no ground truth: no errors")
