@@ -333,7 +333,8 @@ def check_override_types(task: str, overrides: Sequence[str], check: Sequence[st
     Hydra keeps whatever type the command line parses to, so ``optim.lr=abc`` would otherwise
     reach the optimiser as a string and fail deep inside training. Checked: a number default
     given a string, a bool or a list; a ``true``/``false`` default given anything but a bool or
-    0/1. Keys with a null or string default, ``trainer.*`` and interpolations are not checked.
+    0/1; an integer default given a fraction (``data.batch_size=2.5``). Keys with a null or
+    string default, ``trainer.*`` and interpolations are not checked.
 
     Args:
         task: The task (as in :func:`compose_config`).
@@ -359,7 +360,7 @@ def check_override_types(task: str, overrides: Sequence[str], check: Sequence[st
         value = override.value()
         if isinstance(value, str) and "${" in value:
             continue
-        if isinstance(value, (str, bool, list, dict)):
+        if isinstance(value, (str, bool, list, dict)) or (isinstance(value, float) and not value.is_integer()):
             suspects[text] = (override.key_or_group, value)
     if not suspects:
         return
@@ -377,6 +378,8 @@ def check_override_types(task: str, overrides: Sequence[str], check: Sequence[st
                 raise UserError(f"{text}: {key} is true or false (default {str(default).lower()}); "
                                 f"got {type(value).__name__} {value!r}")
         elif isinstance(default, (int, float)):
+            if isinstance(default, int) and isinstance(value, float):
+                raise UserError(f"{text}: {key} is an integer (default {default}); got {value!r}")
             if isinstance(value, (str, bool, list, dict)):
                 kind = "an integer" if isinstance(default, int) else "a number"
                 raise UserError(f"{text}: {key} is {kind} (default {default}); got {type(value).__name__} "

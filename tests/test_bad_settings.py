@@ -17,8 +17,8 @@ def objects(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize(("args", "message"), [
-    (["sampling.num_candidates=2.5"], "sampling.num_candidates=2.5; expected an integer >= 1"),
-    (["sampling.steps=1.5"], "sampling.steps=1.5; expected an integer >= 1"),
+    (["sampling.num_candidates=2.5"], "sampling.num_candidates=2.5: sampling.num_candidates is an integer (default 50)"),
+    (["sampling.steps=1.5"], "sampling.steps=1.5: sampling.steps is an integer (default 20)"),
     (["torch_threads=100000"], "torch_threads=100000; expected at most"),
     (["--output", "poses.csv"], "--output poses.csv: predict writes JSON; expected a path ending in .json"),
 ])
@@ -95,6 +95,21 @@ def test_a_misspelt_appended_key_is_an_error(tmp_path, capsys, override, message
     assert main(["eval", "ckpt=bundled", override, f"run_dir={tmp_path / 'run'}"]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1, err
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("data.batch_size=2.5", "data.batch_size=2.5: data.batch_size is an integer (default 32); got 2.5"),
+    ("data.num_points=100.5", "data.num_points is an integer (default 512); got 100.5"),
+    ("seed=1.5", "seed=1.5: seed is an integer (default 0); got 1.5"),
+    ("eval.max_batches=2.5", "eval.max_batches=2.5; expected an integer >= 1"),
+    ("+calibrate.splt=val", "+calibrate.splt=val: calibrate has no key 'splt'"),
+])
+def test_an_integer_setting_given_a_fraction_is_an_error(tmp_path, capsys, override, message):
+    """Integers are integers everywhere: a fraction is refused, not truncated."""
+    assert main(["eval", "ckpt=bundled", override, f"run_dir={tmp_path / 'run'}"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_components_own_option_may_still_be_appended():

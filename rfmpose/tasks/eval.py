@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from rfmpose.categories import CATEGORIES
+from rfmpose.config import int_setting
 from rfmpose.errors import UserError
 from rfmpose.fileio import json_safe, write_files
 from rfmpose.inference.confidence import calibration_metrics, reliability_figure, success_of
@@ -326,6 +327,8 @@ def _settings(cfg: Any) -> dict[str, Any]:
         raise UserError(f"eval.split={out['split']!r}; expected test or val")
     if out["size"] not in SIZE_SOURCES:
         raise UserError(f"eval.size={out['size']!r}; expected one of {', '.join(SIZE_SOURCES)}")
+    if out["max_batches"] is not None:
+        out["max_batches"] = int_setting("eval.max_batches", out["max_batches"])
     return out
 
 
@@ -349,6 +352,14 @@ def _dataloader(cfg: Any, split: str) -> Any:
     if hasattr(dm, "setup"):
         dm.setup("test" if split == "test" else "validate")
     return getattr(dm, f"{split}_dataloader")()
+
+
+def check(cfg: Any) -> None:
+    """Refuse bad ``eval`` and inference settings before the run folder is made."""
+    from rfmpose.inference.settings import from_config
+
+    _settings(cfg)
+    from_config(cfg)
 
 
 def run(cfg: Any) -> int:
@@ -381,7 +392,7 @@ def run(cfg: Any) -> int:
     result = evaluate(
         estimator,
         loader,
-        max_batches=int(max_batches) if max_batches is not None else None,
+        max_batches=max_batches,
         compute_map=bool(opts["map"]),
         strict=bool(opts["strict"]),
         candidates=candidates,
