@@ -77,6 +77,7 @@ eval:
   strict: false      # < instead of <= (Omni6DPose's convention)
   size: model        # model | train_mean (each category's mean training size: the size baseline)
   save_candidates: false  # also write candidates.npz: the K candidates of each instance (rfmpose view)
+  iou: catre         # catre | nocs: the 3D IoU of the mAP (catre: the corrected form; nocs: the NOCS/SPD/GenPose code's)
 
 # rfmpose calibrate: fit a checkpoint's per-estimate confidence (docs/evaluation.md, "Confidence").
 calibrate:

@@ -103,6 +103,7 @@ def test_a_misspelt_appended_key_is_an_error(tmp_path, capsys, override, message
     ("seed=1.5", "seed=1.5: seed is an integer (default 0); got 1.5"),
     ("eval.max_batches=2.5", "eval.max_batches=2.5; expected an integer >= 1"),
     ("+calibrate.splt=val", "+calibrate.splt=val: calibrate has no key 'splt'"),
+    ("eval.iou=spd", "eval.iou='spd'; expected one of catre, nocs"),
 ])
 def test_an_integer_setting_given_a_fraction_is_an_error(tmp_path, capsys, override, message):
     """Integers are integers everywhere: a fraction is refused, not truncated."""

@@ -63,6 +63,29 @@ def aabb_iou(min_a: Tensor, max_a: Tensor, min_b: Tensor, max_b: Tensor) -> Tens
     return torch.where(union > 0, inter / union.clamp_min(1e-30), torch.zeros_like(inter))
 
 
+#: The forms of :func:`iou_3d`: ``catre`` (the boxes' camera-frame axis-aligned hulls, the
+#: corrected computation) and ``nocs`` (the NOCS/SPD/GenPose code's, min/max over each corner's
+#: coordinates instead of over the corners).
+IOU_FORMS = ("catre", "nocs")
+
+
+def nocs_form_iou(corners_a: Tensor, corners_b: Tensor) -> Tensor:
+    """The 3D IoU as the NOCS evaluation code computes it, of corners ``(..., 8, 3)`` in NOCS's order.
+
+    That code holds a box's corners as a ``3 × 8`` array and takes ``amax(axis=0)``: the max
+    over each corner's three coordinates, an 8-vector, not the box's extent per axis. It then
+    multiplies eight "overlaps" of corner-wise ranges; the number is what SPD, DualPoseNet and
+    GenPose report as IoU and is not a volume ratio of the boxes.
+    """
+    max_a, min_a = corners_a.amax(dim=-1), corners_a.amin(dim=-1)
+    max_b, min_b = corners_b.amax(dim=-1), corners_b.amin(dim=-1)
+    overlap = torch.minimum(max_a, max_b) - torch.maximum(min_a, min_b)
+    inter = torch.where((overlap < 0).any(dim=-1), torch.zeros_like(overlap[..., 0]), overlap.prod(dim=-1))
+    union = (max_a - min_a).prod(dim=-1) + (max_b - min_b).prod(dim=-1) - inter
+    iou = torch.where(union > 0, inter / union.clamp_min(1e-30), torch.zeros_like(inter))
+    return torch.nan_to_num(iou, nan=0.0, posinf=0.0, neginf=0.0)
+
+
 def iou_3d(
     rot_pred: Tensor,
     trans_pred: Tensor,
@@ -72,8 +95,9 @@ def iou_3d(
     size_gt: Tensor,
     symmetric: Tensor | bool = False,
     symmetry_steps: int = 20,
+    form: str = "catre",
 ) -> Tensor:
-    """3D IoU of predicted and ground-truth boxes (CATRE's corrected NOCS IoU).
+    """3D IoU of predicted and ground-truth boxes (by default CATRE's corrected NOCS IoU).
 
     Args:
         rot_pred: ``(..., 3, 3)`` predicted rotations (scale removed).
@@ -86,6 +110,8 @@ def iou_3d(
             prediction is also rotated about its y axis by ``k · 360°/symmetry_steps``, ``k < symmetry_steps``,
             and the best IoU is kept (the ground-truth class and handle flag decide it).
         symmetry_steps: Number of rotations tried for symmetric objects (NOCS: 20).
+        form: ``catre`` (the overlap of the boxes' camera-frame axis-aligned hulls) or ``nocs``
+            (:func:`nocs_form_iou`, the number the NOCS code and the papers using it report).
 
     Returns:
         ``(...)`` IoU in ``[0, 1]``; a box with NaN or Inf in its pose or size overlaps nothing
@@ -104,9 +130,17 @@ def iou_3d(
     _check_broadcast("iou_3d", **batch)
     if isinstance(symmetry_steps, bool) or not isinstance(symmetry_steps, numbers.Integral) or symmetry_steps < 1:
         raise ValueError(f"iou_3d: symmetry_steps={symmetry_steps!r}; expected an integer >= 1 (NOCS: 20)")
-    gt_min, gt_max = camera_aabb(rot_gt, trans_gt, size_gt)
-    pr_min, pr_max = camera_aabb(rot_pred, trans_pred, size_pred)
-    plain = aabb_iou(pr_min, pr_max, gt_min, gt_max)
+    if form not in IOU_FORMS:
+        raise ValueError(f"iou_3d: form={form!r}; expected one of {', '.join(IOU_FORMS)}")
+    gt_corners = transformed_corners(rot_gt, trans_gt, size_gt)
+
+    def pair_iou(rot: Tensor, trans: Tensor, size: Tensor, gt: Tensor) -> Tensor:
+        corners = transformed_corners(rot, trans, size)
+        if form == "nocs":
+            return nocs_form_iou(corners, gt)
+        return aabb_iou(corners.amin(dim=-2), corners.amax(dim=-2), gt.amin(dim=-2), gt.amax(dim=-2))
+
+    plain = pair_iou(rot_pred, trans_pred, size_pred, gt_corners)
     if isinstance(symmetric, bool) and not symmetric:
         return plain
     angles = torch.arange(symmetry_steps, dtype=rot_pred.dtype, device=rot_pred.device) * (
@@ -115,8 +149,7 @@ def iou_3d(
     ry = rotation_about_y(angles)  # (symmetry_steps, 3, 3)
     # Rotate about the object's own y axis: R · Ry(k·Δ), as NOCS does with RT_1 @ Ry.
     rots = rot_pred[..., None, :, :] @ ry
-    k_min, k_max = camera_aabb(rots, trans_pred[..., None, :], size_pred[..., None, :])
-    best = aabb_iou(k_min, k_max, gt_min[..., None, :], gt_max[..., None, :]).amax(dim=-1)
+    best = pair_iou(rots, trans_pred[..., None, :], size_pred[..., None, :], gt_corners[..., None, :, :]).amax(dim=-1)
     if isinstance(symmetric, bool):
         return best
     sym = torch.as_tensor(symmetric, device=plain.device).bool()

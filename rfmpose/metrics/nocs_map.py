@@ -38,7 +38,7 @@ from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
 from rfmpose.categories import CATEGORIES
-from rfmpose.geometry.boxes import iou_3d
+from rfmpose.geometry.boxes import IOU_FORMS, iou_3d
 from rfmpose.metrics.errors import (
     DEFAULT_THRESHOLDS,
     pose_errors,
@@ -244,6 +244,7 @@ class NocsMAP(Metric):
         use_matches_for_pose: Drop predictions and ground truths unmatched at ``match_iou``.
         num_classes: Number of categories.
         symmetry_steps: Rotations about y tried in the IoU of symmetric classes.
+        iou_form: ``catre`` or ``nocs``: the 3D IoU of :func:`~rfmpose.geometry.boxes.iou_3d`.
     """
 
     is_differentiable = False
@@ -259,6 +260,7 @@ class NocsMAP(Metric):
         use_matches_for_pose: bool = True,
         num_classes: int = len(CATEGORIES),
         symmetry_steps: int = 20,
+        iou_form: str = "catre",
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
@@ -269,6 +271,9 @@ class NocsMAP(Metric):
         self.use_matches_for_pose = bool(use_matches_for_pose)
         self.num_classes = int(num_classes)
         self.symmetry_steps = int(symmetry_steps)
+        if iou_form not in IOU_FORMS:
+            raise ValueError(f"NocsMAP: iou_form={iou_form!r}; expected one of {', '.join(IOU_FORMS)}")
+        self.iou_form = iou_form
         c = self.num_classes
         self.add_state("pose_score", [], dist_reduce_fx="cat")
         self.add_state("pose_class", [], dist_reduce_fx="cat")
@@ -355,7 +360,7 @@ class NocsMAP(Metric):
         iou = iou_3d(
             t(p_rot)[:, None], t(p_t)[:, None], t(p_size)[:, None],
             t(g_rot)[None], t(g_t)[None], t(g_size)[None],
-            symmetric=sym, symmetry_steps=self.symmetry_steps,
+            symmetric=sym, symmetry_steps=self.symmetry_steps, form=self.iou_form,
         )
         return iou.numpy()
 

@@ -26,6 +26,7 @@ Settings, read from ``cfg.eval`` with these defaults::
       size: model        # model | train_mean: the model's sizes, or each category's mean
                          # training size (the baseline of a size head)
       save_candidates: false  # also write candidates.npz (for `rfmpose view`)
+      iou: catre         # catre | nocs: the 3D IoU of the mAP (docs/evaluation.md)
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from rfmpose.errors import UserError
 from rfmpose.fileio import json_safe, write_files
 from rfmpose.inference.confidence import calibration_metrics, reliability_figure, success_of
 from rfmpose.metrics.errors import pose_errors, relative_size_error
+from rfmpose.geometry.boxes import IOU_FORMS
 from rfmpose.metrics.nocs_map import NocsMAP
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
 from rfmpose.metrics.report import eval_tables
@@ -57,6 +59,7 @@ DEFAULTS: dict[str, Any] = {
     "map": True,
     "strict": False,
     "size": "model",
+    "iou": "catre",
     "save_candidates": False,
 }
 
@@ -106,7 +109,7 @@ def _progress_bar(batches: Any, max_batches: int | None, enabled: bool) -> Any:
 
 def evaluate(estimator: Any, batches: Iterable[Mapping[str, Any]], max_batches: int | None = None,
              compute_map: bool = True, strict: bool = False, candidates: Any = None,
-             progress: bool = False) -> EvalResult:
+             progress: bool = False, iou_form: str = "catre") -> EvalResult:
     """Run ``estimator.estimate_samples`` over batches of object samples and score the poses.
 
     Args:
@@ -119,6 +122,7 @@ def evaluate(estimator: Any, batches: Iterable[Mapping[str, Any]], max_batches: 
         candidates: A :class:`~rfmpose.viewer.candidates.CandidateRecorder` that records every
             batch's candidates (the estimator is then asked for them), or None.
         progress: Report the batches done and the time left on stderr (:mod:`rfmpose.progress`).
+        iou_form: The 3D IoU of the mAP (``catre`` | ``nocs``, :func:`~rfmpose.geometry.boxes.iou_3d`).
 
     Raises:
         UserError: If the split is empty.
@@ -155,7 +159,7 @@ def evaluate(estimator: Any, batches: Iterable[Mapping[str, Any]], max_batches: 
         metrics["size"] = size_errors(torch.cat(cols["size_pred"]), torch.cat(cols["size_gt"]),
                                       torch.cat(cols["category"]))
     if compute_map:
-        metrics["map"] = _map_metrics(cols, sized)
+        metrics["map"] = _map_metrics(cols, sized, iou_form)
     if all("confidence" in r for r in records):
         metrics["confidence"] = _confidence_metrics(records)
     return EvalResult(metrics=metrics, records=records)
@@ -223,7 +227,7 @@ def _record(col: Mapping[str, Any], i: int, instance_id: int, rot_err: float,
     return rec
 
 
-def _map_metrics(cols: Mapping[str, list[Any]], sized: bool) -> dict[str, Any]:
+def _map_metrics(cols: Mapping[str, list[Any]], sized: bool, iou_form: str = "catre") -> dict[str, Any]:
     """The ``map`` section of ``metrics.json`` from all batches' columns."""
     frames = [f for part in cols["frame_id"] for f in part]
     cat_all = torch.cat(cols["category"])
@@ -235,7 +239,7 @@ def _map_metrics(cols: Mapping[str, list[Any]], sized: bool) -> dict[str, Any]:
     if sized:
         preds["size"] = torch.cat(cols["size_pred"])
         target["size"] = torch.cat(cols["size_gt"])
-    nocs = NocsMAP()
+    nocs = NocsMAP(iou_form=iou_form)
     nocs.update(preds, target)
     res = nocs.compute()
     summary = nocs.summary(res)
@@ -243,6 +247,7 @@ def _map_metrics(cols: Mapping[str, list[Any]], sized: bool) -> dict[str, Any]:
         **summary,
         "num_gt": {name: int(res["num_gt"][c]) for c, name in enumerate(CATEGORIES)},
         "iou_matching": sized,
+        "iou_form": iou_form,
         "grid": {
             "degrees": res["degrees"].tolist(),
             "shifts_cm": res["shifts"].tolist(),
@@ -327,6 +332,8 @@ def _settings(cfg: Any) -> dict[str, Any]:
         raise UserError(f"eval.split={out['split']!r}; expected test or val")
     if out["size"] not in SIZE_SOURCES:
         raise UserError(f"eval.size={out['size']!r}; expected one of {', '.join(SIZE_SOURCES)}")
+    if out["iou"] not in IOU_FORMS:
+        raise UserError(f"eval.iou={out['iou']!r}; expected one of {', '.join(IOU_FORMS)} (docs/evaluation.md, 3D IoU)")
     if out["max_batches"] is not None:
         out["max_batches"] = int_setting("eval.max_batches", out["max_batches"])
     return out
@@ -397,6 +404,7 @@ def run(cfg: Any) -> int:
         strict=bool(opts["strict"]),
         candidates=candidates,
         progress=True,
+        iou_form=str(opts["iou"]),
     )
     method = getattr(estimator, "name", None) or str(ckpt)
     metrics = {"method": method, "ckpt": str(ckpt), "split": opts["split"], **result.metrics,

@@ -1,6 +1,9 @@
 """NocsMAP against a line-by-line numpy port of the NOCS evaluation loops (compute_3d_matches,
-compute_RT_overlaps, compute_match_from_degree_cm, compute_ap_from_matches_scores) with
-CATRE's IoU fix, on random scenes with distinct scores."""
+compute_RT_overlaps, compute_match_from_degree_cm, compute_ap_from_matches_scores), with
+CATRE's IoU fix and with the NOCS code's own IoU (``iou_form="nocs"``), on random scenes with
+distinct scores."""
+
+import pytest
 
 import math
 
@@ -12,7 +15,7 @@ from rfmpose.metrics.nocs_map import NocsMAP
 SYNSET = ["bottle", "bowl", "camera", "can", "laptop", "mug"]
 
 
-def ref_iou(RT_1, RT_2, s1, s2, handle, cls):
+def ref_iou(RT_1, RT_2, s1, s2, handle, cls, axis=1):
     def bbox(s):
         x, y, z = s / 2
         return np.array([[x, y, z], [x, y, -z], [-x, y, z], [-x, y, -z], [x, -y, z],
@@ -25,8 +28,9 @@ def ref_iou(RT_1, RT_2, s1, s2, handle, cls):
     def asym(RT_1, RT_2):
         b1 = transform(bbox(s1), RT_1)
         b2 = transform(bbox(s2), RT_2)
-        b1_max, b1_min = b1.max(axis=1), b1.min(axis=1)  # CATRE: per camera axis
-        b2_max, b2_min = b2.max(axis=1), b2.min(axis=1)
+        # axis=1, CATRE: per camera axis; axis=0, the NOCS code: per corner, over its coordinates
+        b1_max, b1_min = b1.max(axis=axis), b1.min(axis=axis)
+        b2_max, b2_min = b2.max(axis=axis), b2.min(axis=axis)
         lo, hi = np.maximum(b1_min, b2_min), np.minimum(b1_max, b2_max)
         inter = 0.0 if np.amin(hi - lo) < 0 else np.prod(hi - lo)
         union = np.prod(b1_max - b1_min) + np.prod(b2_max - b2_min) - inter
@@ -71,7 +75,7 @@ def ref_ap(pred_match, pred_scores, gt_match):
     return np.sum((recalls[indices] - recalls[indices - 1]) * precisions[indices])
 
 
-def reference(frames, degrees, shifts, iou_thres):
+def reference(frames, degrees, shifts, iou_thres, axis=1):
     """frames: list of dicts of per-frame arrays (gt_*, pred_*); returns pose_aps, iou_aps."""
     C = 6
     pose_pm = {c: np.zeros((len(degrees), len(shifts), 0)) for c in range(C)}
@@ -92,7 +96,7 @@ def reference(frames, degrees, shifts, iou_thres):
             ov = np.zeros((n_p, n_g))
             for i in range(n_p):
                 for j in range(n_g):
-                    ov[i, j] = ref_iou(p_RT[i], g_RT[j], p_s[i], g_s[j], g_h[j], SYNSET[c])
+                    ov[i, j] = ref_iou(p_RT[i], g_RT[j], p_s[i], g_s[j], g_h[j], SYNSET[c], axis)
             thr_all = list(iou_thres) + [0.1]
             pm = -np.ones((len(thr_all), n_p))
             gm = -np.ones((len(thr_all), n_g))
@@ -167,7 +171,8 @@ def small_rot(rng, max_deg):
     return np.eye(3) + math.sin(a) * k + (1 - math.cos(a)) * k @ k
 
 
-def test_matches_reference_port_on_random_scenes():
+@pytest.mark.parametrize("iou_form, axis", [("catre", 1), ("nocs", 0)])
+def test_matches_reference_port_on_random_scenes(iou_form, axis):
     rng = np.random.default_rng(11)
     degrees = (0.0, 2.0, 5.0, 10.0, 20.0, 360.0)
     shifts = (0.0, 1.0, 2.0, 5.0, 100.0)
@@ -211,7 +216,7 @@ def test_matches_reference_port_on_random_scenes():
                   zip(g_cls, g_R, g_t, g_h, g_size)]
         all_p += [(f"f{f}", int(c), float(sc), R, t, s) for c, R, t, s, sc in
                   zip(p_cls, p_R, p_t, p_size, p_sc)]
-    ref_pose, ref_iou_ap = reference(frames, degrees, shifts, iou_thres)
+    ref_pose, ref_iou_ap = reference(frames, degrees, shifts, iou_thres, axis)
 
     D = torch.float64
     preds = {
@@ -230,7 +235,7 @@ def test_matches_reference_port_on_random_scenes():
         "handle_visible": torch.tensor([x[4] for x in all_g]),
         "size": torch.tensor(np.stack([x[5] for x in all_g]), dtype=D),
     }
-    m = NocsMAP(degrees=degrees, shifts=shifts, iou_thresholds=iou_thres)
+    m = NocsMAP(degrees=degrees, shifts=shifts, iou_thresholds=iou_thres, iou_form=iou_form)
     m.update(preds, target)
     res = m.compute()
     np.testing.assert_allclose(res["pose_ap"].numpy(), ref_pose, atol=1e-6)
