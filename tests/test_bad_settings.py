@@ -105,7 +105,7 @@ def test_a_misspelt_appended_key_is_an_error(tmp_path, capsys, override, message
     ("+calibrate.splt=val", "+calibrate.splt=val: calibrate has no key 'splt'"),
     ("eval.iou=spd", "eval.iou='spd'; expected one of catre, nocs"),
 ])
-def test_an_integer_setting_given_a_fraction_is_an_error(tmp_path, capsys, override, message):
+def test_integer_and_closed_choice_settings_are_checked_before_the_run(tmp_path, capsys, override, message):
     """Integers are integers everywhere: a fraction is refused, not truncated."""
     assert main(["eval", "ckpt=bundled", override, f"run_dir={tmp_path / 'run'}"]) == 2
     err = capsys.readouterr().err

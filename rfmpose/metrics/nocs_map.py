@@ -52,6 +52,8 @@ GENPOSE_DEGREES: tuple[float, ...] = tuple(float(d) for d in range(46)) + (360.0
 GENPOSE_SHIFTS: tuple[float, ...] = tuple(0.5 * i for i in range(21)) + (100.0,)
 #: 3D IoU thresholds reported as IoU25, IoU50, IoU75.
 IOU_THRESHOLDS: tuple[float, ...] = (0.25, 0.5, 0.75)
+#: The IoU curve of NOCS's plots: 0 to 1 in steps of 0.01 (IoU25/50/75 among them).
+IOU_CURVE: tuple[float, ...] = tuple(i / 100 for i in range(101))
 
 
 def iou_key(threshold: float) -> str:
@@ -435,6 +437,8 @@ class NocsMAP(Metric):
                    for c, name in enumerate(categories[: self.num_classes])}
         if "iou_ap" in res:
             for i, th in enumerate(res["iou_thresholds"].tolist()):
+                if not np.isclose(th, IOU_THRESHOLDS).any():
+                    continue  # a point of a curve (IOU_CURVE), not a named column
                 named_mean[iou_key(th)] = float(res["mean_iou_ap"][i])
                 for c, name in enumerate(categories[: self.num_classes]):
                     per_cat[name][iou_key(th)] = float(res["iou_ap"][c, i])

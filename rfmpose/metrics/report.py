@@ -155,3 +155,46 @@ def eval_tables(metrics: Mapping[str, Any], method: str) -> str:
         per = ", ".join(f"{k} {100 * v:.1f}" for k, v in size["per_category_rel_err"].items())
         parts.append(f"Mean relative size error (%): {100 * size['mean_rel_err']:.1f} ({per})")
     return "\n\n".join(parts)
+
+
+def map_curves_figure(map_section: Mapping[str, Any], title: str = "") -> bytes:
+    """PNG bytes of the mAP curves of ``metrics.json``'s ``map`` section, as the NOCS code plots
+    them: AP against the 3D IoU threshold (when sizes are predicted), against the rotation
+    threshold (any translation: the 100 cm sentinel) and against the translation threshold (any
+    rotation: the 360° sentinel), per category and their mean."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    grid = map_section["grid"]
+    degrees, shifts = np.asarray(grid["degrees"]), np.asarray(grid["shifts_cm"])
+    d_curve, s_curve = degrees < 360, shifts < 100
+    panels = (["iou"] if "iou_ap" in grid else []) + ["rotation", "translation"]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6))
+    present = [c for c in CATEGORIES if map_section.get("num_gt", {}).get(c, 0) > 0]
+    for ax, panel in zip(np.atleast_1d(axes), panels):
+        curves = [(c, grid["iou_ap" if panel == "iou" else "pose_ap"][c]) for c in present]
+        curves.append(("mean", grid["mean_iou_ap" if panel == "iou" else "mean_pose_ap"]))
+        for name, ap in curves:
+            ap = np.asarray(ap, float)
+            if panel == "iou":
+                x, y, label = 100 * np.asarray(grid["iou_thresholds"]), ap, "3D IoU (%)"
+            elif panel == "rotation":
+                x, y, label = degrees[d_curve], ap[d_curve, -1], "rotation error (°)"
+            else:
+                x, y, label = shifts[s_curve], ap[-1, s_curve], "translation error (cm)"
+            style = {"color": "black", "lw": 2.2} if name == "mean" else {"lw": 1.2}
+            ax.plot(x, 100 * y, label=name, **style)
+        ax.set(xlabel=label, ylabel="AP (%)", ylim=(0, 101), xlim=(x.min(), x.max()))
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].legend(fontsize=7, loc="lower left" if "iou" in panels else "lower right")
+    fig.suptitle(f"{title} (IoU: {map_section.get('iou_form', 'catre')})" if title else "", fontsize=9)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    plt.close(fig)
+    return buffer.getvalue()

@@ -7,6 +7,8 @@ Writes into ``cfg.run_dir`` (atomically: temp file, then ``os.replace``):
   category, with the whole AP grid; the resolved config;
 - ``predictions.jsonl``: one line per instance with frame and instance ids, category, score,
   predicted and ground-truth R and t, handle visibility, sizes if any and the two errors;
+- ``map_curves.png`` (with ``eval.map=true``): the mAP against the 3D IoU, rotation and
+  translation thresholds, per category and their mean, as the NOCS code plots them;
 - ``confidence.png``, and a ``confidence`` section in ``metrics.json`` (ECE, AUROC, Brier score,
   reliability bins, accuracy-coverage curve), when the model is calibrated (``rfmpose calibrate``);
   each prediction then has its ``confidence``;
@@ -48,9 +50,9 @@ from rfmpose.fileio import json_safe, write_files
 from rfmpose.inference.confidence import calibration_metrics, reliability_figure, success_of
 from rfmpose.metrics.errors import pose_errors, relative_size_error
 from rfmpose.geometry.boxes import IOU_FORMS
-from rfmpose.metrics.nocs_map import NocsMAP
+from rfmpose.metrics.nocs_map import IOU_CURVE, NocsMAP
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
-from rfmpose.metrics.report import eval_tables
+from rfmpose.metrics.report import eval_tables, map_curves_figure
 
 DEFAULTS: dict[str, Any] = {
     "split": "test",
@@ -68,6 +70,7 @@ SIZE_SOURCES = ("model", "train_mean")
 METRICS_FILE = "metrics.json"
 PREDICTIONS_FILE = "predictions.jsonl"
 CONFIDENCE_FIGURE = "confidence.png"
+MAP_FIGURE = "map_curves.png"
 
 
 @dataclass
@@ -239,23 +242,18 @@ def _map_metrics(cols: Mapping[str, list[Any]], sized: bool, iou_form: str = "ca
     if sized:
         preds["size"] = torch.cat(cols["size_pred"])
         target["size"] = torch.cat(cols["size_gt"])
-    nocs = NocsMAP(iou_form=iou_form)
+    nocs = NocsMAP(iou_form=iou_form, iou_thresholds=IOU_CURVE)
     nocs.update(preds, target)
     res = nocs.compute()
     summary = nocs.summary(res)
-    return {
-        **summary,
-        "num_gt": {name: int(res["num_gt"][c]) for c, name in enumerate(CATEGORIES)},
-        "iou_matching": sized,
-        "iou_form": iou_form,
-        "grid": {
-            "degrees": res["degrees"].tolist(),
-            "shifts_cm": res["shifts"].tolist(),
+    grid = {"degrees": res["degrees"].tolist(), "shifts_cm": res["shifts"].tolist(),
             "mean_pose_ap": res["mean_pose_ap"].tolist(),
-            "pose_ap": {name: res["pose_ap"][c].tolist()
-                        for c, name in enumerate(CATEGORIES)},
-        },
-    }
+            "pose_ap": {name: res["pose_ap"][c].tolist() for c, name in enumerate(CATEGORIES)}}
+    if "iou_ap" in res:
+        grid.update(iou_thresholds=res["iou_thresholds"].tolist(), mean_iou_ap=res["mean_iou_ap"].tolist(),
+                    iou_ap={name: res["iou_ap"][c].tolist() for c, name in enumerate(CATEGORIES)})
+    return {**summary, "num_gt": {name: int(res["num_gt"][c]) for c, name in enumerate(CATEGORIES)},
+            "iou_matching": sized, "iou_form": iou_form, "grid": grid}
 
 
 def size_errors(pred: torch.Tensor, gt: torch.Tensor, category: torch.Tensor) -> dict[str, Any]:
@@ -441,6 +439,8 @@ def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candid
                run_dir / "config.yaml": config_text(cfg)}
     if candidates is not None:
         outputs[run_dir / CANDIDATES_FILE] = candidates.to_bytes()
+    if "map" in metrics:
+        outputs[run_dir / MAP_FIGURE] = map_curves_figure(metrics["map"], str(metrics.get("method", "")))
     if "confidence" in metrics:
         outputs[run_dir / CONFIDENCE_FIGURE] = reliability_figure(metrics["confidence"], str(metrics.get("method", "")))
     if (run_dir / METRICS_FILE).exists():

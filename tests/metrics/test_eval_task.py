@@ -203,6 +203,12 @@ def test_hand_computed_iou_through_the_eval_path(tmp_path, fake_datamodule, caps
     assert "IoU25" in printed and "Mean relative size error (%): 50.0" in printed
     recs = [json.loads(x) for x in (tmp_path / "predictions.jsonl").read_text().splitlines()]
     assert all(r["size_pred"][1] == pytest.approx(2.5 * r["size_gt"][1]) for r in recs)
+    # The IoU curve of map_curves.png: AP 1 up to the true IoU (1/2.5 = 0.4), 0 above it.
+    grid = m["map"]["grid"]
+    curve = dict(zip(grid["iou_thresholds"], grid["mean_iou_ap"]))
+    assert len(curve) == 101 and curve[0.39] == pytest.approx(1.0) and curve[0.41] == pytest.approx(0.0)
+    assert [k for k in m["map"]["mean"] if k.startswith("IoU")] == ["IoU25", "IoU50", "IoU75"]
+    assert (tmp_path / "map_curves.png").read_bytes()[:4] == b"\x89PNG"
 
 
 class FakeWithTrainSizes(FakeDataModule):
@@ -266,7 +272,7 @@ def test_a_failed_write_leaves_the_earlier_run_folder_as_it_was(tiny_world, tmp_
     args = ["eval", "ckpt=baseline:centroid", "data=synth_tiny", f"run_dir={run_dir}"]
     assert main(args) == 0
     before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
-    assert set(before) == {"config.yaml", "metrics.json", "predictions.jsonl"}
+    assert set(before) == {"config.yaml", "map_curves.png", "metrics.json", "predictions.jsonl"}
     real_fsync, calls = os.fsync, []
 
     def full_disk(fd):
