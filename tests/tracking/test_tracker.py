@@ -152,3 +152,16 @@ def test_confidence_and_the_re_initialisation_it_triggers(fm, seq_dir):
         fm.confidence = None
     with pytest.raises(InputError, match="init='detect'"):
         _tracker(fm, init="gt_noise")
+
+
+def test_the_summary_rates_the_confidences_of_the_scored_lines():
+    from rfmpose.tracking import format_summary, summarize
+
+    lines = [{"scored": True, "category": "mug", "rot_err": err, "trans_err": 1.0, "confidence": conf}
+             for err, conf in [(1.0, 0.9), (2.0, 0.8), (30.0, 0.1), (40.0, 0.2)]]
+    summary = summarize(lines, {"frames": 4, "network_frames": 4, "network_s": 1.0, "data_s": 1.0, "wall_s": 2.0})
+    assert summary["confidence"]["auroc"] == 1.0 and summary["confidence"]["count"] == 4
+    assert summary["confidence"]["ece"] == pytest.approx((0.1 + 0.2 + 0.1 + 0.2) / 4)
+    assert "confidence  ECE 0.150  AUROC 1.000" in format_summary(summary)
+    del lines[0]["confidence"]
+    assert "confidence" not in summarize(lines, {"frames": 4})
