@@ -86,7 +86,7 @@ def test_a_depth_png_holding_metres_is_refused(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(("override", "message"), [
-    ("+eval.maxbatches=2", "+eval.maxbatches=2: eval has no key 'maxbatches'; its keys: device, map, max_batches"),
+    ("+eval.maxbatches=2", "+eval.maxbatches=2: eval has no key 'maxbatches'; its keys: device, iou, map, max_batches"),
     ("+sampling.stepz=2", "+sampling.stepz=2: sampling has no key 'stepz'; its keys: keep_ratio"),
     ("++track.initt=detect", "++track.initt=detect: track has no key 'initt'"),
     ("+data.world.familys=train", "+data.world.familys=train: data.world has no key 'familys'"),
