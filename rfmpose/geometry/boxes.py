@@ -86,17 +86,17 @@ def nocs_form_iou(corners_a: Tensor, corners_b: Tensor) -> Tensor:
     return torch.nan_to_num(iou, nan=0.0, posinf=0.0, neginf=0.0)
 
 
-def iou_3d(
-    rot_pred: Tensor,
-    trans_pred: Tensor,
-    size_pred: Tensor,
-    rot_gt: Tensor,
-    trans_gt: Tensor,
-    size_gt: Tensor,
-    symmetric: Tensor | bool = False,
-    symmetry_steps: int = 20,
-    form: str = "catre",
-) -> Tensor:
+def _posed_iou(rot: Tensor, trans: Tensor, size: Tensor, gt_corners: Tensor, form: str) -> Tensor:
+    """The IoU of boxes at poses ``(rot, trans)`` with boxes of corners ``gt_corners (..., 8, 3)``."""
+    corners = transformed_corners(rot, trans, size)
+    if form == "nocs":
+        return nocs_form_iou(corners, gt_corners)
+    return aabb_iou(corners.amin(dim=-2), corners.amax(dim=-2), gt_corners.amin(dim=-2), gt_corners.amax(dim=-2))
+
+
+def iou_3d(rot_pred: Tensor, trans_pred: Tensor, size_pred: Tensor, rot_gt: Tensor, trans_gt: Tensor,
+           size_gt: Tensor, symmetric: Tensor | bool = False, symmetry_steps: int = 20,
+           form: str = "catre") -> Tensor:
     """3D IoU of predicted and ground-truth boxes (by default CATRE's corrected NOCS IoU).
 
     Args:
@@ -133,14 +133,7 @@ def iou_3d(
     if form not in IOU_FORMS:
         raise ValueError(f"iou_3d: form={form!r}; expected one of {', '.join(IOU_FORMS)}")
     gt_corners = transformed_corners(rot_gt, trans_gt, size_gt)
-
-    def pair_iou(rot: Tensor, trans: Tensor, size: Tensor, gt: Tensor) -> Tensor:
-        corners = transformed_corners(rot, trans, size)
-        if form == "nocs":
-            return nocs_form_iou(corners, gt)
-        return aabb_iou(corners.amin(dim=-2), corners.amax(dim=-2), gt.amin(dim=-2), gt.amax(dim=-2))
-
-    plain = pair_iou(rot_pred, trans_pred, size_pred, gt_corners)
+    plain = _posed_iou(rot_pred, trans_pred, size_pred, gt_corners, form)
     if isinstance(symmetric, bool) and not symmetric:
         return plain
     angles = torch.arange(symmetry_steps, dtype=rot_pred.dtype, device=rot_pred.device) * (
@@ -149,7 +142,8 @@ def iou_3d(
     ry = rotation_about_y(angles)  # (symmetry_steps, 3, 3)
     # Rotate about the object's own y axis: R · Ry(k·Δ), as NOCS does with RT_1 @ Ry.
     rots = rot_pred[..., None, :, :] @ ry
-    best = pair_iou(rots, trans_pred[..., None, :], size_pred[..., None, :], gt_corners[..., None, :, :]).amax(dim=-1)
+    best = _posed_iou(rots, trans_pred[..., None, :], size_pred[..., None, :], gt_corners[..., None, :, :],
+                      form).amax(dim=-1)
     if isinstance(symmetric, bool):
         return best
     sym = torch.as_tensor(symmetric, device=plain.device).bool()

@@ -84,7 +84,7 @@ def test_track_without_ckpt_runs_the_bundled_model(seq_dir, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("override, named", [("track.init=noisy", "noisy"), ("track.start_time=1.0", "start_time"),
-                                             ("track.num_candidates=2.5", "track.num_candidates=2.5; expected an integer"),
+                                             ("track.num_candidates=2.5", "track.num_candidates=2.5: track.num_candidates is an integer"),
                                              ("track.steps=0", "track.steps=0; expected an integer >= 1"),
                                              ("track.min_points=many", "track.min_points is an integer")])
 def test_bad_track_settings_are_one_line_errors(override, named, seq_dir, fm_ckpt, tmp_path, capsys):
