@@ -241,7 +241,8 @@ def api_section(model: Any, runners: dict[str, Any], api: Any, batch: int, reps:
     cloud = (rng.normal(size=(2000, 3)) * 0.05 + [0, 0, 0.8]).astype(np.float32)
     estimators = {}
     for label, nets in runners.items():
-        est = type(api)(model, device=device, num_points=api.num_points, stage=api.stage, source=api.source)
+        est = type(api)(model, api.settings, device=device, seed=api.seed,
+                        info={"stage": api.stage, "path": api.source, "num_points": api.num_points})
         est.networks = nets
         estimators[label] = est
     single = interleaved({k: (lambda e=e: e.estimate(cloud, "mug")) for k, e in estimators.items()}, reps, device)

@@ -28,3 +28,10 @@ def test_predict_without_ckpt_writes_sizes(tmp_path):
                  "sampling.num_candidates=8", "sampling.steps=5"]) == 0
     (entry,) = json.loads(dst.read_text())
     assert entry["category"] == "mug" and len(entry["size"]) == 3 and min(entry["size"]) > 0
+
+
+def test_the_bundled_model_gives_every_estimate_a_confidence():
+    est = PoseEstimator.from_checkpoint(settings={"num_candidates": 8, "steps": 5}, seed=0)
+    out = est.estimate(cloud(700, seed=1), "can")
+    assert 0.0 <= out["confidence"] <= 1.0
+    assert est.model.confidence.fitted_on["objects"] >= 1000  # fitted on the calibration world

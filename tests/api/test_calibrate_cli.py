@@ -33,15 +33,15 @@ def calibrated(calibration_world, tmp_path_factory):
     return run
 
 
-def test_calibrate_writes_a_checkpoint_that_carries_its_calibration(calibrated):
+def test_calibrate_writes_a_checkpoint_that_carries_its_calibration(calibrated, fm_ckpt):
     report = json.loads((calibrated / "calibration.json").read_text())
     assert report["calibrator"]["fitted_on"]["objects"] >= 20
     assert 0 <= report["in_sample"]["ece"] <= 1 and (calibrated / "confidence.png").read_bytes()[:4] == b"\x89PNG"
     est = PoseEstimator.from_checkpoint(calibrated / "calibrated.ckpt", {"num_candidates": 8, "steps": 5})
     out = est.estimate(cloud(600, seed=3), "bowl")
     assert 0.0 <= out["confidence"] <= 1.0
-    assert "confidence" not in PoseEstimator.from_checkpoint(settings={"num_candidates": 8, "steps": 5}).estimate(
-        cloud(600, seed=3), "bowl")
+    uncalibrated = PoseEstimator.from_checkpoint(fm_ckpt, {"num_candidates": 8, "steps": 5})
+    assert "confidence" not in uncalibrated.estimate(cloud(600, seed=3), "bowl")
 
 
 def test_eval_of_a_calibrated_model_rates_its_confidence(calibrated, tiny_world, tmp_path, capsys):
