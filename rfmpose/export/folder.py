@@ -169,6 +169,10 @@ def write_folder(folder: Path, files: dict[str, bytes], settings: dict[str, Any]
 
     Everything is written into a hidden sibling first and renamed into place, so an interrupted
     export leaves the old folder (or none), never half of one.
+
+    Raises:
+        UserError: An output that is not an export folder, or a write that failed (a full disk),
+            with the earlier export left as it was.
     """
     from rfmpose.fileio import remove_stale_staging, staging_folder
 
@@ -191,6 +195,9 @@ def write_folder(folder: Path, files: dict[str, bytes], settings: dict[str, Any]
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(staging, folder)
+    except OSError as exc:  # a full disk, a folder made read-only meanwhile: nothing was replaced
+        raise UserError(f"--output {folder}: cannot write the export ({exc.strerror or exc}); "
+                        f"{'the earlier export was left as it was' if folder.exists() else 'nothing was written'}") from None
     finally:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)

@@ -108,6 +108,30 @@ def test_a_failing_check_writes_nothing(tmp_path, fm_ckpt, monkeypatch, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["deploy"]
 
 
+def test_an_export_onto_a_full_disk_is_a_one_line_error_and_keeps_the_earlier_export(tmp_path, fm_ckpt, monkeypatch,
+                                                                                       capsys):
+    import errno
+    from pathlib import Path
+
+    out = tmp_path / "deploy"
+    assert main(["export", str(fm_ckpt), "--output", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real_write = Path.write_bytes
+
+    def full_disk(self, data):
+        if len(list(self.parent.iterdir())) >= 1:  # the second file: part of the export is staged
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full_disk)
+    capsys.readouterr()
+    assert main(["export", str(fm_ckpt), "--output", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "No space left on device" in err and "left as it was" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["deploy"]  # no staging folder left behind
+
+
 @pytest.mark.parametrize("case, message", [
     ("missing", "does not exist"),
     ("file_output", "is a file; expected a folder"),
