@@ -76,8 +76,8 @@ def run(cfg: Any) -> int:
     """``rfmpose calibrate``: fit the confidence of ``cfg.ckpt`` on ``cfg.data``'s split; returns 0.
 
     Raises:
-        UserError: As :func:`check`, an empty split, a split of only successes or only failures,
-            or outputs that cannot be written (nothing is then changed).
+        UserError: An empty split, a split of only successes or only failures, or outputs that
+            cannot be written (nothing is then changed); the CLI runs :func:`check` first.
     """
     import torch
 
@@ -90,8 +90,7 @@ def run(cfg: Any) -> int:
     from rfmpose.inference.settings import from_config
     from rfmpose.tasks.eval import _dataloader
 
-    check(cfg)
-    ckpt = str(cfg.get("ckpt") or "bundled")
+    ckpt = str(cfg.get("ckpt") or "bundled")  # checked before the run folder was made (check)
     opts = cfg.calibrate
     estimator = load_estimator(ckpt, device=str(opts.device), cfg=cfg)
     loader = _dataloader(cfg, str(opts.split))
