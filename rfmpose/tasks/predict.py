@@ -309,13 +309,14 @@ def bop_obj_ids(value: Any) -> dict[str, int]:
 
 def bop_csv(poses: list[dict[str, Any]], scene: int, image: int, obj_ids: dict[str, int], seconds: float) -> str:
     """The BOP19 results CSV of one image's estimates: ``R`` as 9 numbers (row-major, model →
-    camera), ``t`` in millimetres, ``time`` the seconds the image took. The score is 1 for
-    every estimate: rfmpose has no per-estimate confidence yet."""
+    camera), ``t`` in millimetres, ``time`` the seconds the image took. The score is the
+    estimate's confidence (a calibrated model), else 1."""
     lines = [BOP_COLUMNS]
     for p in poses:
         R = " ".join(f"{v:.6f}" for v in np.asarray(p["R"], np.float64).reshape(-1))
         t = " ".join(f"{1000.0 * v:.3f}" for v in np.asarray(p["t"], np.float64).reshape(-1))
-        lines.append(f"{int(scene)},{int(image)},{obj_ids[p['category']]},1,{R},{t},{seconds:.4f}")
+        score = f"{float(p['confidence']):.4f}" if "confidence" in p else "1"
+        lines.append(f"{int(scene)},{int(image)},{obj_ids[p['category']]},{score},{R},{t},{seconds:.4f}")
     return "\n".join(lines) + "\n"
 
 

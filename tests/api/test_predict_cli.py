@@ -393,6 +393,17 @@ def test_bop_csv_has_the_bop19_columns_rotations_and_millimetres(tmp_path, fm_ck
         assert np.allclose(np.array(t.split(), float), 1000 * np.asarray(rec["t"]), atol=1e-2)  # mm
 
 
+def test_the_bop_score_is_the_confidence_of_a_calibrated_model(tmp_path):
+    clouds = np.stack([cloud(300, (0, 0, 0.7), seed=0), cloud(300, (0.4, 0.1, 1.2), seed=1)])
+    np.savez(tmp_path / "objs.npz", points=clouds, category=np.array(["mug", "bowl"]))
+    as_json, as_bop = tmp_path / "poses.json", tmp_path / "poses.csv"
+    fast = ("sampling.num_candidates=8", "sampling.steps=5")
+    assert predict("--input", tmp_path / "objs.npz", "--output", as_json, *fast) == 0  # the bundled model
+    assert predict("--input", tmp_path / "objs.npz", "--output", as_bop, "--format", "bop", *fast) == 0
+    scores = [float(line.split(",")[3]) for line in as_bop.read_text().splitlines()[1:]]
+    assert scores == pytest.approx([rec["confidence"] for rec in read(as_json)], abs=1e-4)
+
+
 @pytest.mark.parametrize(("args", "message"), [
     (["--output", "p.json", "--format", "bop"], "expected a path ending in .csv"),
     (["--output", "p.csv"], "or --format bop for a .csv"),
