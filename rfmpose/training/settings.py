@@ -104,6 +104,10 @@ class PPOSettings:
 
     Attributes:
         sigma: Standard deviation σ of the Gaussian actions (paper: 0.2).
+        sigma_start: σ of the actions at flow time 0, falling linearly to ``sigma`` at time 1
+            (None: ``sigma`` at every step). One action of σ = 0.2 moves a final pose by about
+            0.2°, so exploration never reaches another basin; a σ of 10 early moves it by about
+            10° while the late, precise steps keep a small σ (ours).
         rollout_steps: Integration steps H of the rollouts (paper: the inference H; None: the
             validation settings' H, ``sampling.steps``).
         exploration: Registered exploration strategy (kind ``exploration``): ``one_step``
@@ -136,6 +140,7 @@ class PPOSettings:
     """
 
     sigma: float = 0.2
+    sigma_start: Optional[float] = None
     rollout_steps: Optional[int] = None
     exploration: str = "one_step"
     rollouts_per_object: int = 8
@@ -165,6 +170,8 @@ class PPOSettings:
     def __post_init__(self) -> None:
         if not self.sigma > 0:
             raise ValueError(f"ppo.sigma must be > 0, got {self.sigma}")
+        if self.sigma_start is not None and not self.sigma_start > 0:
+            raise ValueError(f"ppo.sigma_start must be > 0 or null, got {self.sigma_start}")
         _choice("ppo.value_target", self.value_target, ("return", "advantage"))
         _choice("ppo.actor_optimizer", self.actor_optimizer, ("adam", "sgd"))
         if self.rollout_steps is not None:

@@ -19,6 +19,7 @@ from rfmpose.training.ppo import exploration as exploration_mod
 from rfmpose.training.ppo.exploration import Rollout
 from rfmpose.training.ppo.module import minibatches
 from rfmpose.training.ppo.objectives import (
+    action_sigma,
     explained_variance,
     gae,
     gaussian_log_prob,
@@ -646,8 +647,26 @@ def test_every_step_exploration_returns_every_transition_with_gae(monkeypatch):
     assert torch.allclose(roll.critic["t"].view(b, k, h), torch.arange(h).float().div(h).expand(b, k, h))
 
 
+def test_sigma_start_draws_wider_actions_early_and_the_actor_recomputes_their_log_probs():
+    model, batch = _tiny_policy(1, critic_points=0), _batch(["camera", "laptop"])
+    s = PPOSettings(exploration="every_step", rollouts_per_object=64, rollout_steps=4, sigma=0.1, sigma_start=2.0)
+    assert action_sigma(s, 0.0) == pytest.approx(2.0) and action_sigma(s, 0.75) == pytest.approx(0.575)
+    assert action_sigma(PPOSettings(sigma=0.3), 0.5) == 0.3
+    roll = build("exploration", "every_step").rollout(model, batch, s, generator=torch.Generator().manual_seed(0))
+    cond = model.velocity.condition(model.encoder(batch["points"]))
+    with torch.no_grad():
+        mu = model.velocity.velocity(roll.actor["x"], roll.actor["t"], cond[roll.actor["obj"]])
+    dev = (roll.actor["a"] - mu).std(-1)
+    for t, sigma in ((0.0, 2.0), (0.75, 0.575)):
+        assert float(dev[roll.actor["t"] == t].mean()) == pytest.approx(sigma, rel=0.1)
+    sig = action_sigma(s, roll.actor["t"])
+    assert torch.allclose(roll.actor["logp"], gaussian_log_prob(roll.actor["a"], mu, sig), atol=1e-5)
+    assert not torch.allclose(roll.actor["logp"], gaussian_log_prob(roll.actor["a"], mu, s.sigma), atol=1e-2)
+
+
 @pytest.mark.parametrize("key, value, message", [
     ("sigma", 0.0, "ppo.sigma must be > 0"),
+    ("sigma_start", 0.0, "ppo.sigma_start must be > 0 or null"),
     ("value_target", "paper", "ppo.value_target must be one of return, advantage"),
     ("actor_optimizer", "lbfgs", "ppo.actor_optimizer must be one of adam, sgd"),
     ("rollout_steps", 0, "ppo.rollout_steps must be >= 1"),

@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from rfmpose.registry import register
-from rfmpose.training.ppo.objectives import gae, gaussian_log_prob, group_advantages, vector_pose_errors, step_rewards, symmetric_for
+from rfmpose.training.ppo.objectives import action_sigma, gae, gaussian_log_prob, group_advantages, vector_pose_errors, step_rewards, symmetric_for
 
 
 @dataclass
@@ -75,7 +75,7 @@ def simulate(model: Any, batch: Mapping[str, Any], x: Tensor, settings: Any, noi
         model: The :class:`~rfmpose.models.pose_model.PoseModel` (with a critic).
         batch: The objects and their ground truth.
         x: Start states.
-        settings: PPO settings (``sigma``, ``rollout_steps``, the reward's τ and b).
+        settings: PPO settings (``sigma`` and ``sigma_start``, ``rollout_steps``, the reward's τ and b).
         noisy_step: ``(B, K)`` the one step at which each trajectory draws its action (its other
             actions are the policy mean); None: every action is drawn.
         every_value: Evaluate the critic at every state (else only at ``s_{H−1}``).
@@ -96,11 +96,12 @@ def simulate(model: Any, batch: Mapping[str, Any], x: Tensor, settings: Any, noi
         noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)
         if noisy_step is not None:
             noise = noise * (noisy_step == step)[..., None].to(noise.dtype)
-        a = mu + s.sigma * noise
+        sigma = action_sigma(s, t_h)
+        a = mu + sigma * noise
         steps["x"].append(x)
         steps["t"].append(torch.full(x.shape[:2], t_h, dtype=x.dtype, device=x.device))
         steps["a"].append(a)
-        steps["logp"].append(gaussian_log_prob(a, mu, s.sigma))
+        steps["logp"].append(gaussian_log_prob(a, mu, sigma))
         if every_value or step == h - 1:
             steps["values"].append(model.critic_values(x, t_h, ctx))
         x = x + a / h

@@ -36,7 +36,7 @@ from rfmpose.models.pose_model import PoseModel
 from rfmpose.registry import register
 from rfmpose.training import distributed
 from rfmpose.training.ppo.exploration import Rollout
-from rfmpose.training.ppo.objectives import explained_variance, gaussian_log_prob
+from rfmpose.training.ppo.objectives import action_sigma, explained_variance, gaussian_log_prob
 from rfmpose.training.recipe import Recipe
 from rfmpose.training.settings import PPOSettings, as_dict, settings
 
@@ -174,7 +174,7 @@ class PPOModule(Recipe):
         s, obj = self.settings, data["obj"][idx]
         feat = self.net.encoder(points)[obj] if s.train_encoder else feature[obj]
         mu = self.net.velocity.velocity(data["x"][idx], data["t"][idx], self.net.velocity.condition(feat))
-        log_ratio = gaussian_log_prob(data["a"][idx], mu, s.sigma) - data["logp"][idx]
+        log_ratio = gaussian_log_prob(data["a"][idx], mu, action_sigma(s, data["t"][idx])) - data["logp"][idx]
         ratio = log_ratio.exp()
         adv = data["adv"][idx]
         adv = (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv * 0

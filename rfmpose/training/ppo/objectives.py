@@ -15,11 +15,22 @@ from rfmpose.metrics.errors import symmetric_mask
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
-def gaussian_log_prob(action: Tensor, mean: Tensor, sigma: float) -> Tensor:
+def gaussian_log_prob(action: Tensor, mean: Tensor, sigma: float | Tensor) -> Tensor:
     """Mean over the last dimension of the log-density of ``N(mean, σ² I)``, in float32 (a sum
-    over dimensions would turn small mean shifts into ratios far outside the clip range)."""
+    over dimensions would turn small mean shifts into ratios far outside the clip range).
+    ``sigma`` is a number or a tensor of one σ per action (``action``'s shape without its last
+    dimension)."""
+    sigma = torch.as_tensor(sigma, dtype=torch.float32, device=action.device)[..., None]
     z = (action.float() - mean.float()) / sigma
-    return (-0.5 * z.square() - math.log(sigma) - _LOG_SQRT_2PI).mean(-1)
+    return (-0.5 * z.square() - torch.log(sigma) - _LOG_SQRT_2PI).mean(-1)
+
+
+def action_sigma(settings: Any, t: float | Tensor) -> float | Tensor:
+    """σ of the actions drawn at flow time ``t``: ``ppo.sigma``, or with ``ppo.sigma_start`` set,
+    ``sigma_start`` at ``t = 0`` falling linearly to ``sigma`` at ``t = 1``."""
+    if settings.sigma_start is None:
+        return settings.sigma
+    return settings.sigma + (settings.sigma_start - settings.sigma) * (1.0 - t)
 
 
 def step_rewards(rot_err_deg: Tensor, trans_err_cm: Tensor, tau_rot_deg: float, tau_trans_cm: float,
