@@ -78,6 +78,7 @@ eval:
   size: model        # model | train_mean (each category's mean training size: the size baseline)
   save_candidates: false  # also write candidates.npz: the K candidates of each instance (rfmpose view)
   iou: catre         # catre | nocs: the 3D IoU of the mAP (catre: the corrected form; nocs: the NOCS/SPD/GenPose code's)
+  nocs_results: false  # also write nocs_results/results_<scene>_<frame>.pkl, NOCS-format result files (needs sizes)
 
 # rfmpose calibrate: fit a checkpoint's per-estimate confidence (docs/evaluation.md, "Confidence").
 calibrate:

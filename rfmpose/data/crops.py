@@ -28,12 +28,24 @@ from rfmpose.data.readers import load_mug_meta, read_depth, read_label, read_mas
 from rfmpose.errors import UserError
 
 #: Bump when the cache layout or crop semantics change.
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 MIN_POINTS = 50
 MUG_CLASS_ID = CATEGORIES.index("mug") + 1
 
 #: Per-crop fields of a :class:`CropSet` besides ``frame_id`` and ``model``.
 FIELD_KEYS = ("R", "t", "size", "scale", "category", "handle_visible", "instance_id", "score")
+#: Optional crop fields: the 2D boxes ``(y1, x1, y2, x2)`` of the mask the crop was cut from and
+#: of its ground-truth instance's mask (what NOCS-format result files hold).
+BOX_KEYS = ("bbox", "gt_bbox")
+
+
+def mask_box(mask: np.ndarray) -> np.ndarray:
+    """The box ``(y1, x1, y2, x2)`` of a boolean mask's pixels, ``y2`` and ``x2`` one past the
+    last row and column (Mask R-CNN's and NOCS's boxes); zeros for an empty mask."""
+    rows, cols = np.flatnonzero(np.any(mask, 1)), np.flatnonzero(np.any(mask, 0))
+    if not len(rows):
+        return np.zeros(4, np.int32)
+    return np.array([rows[0], cols[0], rows[-1] + 1, cols[-1] + 1], np.int32)
 
 
 # -- crops of one frame ------------------------------------------------------------------------
@@ -77,22 +89,26 @@ def _instance_pose(label: dict, j: int, mug_meta: dict | None) -> tuple[np.ndarr
 
 
 def _crop(frame: _Frame, points: np.ndarray, j: int | None, class_id: int, score: float,
-          inst_id: int) -> dict[str, Any]:
-    """The crop of labelled instance ``j``, or (``j`` None) an unmatched detection of ``class_id``."""
+          inst_id: int, sel: np.ndarray) -> dict[str, Any]:
+    """The crop of labelled instance ``j``, or (``j`` None) an unmatched detection of ``class_id``,
+    cut out by the mask ``sel``."""
+    bbox = mask_box(sel)
     if j is None:
         R, t, s, nocs = np.eye(3), np.zeros(3), 0.0, np.zeros(3)
-        cls, handle, model = class_id, True, ""
+        cls, handle, model, gt_bbox = class_id, True, "", np.zeros(4, np.int32)
     else:
         label = frame.label
         R, t, s, nocs = _instance_pose(label, j, frame.mug_meta)
         cls = int(label["class_ids"][j])
         handle = bool(label["handle_visibility"][j]) if cls == MUG_CLASS_ID else True
         model = str(label["model_list"][j])
+        gt_bbox = mask_box(frame.mask == int(label["instance_ids"][j]))
     return {
         "points": points, "R": R.astype(np.float32), "t": t.astype(np.float32),
         "size": (nocs * s).astype(np.float32), "scale": np.float32(s),
         "category": np.int64(cls - 1), "handle_visible": bool(handle), "frame_id": frame.fid,
         "instance_id": np.int64(inst_id), "score": np.float32(score), "model": model,
+        "bbox": bbox, "gt_bbox": gt_bbox,
     }
 
 
@@ -107,7 +123,7 @@ def _label_crops(frame: _Frame, min_points: int, min_pixels: int) -> tuple[list[
         if len(pts) < min_points:
             skipped += 1
             continue
-        crops.append(_crop(frame, pts, j, 0, 1.0, int(inst)))
+        crops.append(_crop(frame, pts, j, 0, 1.0, int(inst), sel))
     return crops, skipped
 
 
@@ -129,7 +145,7 @@ def _detection_crops(frame: _Frame, prefix: Path, detections: Path,
             continue
         best = match_instance(frame.label, frame.mask, m, det_cls)
         inst_id = int(frame.label["instance_ids"][best]) if best is not None else -1
-        crops.append(_crop(frame, pts, best, det_cls, float(scores[d]), inst_id))
+        crops.append(_crop(frame, pts, best, det_cls, float(scores[d]), inst_id, m))
     return crops, skipped
 
 
@@ -320,7 +336,7 @@ def _crop_frames(frames: list[Path], name: str, kind: str, min_points: int, cach
                  detections: str | Path | None, mug_meta: dict | None, rng: np.random.Generator,
                  progress: bool) -> tuple[list[np.ndarray], dict[str, list], int]:
     """Every frame's crops: clouds sub-sampled to ``cache_points``, per-field lists, skipped count."""
-    clouds, fields, skipped = [], {k: [] for k in (*FIELD_KEYS, "frame_id", "model")}, 0
+    clouds, fields, skipped = [], {k: [] for k in (*FIELD_KEYS, *BOX_KEYS, "frame_id", "model")}, 0
     from rfmpose.progress import progress_bar
 
     for prefix in progress_bar(frames, f"cropping {name}", "frame", enabled=progress):
@@ -353,6 +369,8 @@ def _stack_crops(clouds: list[np.ndarray], fields: dict[str, list], skipped: int
     if not clouds:
         for k, shape in (("R", (0, 3, 3)), ("t", (0, 3)), ("size", (0, 3))):
             cs.fields[k] = np.zeros(shape, np.float32)
+        for k in BOX_KEYS:
+            cs.fields[k] = np.zeros((0, 4), np.int32)
     return cs
 
 

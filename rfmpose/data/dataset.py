@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from rfmpose.data.crops import FIELD_KEYS, CropSet
+from rfmpose.data.crops import BOX_KEYS, FIELD_KEYS, CropSet
 
 
 def sample_points(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -31,6 +31,7 @@ def to_sample(crop: dict[str, Any], points: np.ndarray) -> dict[str, Any]:
         "frame_id": str(crop["frame_id"]),
         "instance_id": torch.tensor(int(crop["instance_id"]), dtype=torch.int64),
         "score": torch.tensor(float(crop["score"]), dtype=torch.float32),
+        **{k: torch.as_tensor(np.asarray(crop[k], np.int64)) for k in BOX_KEYS if k in crop},
     }
 
 
@@ -91,11 +92,11 @@ class ObjectDataset:
         else:
             rng = np.random.default_rng([self.seed, i])
         f = self.crops.fields
-        crop = {k: f[k][i] for k in (*FIELD_KEYS, "frame_id")}
+        crop = {k: f[k][i] for k in (*FIELD_KEYS, *BOX_KEYS, "frame_id") if k in f}
         cloud = self.crops.cloud(i, rng) if isinstance(self.crops, NoisyCrops) else self.crops.cloud(i)
         sample = to_sample(crop, sample_points(cloud, self.num_points, rng))
         for k in f:  # reader-specific extras (e.g. Omni6DPose symmetry labels) pass through
-            if k not in FIELD_KEYS and k not in ("frame_id", "model"):
+            if k not in FIELD_KEYS and k not in (*BOX_KEYS, "frame_id", "model"):
                 sample[k] = str(f[k][i])
         if self.augment is not None and self.train:
             sample = self.augment(sample)

@@ -26,7 +26,8 @@ import numpy as np
 from rfmpose.categories import CATEGORIES
 from rfmpose.data.camera import Intrinsics
 from rfmpose.data.crops import (
-    FIELD_KEYS, MIN_POINTS, CropSet, add_crops, cached_cropset, files_fingerprint, save_cropset, settings_hash,
+    BOX_KEYS, FIELD_KEYS, MIN_POINTS, CropSet, add_crops, cached_cropset, files_fingerprint, mask_box, save_cropset,
+    settings_hash,
 )
 from rfmpose.errors import UserError
 
@@ -150,6 +151,7 @@ def crop_omni_frame(prefix: Path, obj_meta: dict[str, Any], min_points: int = MI
             continue
         z = depth[v, u].astype(np.float64)
         pts = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], 1)
+        box = mask_box(mask == mask_id)
         info = obj_meta.get(om.get("oid", ""), {})
         if info.get("dimensions") is not None:
             size = np.asarray(om["scale"], np.float64) * np.asarray(info["dimensions"], np.float64)
@@ -163,7 +165,7 @@ def crop_omni_frame(prefix: Path, obj_meta: dict[str, Any], min_points: int = MI
             "size": size.astype(np.float32), "scale": np.float32(np.linalg.norm(size)),
             "category": np.int64(CATEGORIES.index(name)), "handle_visible": True,
             "frame_id": fid, "instance_id": np.int64(mask_id), "score": np.float32(1.0),
-            "model": str(om.get("oid", "")), "symmetry": symmetry_string(sym),
+            "model": str(om.get("oid", "")), "symmetry": symmetry_string(sym), "bbox": box, "gt_bbox": box,
         })
     return crops, counts
 
@@ -192,7 +194,7 @@ def build_omni_cropset(split_dir: str | Path, obj_meta: str | Path | list | None
             return cs
     om = load_obj_meta(obj_meta)
     rng = np.random.default_rng(seed)
-    keys = (*FIELD_KEYS, "frame_id", "model", "symmetry")
+    keys = (*FIELD_KEYS, *BOX_KEYS, "frame_id", "model", "symmetry")
     fields: dict[str, list] = {k: [] for k in keys}
     clouds, totals = [], {"few_points": 0, "invalid": 0, "other_class": 0}
     from rfmpose.progress import progress_bar

@@ -15,7 +15,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from rfmpose.data.crops import FIELD_KEYS, MIN_POINTS, crop_frame, unlabelled_crops
+from rfmpose.data.crops import BOX_KEYS, FIELD_KEYS, MIN_POINTS, crop_frame, unlabelled_crops
 from rfmpose.data.dataset import sample_points, to_sample
 from rfmpose.data.frames import KINDS, detect_kind, frame_id
 from rfmpose.data.readers import read_meta
@@ -151,7 +151,7 @@ def crop_sample(crop: dict[str, Any], num_points: int, seed: int, index: int) ->
     rng = np.random.default_rng([seed, index, int(crop["instance_id"])])
     points = sample_points(crop["points"], num_points, rng)
     if "R" in crop:
-        return to_sample({k: crop[k] for k in (*FIELD_KEYS, "frame_id")}, points)
+        return to_sample({k: crop[k] for k in (*FIELD_KEYS, *BOX_KEYS, "frame_id") if k in crop}, points)
     return unlabelled_sample(crop, points)
 
 

@@ -12,6 +12,8 @@ Writes into ``cfg.run_dir`` (atomically: temp file, then ``os.replace``):
 - ``confidence.png``, and a ``confidence`` section in ``metrics.json`` (ECE, AUROC, Brier score,
   reliability bins, accuracy-coverage curve), when the model is calibrated (``rfmpose calibrate``);
   each prediction then has its ``confidence``;
+- ``nocs_results/results_<scene>_<frame>.pkl`` (with ``eval.nocs_results=true``): one NOCS-format
+  result file per image, for the NOCS / SPD / GenPose evaluation scripts (:mod:`rfmpose.metrics.nocs_results`);
 - ``candidates.npz`` (with ``eval.save_candidates=true``): each instance's K candidates, their
   scores, what the ranker kept and the cloud, for ``rfmpose view`` (:mod:`rfmpose.viewer.candidates`).
 
@@ -29,6 +31,7 @@ Settings, read from ``cfg.eval`` with these defaults::
                          # training size (the baseline of a size head)
       save_candidates: false  # also write candidates.npz (for `rfmpose view`)
       iou: catre         # catre | nocs: the 3D IoU of the mAP (docs/evaluation.md)
+      nocs_results: false  # also write nocs_results/ (needs sizes)
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ from rfmpose.inference.confidence import calibration_metrics, reliability_figure
 from rfmpose.metrics.errors import pose_errors, relative_size_error
 from rfmpose.geometry.boxes import IOU_FORMS
 from rfmpose.metrics.nocs_map import IOU_CURVE, NocsMAP
+from rfmpose.metrics.nocs_results import NOCS_RESULTS_DIR, nocs_result_files
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
 from rfmpose.metrics.report import eval_tables, map_curves_figure
 
@@ -63,6 +67,7 @@ DEFAULTS: dict[str, Any] = {
     "size": "model",
     "iou": "catre",
     "save_candidates": False,
+    "nocs_results": False,
 }
 
 SIZE_SOURCES = ("model", "train_mean")
@@ -95,7 +100,7 @@ def _listify(x: Any, n: int) -> list[Any]:
 
 
 _COLUMNS = ("frame_id", "category", "score", "R_pred", "t_pred", "size_pred", "R_gt", "t_gt",
-            "size_gt", "handle_visible", "confidence")
+            "size_gt", "handle_visible", "confidence", "bbox", "gt_bbox")
 
 
 def _progress_bar(batches: Any, max_batches: int | None, enabled: bool) -> Any:
@@ -198,7 +203,8 @@ def _score_batch(
     col = {"frame_id": frame_ids, "category": cat, "score": score, "R_pred": r_pred,
            "t_pred": t_pred, "size_pred": size_pred, "R_gt": r_gt, "t_gt": t_gt,
            "size_gt": size_gt, "handle_visible": handle,
-           "confidence": _cpu(out["confidence"]).reshape(-1) if out.get("confidence") is not None else None}
+           "confidence": _cpu(out["confidence"]).reshape(-1) if out.get("confidence") is not None else None,
+           **{k: _cpu(batch[k], torch.long).reshape(n, 4) if k in batch else None for k in ("bbox", "gt_bbox")}}
     for key in _COLUMNS:
         cols[key].append(col[key])
     return [_record(col, i, inst_ids[i], float(rot_err[i]), float(trans_err[i]))
@@ -227,6 +233,9 @@ def _record(col: Mapping[str, Any], i: int, instance_id: int, rot_err: float,
         rec["size_pred"] = col["size_pred"][i].tolist()
     if col["size_gt"] is not None:
         rec["size_gt"] = col["size_gt"][i].tolist()
+    for key in ("bbox", "gt_bbox"):
+        if col[key] is not None:
+            rec[key] = col[key][i].tolist()
     return rec
 
 
@@ -334,6 +343,9 @@ def _settings(cfg: Any) -> dict[str, Any]:
         raise UserError(f"eval.iou={out['iou']!r}; expected one of {', '.join(IOU_FORMS)} (docs/evaluation.md, 3D IoU)")
     if out["max_batches"] is not None:
         out["max_batches"] = int_setting("eval.max_batches", out["max_batches"])
+    for key in ("map", "strict", "save_candidates", "nocs_results"):
+        if not isinstance(out[key], bool):
+            raise UserError(f"eval.{key}={out[key]!r}; expected true or false")
     return out
 
 
@@ -421,6 +433,9 @@ def run(cfg: Any) -> int:
     print(f"predictions: {preds_path}")
     if candidates is not None:
         print(f"candidates: {run_dir / 'candidates.npz'} (see them: rfmpose view {run_dir})")
+    if opts["nocs_results"]:
+        frames = len({r["frame_id"] for r in result.records})
+        print(f"NOCS result files: {run_dir / NOCS_RESULTS_DIR} ({frames} images)")
     return 0
 
 
@@ -443,6 +458,9 @@ def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candid
         outputs[run_dir / MAP_FIGURE] = map_curves_figure(metrics["map"], str(metrics.get("method", "")))
     if "confidence" in metrics:
         outputs[run_dir / CONFIDENCE_FIGURE] = reliability_figure(metrics["confidence"], str(metrics.get("method", "")))
+    nocs_dir = run_dir / NOCS_RESULTS_DIR
+    if _settings(cfg)["nocs_results"]:
+        outputs.update({nocs_dir / name: data for name, data in nocs_result_files(records).items()})
     if (run_dir / METRICS_FILE).exists():
         print(f"note: replacing the results of an earlier eval in {run_dir}", file=sys.stderr)
     try:
@@ -450,6 +468,10 @@ def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candid
     except OSError as exc:
         raise UserError(f"run_dir={run_dir}: cannot write the results ({exc.strerror or exc}); the folder "
                         "was left as it was") from None
+    if nocs_dir.is_dir():  # an earlier run's result files of frames this run has not written
+        for stale in nocs_dir.glob("results_*.pkl"):
+            if stale not in outputs:
+                stale.unlink()
 
 
 def _candidate_recorder(estimator: Any, ckpt: str) -> Any:

@@ -264,3 +264,123 @@ def test_voc_ap_equals_reference_formula(hits, extra_gt, rnd):
     expected = ref_ap(pred_match, scores, np.zeros(num_gt))
     got = voc_ap(np.array(hits)[:, None], scores, num_gt)[0]
     assert abs(got - expected) < 1e-6
+
+
+# -- eval.nocs_results: the files read back the way the NOCS evaluation reads them ----------------
+import json  # noqa: E402
+import pickle  # noqa: E402
+
+import lightning as L  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
+from torch.utils.data import DataLoader  # noqa: E402
+
+from rfmpose import registry  # noqa: E402
+from rfmpose.data.readers import read_data_pickle  # noqa: E402
+from rfmpose.tasks import eval as eval_task  # noqa: E402
+
+NOCS_KEYS = {"gt_class_ids", "gt_bboxes", "gt_RTs", "gt_scales", "gt_handle_visibility", "pred_class_ids",
+             "pred_bboxes", "pred_scores", "pred_RTs", "pred_scales"}
+
+
+def _scene_samples():
+    """Eight frames of 1–4 instances (some of one class twice) with distinct detection scores."""
+    rng = np.random.default_rng(5)
+    scores = rng.permutation(1000)[:40] / 1000.0
+    out, k = [], 0
+    for f in range(8):
+        for inst in range(1, int(rng.integers(2, 6))):
+            y1, x1 = rng.integers(0, 400, 2)
+            out.append({
+                "points": torch.tensor(rng.normal(size=(16, 3)) * 0.02 + [0, 0, 0.8], dtype=torch.float32),
+                "R": torch.tensor(random_rot(rng), dtype=torch.float32),
+                "t": torch.tensor(rng.normal(size=3) * 0.1 + [0, 0, 0.8], dtype=torch.float32),
+                "size": torch.tensor(rng.uniform(0.05, 0.25, 3), dtype=torch.float32),
+                "scale": torch.tensor(0.2), "category": torch.tensor(int(rng.integers(0, 6))),
+                "handle_visible": torch.tensor(bool(rng.random() > 0.3)), "frame_id": f"world/test/scene_{f // 4}/{f:04d}",
+                "instance_id": torch.tensor(inst), "score": torch.tensor(float(scores[k])),
+                "bbox": torch.tensor([y1, x1, y1 + 40, x1 + 60]), "gt_bbox": torch.tensor([y1, x1, y1 + 41, x1 + 59]),
+            })
+            k += 1
+    return out
+
+
+class _Scenes(L.LightningDataModule):
+    def test_dataloader(self):
+        return DataLoader(_scene_samples(), batch_size=5, shuffle=False)
+
+
+class _NoisyTruth:
+    """The true pose turned by up to 25°, shifted by ~2 cm, its size off by up to 25 %."""
+
+    name = "noisy truth"
+
+    def estimate_samples(self, batch):
+        rng = np.random.default_rng(int(batch["score"].sum() * 1000))
+        n = len(batch["R"])
+        turn = torch.tensor(np.stack([small_rot(rng, 25) for _ in range(n)]), dtype=torch.float32)
+        return {"R": turn @ batch["R"], "t": batch["t"] + torch.tensor(rng.normal(size=(n, 3)) * 0.02, dtype=torch.float32),
+                "size": batch["size"] * torch.tensor(rng.uniform(0.8, 1.25, (n, 3)), dtype=torch.float32)}
+
+
+@pytest.mark.parametrize("iou_form, axis", [("catre", 1), ("nocs", 0)])
+def test_nocs_result_files_read_back_as_the_nocs_evaluation_reads_them_give_the_map_of_metrics_json(
+        tmp_path, iou_form, axis):
+    registry.register("datamodule", "nocs_scenes_test")(_Scenes)
+    registry.register("estimator", "noisy_truth_test")(_NoisyTruth)
+    try:
+        cfg = OmegaConf.create({"task": "eval", "seed": 0, "run_dir": str(tmp_path), "ckpt": "baseline:noisy_truth_test",
+                                "data": {"name": "nocs_scenes_test"},
+                                "eval": {"nocs_results": True, "iou": iou_form}})
+        assert eval_task.run(cfg) == 0
+    finally:
+        registry.REGISTRY.unregister("datamodule", "nocs_scenes_test")
+        registry.REGISTRY.unregister("estimator", "noisy_truth_test")
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    files = sorted((tmp_path / "nocs_results").glob("results_*.pkl"))
+    assert [f.name for f in files][:2] == ["results_scene_0_0000.pkl", "results_scene_0_0001.pkl"] and len(files) == 8
+    frames = []
+    for f in files:
+        res = read_data_pickle(f, "NOCS result")  # numpy arrays only: a restricted unpickler reads it
+        assert NOCS_KEYS <= set(res) and res["image_path"].startswith("world/test/scene_")
+        assert pickle.loads(f.read_bytes())["gt_RTs"].shape == (len(res["gt_class_ids"]), 4, 4)
+        assert res["pred_bboxes"].shape == res["gt_bboxes"].shape == (len(res["pred_class_ids"]), 4)
+        frames.append({"gt_cls": res["gt_class_ids"] - 1, "gt_RT": res["gt_RTs"], "gt_size": res["gt_scales"],
+                       "gt_handle": res["gt_handle_visibility"].astype(bool), "pred_cls": res["pred_class_ids"] - 1,
+                       "pred_RT": res["pred_RTs"], "pred_size": res["pred_scales"], "pred_score": res["pred_scores"]})
+    grid = m["map"]["grid"]
+    iou_at = [grid["iou_thresholds"].index(x) for x in (0.25, 0.5, 0.75)]
+    ref_pose, ref_iou_ap = reference(frames, grid["degrees"], grid["shifts_cm"], (0.25, 0.5, 0.75), axis)
+    present = set(np.concatenate([fr["gt_cls"] for fr in frames]).tolist())
+    assert len(present) >= 4
+    for c, name in enumerate(SYNSET):
+        if c not in present:  # no AP (null in metrics.json; the NOCS code averages it as 0)
+            assert grid["pose_ap"][name][0][0] is None
+            continue
+        np.testing.assert_allclose(np.array(grid["pose_ap"][name], float), ref_pose[c], atol=1e-6)
+        np.testing.assert_allclose(np.array(grid["iou_ap"][name], float)[iou_at], ref_iou_ap[c], atol=1e-6)
+    finite = ref_pose[np.isfinite(ref_pose)]
+    assert ((finite > 0.05) & (finite < 0.95)).any()
+
+
+def test_nocs_results_need_sizes_and_a_later_run_leaves_no_stale_files(tmp_path, tiny_world):
+    from rfmpose.cli import main
+    from rfmpose.errors import UserError
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(UserError, match="eval.nocs_results=true needs predicted and ground-truth sizes"):
+        eval_task.run(OmegaConf.create({"task": "eval", "run_dir": str(run_dir), "ckpt": "baseline:centroid",
+                                        "data": {"name": "synth", "root": str(tiny_world)},
+                                        "eval": {"nocs_results": True}}))
+    assert not run_dir.exists()
+    args = ["eval", "ckpt=bundled", "data=synth_tiny", f"run_dir={run_dir}", "sampling.num_candidates=4",
+            "sampling.steps=2", "eval.nocs_results=true"]
+    assert main(args) == 0
+    files = sorted((run_dir / "nocs_results").glob("results_*.pkl"))
+    recs = [json.loads(x) for x in (run_dir / "predictions.jsonl").read_text().splitlines()]
+    assert len(files) == len({r["frame_id"] for r in recs}) > 0
+    res = read_data_pickle(files[0], "NOCS result")
+    assert NOCS_KEYS <= set(res) and (res["pred_bboxes"][:, 2:] > res["pred_bboxes"][:, :2]).all()
+    assert (run_dir / "map_curves.png").is_file()
+    (run_dir / "nocs_results" / "results_other_0000.pkl").write_bytes(b"x")
+    assert main(args[:-1] + ["eval.max_batches=1"]) == 0  # without nocs_results: none left from the first run
+    assert not list((run_dir / "nocs_results").glob("results_*.pkl"))
