@@ -14,7 +14,6 @@ as dashed axes, so ground truth and prediction can be compared.
 from __future__ import annotations
 
 import argparse
-import pickle
 import tempfile
 from pathlib import Path
 
@@ -42,10 +41,10 @@ def draw(ax, prefix: Path, k, predicted: dict | None = None) -> None:
     from PIL import Image
 
     from rfmpose.categories import CATEGORIES
+    from rfmpose.data.readers import read_frame_label
 
     ax.imshow(np.array(Image.open(f"{prefix}_color.png")))
-    with open(f"{prefix}_label.pkl", "rb") as f:
-        lab = pickle.load(f)
+    lab = read_frame_label(prefix)
     edges = [(0, 1), (0, 2), (0, 4), (1, 3), (1, 5), (2, 3), (2, 6), (3, 7), (4, 5), (4, 6),
              (5, 7), (6, 7)]
     for j in range(len(lab["instance_ids"])):

@@ -24,7 +24,7 @@ from rfmpose.categories import CATEGORIES
 from rfmpose.data.camera import Intrinsics, backproject
 from rfmpose.data.detections import find_detection, match_instance, read_detections
 from rfmpose.data.frames import KINDS, detect_kind, frame_id, list_frames
-from rfmpose.data.readers import load_mug_meta, read_depth, read_label, read_mask
+from rfmpose.data.readers import load_mug_meta, read_depth, read_frame_label, read_mask
 from rfmpose.errors import UserError
 
 #: Bump when the cache layout or crop semantics change.
@@ -69,7 +69,7 @@ def _read_images(prefix: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _read_frame(prefix: Path) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    return (*_read_images(prefix), read_label(f"{prefix}_label.pkl"))
+    return (*_read_images(prefix), read_frame_label(prefix))
 
 
 def _instance_pose(label: dict, j: int, mug_meta: dict | None) -> tuple[np.ndarray, ...]:
@@ -252,7 +252,7 @@ class CropSet:
 
 
 #: Frame files whose bytes go into the cache key (small: a few kB each).
-HASHED_SUFFIXES = ("_label.pkl", "_meta.txt")
+HASHED_SUFFIXES = ("_label.json", "_label.pkl", "_meta.txt")
 #: Frame files that enter the cache key by modification time and size only (images).
 STAT_SUFFIXES = ("_depth.png", "_mask.png")
 

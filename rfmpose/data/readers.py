@@ -211,11 +211,72 @@ def read_data_pickle(path: str | Path, what: str) -> Any:
         raise UserError(f"cannot read {what} {path}: {one_line(exc)}") from None
 
 
-def read_label(path: str | Path) -> dict[str, Any]:
-    """An SPD ``_label.pkl``: a dict with one entry per instance in every key of
-    :data:`LABEL_KEYS` (and ``handle_visibility``, default all visible).
+#: A frame's label file, in the order looked for: a synthetic world's JSON, then SPD's pickle.
+LABEL_SUFFIXES = ("_label.json", "_label.pkl")
 
-    Read as plain data only (:func:`read_data_pickle`). The numeric entries come back as arrays: ``instance_ids`` and ``class_ids``
+
+def label_file(prefix: str | Path) -> Path | None:
+    """The label file of frame ``prefix`` (``…/NNNN``): ``NNNN_label.json`` (what ``rfmpose data
+    synth`` writes) or ``NNNN_label.pkl`` (SPD's, and worlds written before), or None."""
+    for suffix in LABEL_SUFFIXES:
+        path = Path(f"{prefix}{suffix}")
+        if path.is_file():
+            return path
+    return None
+
+
+def read_frame_label(prefix: str | Path) -> dict[str, Any]:
+    """The label of frame ``prefix`` (:func:`label_file`, :func:`read_label`).
+
+    Raises:
+        UserError: The frame has no label file, or it does not read.
+    """
+    path = label_file(prefix)
+    if path is None:
+        raise UserError(f"missing file {prefix}_label.json (or SPD's {Path(str(prefix)).name}_label.pkl)")
+    return read_label(path)
+
+
+def label_json(label: dict[str, Any]) -> str:
+    """The ``_label.json`` text of a label dict (every array as nested lists)."""
+    import json
+
+    return json.dumps({k: np.asarray(v).tolist() if isinstance(v, np.ndarray) else v for k, v in label.items()})
+
+
+def read_label_data(path: str | Path) -> Any:
+    """The content of a label file, ``_label.json`` or ``_label.pkl`` (plain data only), unchecked.
+
+    Raises:
+        UserError: Missing, or it does not read.
+    """
+    import json
+
+    path = Path(path)
+    if path.suffix != ".json":
+        return read_data_pickle(path, "label file")
+    if not path.exists():
+        raise UserError(f"missing file {path}")
+    try:
+        label = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise UserError(f"cannot read label file {path}: {one_line(exc)}") from None
+    if isinstance(label, dict):
+        for key in ("size", "scales", "rotations", "translations", "poses", "bboxes"):
+            if isinstance(label.get(key), list):
+                try:
+                    label[key] = np.asarray(label[key], np.float64)
+                except (TypeError, ValueError):
+                    pass  # left as it is: the checks below name the key
+    return label
+
+
+def read_label(path: str | Path) -> dict[str, Any]:
+    """A frame's label: SPD's ``_label.pkl`` or a synthetic world's ``_label.json`` (the same keys),
+    a dict with one entry per instance in every key of :data:`LABEL_KEYS` (and
+    ``handle_visibility``, default all visible).
+
+    A pickle is read as plain data only (:func:`read_data_pickle`). The numeric entries come back as arrays: ``instance_ids`` and ``class_ids``
     ``(n,)`` int64, ``size`` ``(n, 3)``, ``scales`` ``(n,)``, ``rotations`` ``(n, 3, 3)``,
     ``translations`` ``(n, 3)`` float64.
 
@@ -225,7 +286,7 @@ def read_label(path: str | Path) -> dict[str, Any]:
             outside the NOCS classes 1..6.
     """
     path = Path(path)
-    label = read_data_pickle(path, "label file")
+    label = read_label_data(path)
     if not isinstance(label, dict) or any(k not in label for k in LABEL_KEYS):
         missing = [k for k in LABEL_KEYS if not isinstance(label, dict) or k not in label]
         raise UserError(f"label file {path} lacks keys {', '.join(missing)}")

@@ -18,7 +18,7 @@ import numpy as np
 from rfmpose.data.crops import BOX_KEYS, FIELD_KEYS, MIN_POINTS, crop_frame, unlabelled_crops
 from rfmpose.data.dataset import sample_points, to_sample
 from rfmpose.data.frames import KINDS, detect_kind, frame_id
-from rfmpose.data.readers import read_meta
+from rfmpose.data.readers import label_file, read_meta
 from rfmpose.errors import UserError
 
 
@@ -64,7 +64,7 @@ class FrameSource:
             if it has one, else the kind's (REAL275's or CAMERA's). A frame's own
             ``NNNN_intrinsics.json`` / ``.txt`` wins over all of them for that frame.
 
-    Frames with a ``_label.pkl`` give samples with the ground truth (``R``, ``t``, ``size``, ...);
+    Frames with a label file (``_label.json`` or ``_label.pkl``) give samples with the ground truth (``R``, ``t``, ``size``, ...);
     frames without one (what a robot records: depth, mask and the meta file naming each mask
     id's category) give samples with the cloud, ``category`` and ``instance_id`` only.
     """
@@ -101,7 +101,7 @@ class FrameSource:
     @property
     def labelled(self) -> bool:
         """Whether the first frame has a label file (ground truth to score against)."""
-        return Path(f"{self.prefixes[0]}_label.pkl").is_file()
+        return label_file(self.prefixes[0]) is not None
 
     def _instance_keys(self) -> dict[int, str]:
         meta = read_meta(f"{self.prefixes[0]}_meta.txt")
@@ -118,7 +118,7 @@ class FrameSource:
     def __getitem__(self, index: int) -> SequenceFrame:
         prefix = self.prefixes[index]
         intr = self.frame_intrinsics(prefix)
-        if Path(f"{prefix}_label.pkl").is_file():
+        if label_file(prefix) is not None:
             crops, skipped = crop_frame(prefix, self.kind, self.min_points, None, None, self.min_pixels,
                                         intrinsics=intr)
         else:

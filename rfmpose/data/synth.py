@@ -4,7 +4,7 @@
 
     root/world.json                      generator parameters, seed, shapes
     root/obj_models/<model>.npz          vertices, triangles, part_ids of every shape (metres)
-    root/{train,test}/scene_k/NNNN_{depth,mask,color}.png, NNNN_meta.txt, NNNN_label.pkl
+    root/{train,test}/scene_k/NNNN_{depth,mask,color}.png, NNNN_meta.txt, NNNN_label.json
     root/seq/scene_k/...                 tracking sequences: a smooth camera path, static scene
     root/test_seen/scene_k/...           optional: new scenes of the train shapes
 
@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import pickle
 import shutil
 import sys
 import time
@@ -31,6 +30,7 @@ import numpy as np
 
 from rfmpose.categories import CATEGORIES, HANDLE_CATEGORY
 from rfmpose.data.meshes import Mesh, make_shape_set
+from rfmpose.data.readers import label_json
 from rfmpose.data.shapes import check_selection
 from rfmpose.data.user_meshes import load_user_meshes
 from rfmpose.data.camera import REAL_INTRINSICS
@@ -90,7 +90,8 @@ def build_scene(
 
 def frame_label(scene: Scene, R_cw: np.ndarray, t_cw: np.ndarray, mask: np.ndarray,
                 handle_pixels: dict[int, int]) -> dict[str, Any]:
-    """The SPD ``_label.pkl`` dict of the instances visible in ``mask``."""
+    """The label dict (SPD's ``_label.pkl`` keys, written as ``_label.json``) of the instances
+    visible in ``mask``."""
     keep = [o for o in scene.objects if (mask == o.inst_id).any()]
     lab: dict[str, list] = {k: [] for k in ("class_ids", "instance_ids", "model_list", "size",
                                             "scales", "rotations", "translations", "poses",
@@ -145,8 +146,7 @@ def write_frame(folder: Path, index: int, scene: Scene, R_cw, t_cw, rng, color: 
     with open(f"{stem}_meta.txt", "w") as f:
         for o in scene.objects:
             f.write(f"{o.inst_id} {CATEGORIES.index(o.mesh.category) + 1} {o.mesh.name}\n")
-    with open(f"{stem}_label.pkl", "wb") as f:
-        pickle.dump(label, f, protocol=4)
+    Path(f"{stem}_label.json").write_text(label_json(label), encoding="utf-8")
     return len(label["instance_ids"])
 
 

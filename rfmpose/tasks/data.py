@@ -39,18 +39,18 @@ def split_dirs(root: Path) -> list[Path]:
 
 def count_split(split: Path) -> tuple[int, Counter]:
     """Frames and labelled instances per category of a split folder."""
-    from rfmpose.data.readers import read_data_pickle
+    from rfmpose.data.readers import read_label_data
 
     counts: Counter = Counter()
-    labels = sorted(split.glob("*/*_label.pkl"))
+    labels = sorted(split.glob("*/*_label.json")) or sorted(split.glob("*/*_label.pkl"))
     if labels:
         for p in labels:
-            lab = read_data_pickle(p, "label file")
+            lab = read_label_data(p)
             try:
                 ids = [int(c) for c in lab["class_ids"]]
             except (KeyError, TypeError, ValueError):
                 raise UserError(f"label file {p}: expected a dict whose class_ids is a list of integers "
-                                f"(SPD's _label.pkl)") from None
+                                f"(SPD's _label.pkl, a synthetic world's _label.json)") from None
             for c in ids:
                 counts[CATEGORIES[c - 1] if 1 <= c <= len(CATEGORIES) else "other"] += 1
         return len(labels), counts

@@ -1,7 +1,7 @@
 """``rfmpose track --seq PATH [--intrinsics K] [ckpt=CKPT] [overrides]``: follow every instance of a sequence.
 
 PATH is a REAL275-layout scene folder (``NNNN_depth.png``, ``_mask.png``, ``_meta.txt``, and
-``_label.pkl`` when there is ground truth), a synthetic world's sequence (``<world>/seq/scene_N``,
+``_label.json`` / ``_label.pkl`` when there is ground truth), a synthetic world's sequence (``<world>/seq/scene_N``,
 the same layout) or a recording of your own without label files (the meta file names each mask
 id's category: ``inst_id class_id name`` lines); :class:`rfmpose.data.sequences.FrameSource`
 reads all three. Labels are used only for scoring. The camera is ``--intrinsics`` (``fx,fy,cx,cy``
@@ -41,7 +41,7 @@ def _source_and_settings(cfg) -> tuple[Any, Any, Path]:
     seq = cfg.track.get("seq")
     if seq is None or str(seq).strip() == "":
         raise UserError("no sequence given: use `rfmpose track --seq PATH` with PATH a scene folder "
-                        "(NNNN_depth.png, _mask.png, _meta.txt, and _label.pkl where there is ground truth)")
+                        "(NNNN_depth.png, _mask.png, _meta.txt, and _label.json or _label.pkl where there is ground truth)")
     seq_path = Path(str(seq)).expanduser()
     if not seq_path.exists():
         raise UserError(f"sequence folder {seq_path} does not exist")

@@ -52,3 +52,26 @@ def test_labels_of_numpy_arrays_scalars_and_sets_are_read(protocol, tmp_path):
     label = read_label(path)
     assert label["class_ids"].tolist() == [1, 6] and label["rotations"].shape == (2, 3, 3)
     assert label["extra_set"] == {1, 2} and label["blob"] == b"\x00\x01"
+
+
+def test_a_synthetic_worlds_json_label_reads_as_the_pickle_does_and_a_bad_one_is_a_one_line_error(tmp_path):
+    from rfmpose.data.readers import label_file, label_json, read_frame_label
+
+    label = _label()
+    (tmp_path / "0000_label.pkl").write_bytes(pickle.dumps(label))
+    (tmp_path / "0000_label.json").write_text(label_json(label))
+    assert label_file(tmp_path / "0000") == tmp_path / "0000_label.json"  # the JSON first
+    from_json, from_pickle = read_frame_label(tmp_path / "0000"), read_label(tmp_path / "0000_label.pkl")
+    for key in ("class_ids", "instance_ids", "size", "scales", "rotations", "translations"):
+        np.testing.assert_array_equal(from_json[key], from_pickle[key])
+    assert from_json["model_list"] == ["a", "b"]
+    bad = tmp_path / "0001_label.json"
+    bad.write_text(label_json(_label(rotations=np.zeros((2, 3)))))
+    with pytest.raises(UserError, match=r"label file .*0001_label.json: rotations has shape \(2, 3\)"):
+        read_label(bad)
+    bad.write_text('{"class_ids": [1, ')
+    with pytest.raises(UserError, match=r"cannot read label file .*0001_label.json: JSONDecodeError") as info:
+        read_label(bad)
+    assert "\n" not in str(info.value)
+    with pytest.raises(UserError, match=r"missing file .*0002_label.json \(or SPD's 0002_label.pkl\)"):
+        read_frame_label(tmp_path / "0002")

@@ -1,6 +1,6 @@
 """Rendering and reading the synthetic world: geometry, masks, poses, determinism, atomicity."""
 
-import pickle
+import json
 
 import numpy as np
 import open3d as o3d
@@ -61,7 +61,7 @@ def test_noise_free_depth_is_exact_and_wrong_pose_is_far():
 def test_masks_match_instances(tiny_world):
     for prefix in list_frames(tiny_world / "train") + list_frames(tiny_world / "seq"):
         mask = read_mask(f"{prefix}_mask.png")
-        label = read_label(f"{prefix}_label.pkl")
+        label = read_label(f"{prefix}_label.json")
         meta = read_meta(f"{prefix}_meta.txt")
         ids = set(np.unique(mask).tolist()) - {255}
         assert ids == set(label["instance_ids"])  # every labelled instance is in the mask
@@ -87,7 +87,7 @@ def test_reader_returns_writer_poses(tiny_world, tmp_path):
     by_key = {(str(cs.fields["frame_id"][i]), int(cs.fields["instance_id"][i])): i for i in range(len(cs))}
     n = 0
     for prefix in list_frames(tiny_world / "train"):
-        lab = read_label(f"{prefix}_label.pkl")
+        lab = read_label(f"{prefix}_label.json")
         fid = f"synth/train/{prefix.parent.name}/{prefix.name}"
         for j, inst in enumerate(lab["instance_ids"]):
             if (fid, inst) not in by_key:
@@ -102,13 +102,13 @@ def test_reader_returns_writer_poses(tiny_world, tmp_path):
             assert s["points"].shape == (128, 3)
             n += 1
     assert n == len(cs) > 0
-    assert (read_label(f"{list_frames(tiny_world / 'seq')[0]}_label.pkl")["model_list"])
+    assert (read_label(f"{list_frames(tiny_world / 'seq')[0]}_label.json")["model_list"])
 
 
 def test_train_and_test_instances_disjoint(tiny_world):
     def models(split):
-        return {m for p in (tiny_world / split).glob("*/*_label.pkl")
-                for m in pickle.loads(p.read_bytes())["model_list"]}
+        return {m for p in (tiny_world / split).glob("*/*_label.json")
+                for m in json.loads(p.read_text())["model_list"]}
 
     train, test = models("train"), models("test") | models("seq")
     assert train and test and not train & test
@@ -124,10 +124,11 @@ def test_determinism_by_seed(tmp_path):
     b = generate_world(tmp_path / "b", seed=4, **WORLD)
     c = generate_world(tmp_path / "c", seed=5, **WORLD)
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
-    assert any(str(f).endswith("_label.pkl") for f in files)
+    assert any(str(f).endswith("_label.json") for f in files)
+    assert not any(str(f).endswith(".pkl") for f in files)  # no pickles: a world folder runs no code
     for f in files:
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
-    lab = "train/scene_1/0000_label.pkl"
+    lab = "train/scene_1/0000_label.json"
     assert (a / lab).read_bytes() != (c / lab).read_bytes()
 
 
@@ -164,7 +165,7 @@ def test_seen_test_split_renders_new_views_of_the_train_shapes(tmp_path):
     seen = generate_world(tmp_path / "seen", seed=4, seen_test_scenes=2, **WORLD)
 
     def models(root, split):
-        return {m for p in (root / split).glob("*/*_label.pkl") for m in pickle.loads(p.read_bytes())["model_list"]}
+        return {m for p in (root / split).glob("*/*_label.json") for m in json.loads(p.read_text())["model_list"]}
 
     shapes = json.loads((seen / "world.json").read_text())["shapes"]
     train_shapes = {name for name, m in shapes.items() if m["split"] == "train"}

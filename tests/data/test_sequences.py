@@ -16,7 +16,7 @@ def test_synthetic_sequence(tiny_world):
     keys = set(src.instances())
     for f in frames:
         assert set(f.samples) <= keys and f.samples
-        lab = read_label(tiny_world / "seq" / "scene_1" / f"{f.frame_id[-4:]}_label.pkl")
+        lab = read_label(tiny_world / "seq" / "scene_1" / f"{f.frame_id[-4:]}_label.json")
         for key, s in f.samples.items():
             j = lab["model_list"].index(key)
             np.testing.assert_array_equal(s["R"].numpy(), lab["rotations"][j])

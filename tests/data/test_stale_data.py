@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import re
 import shutil
 
@@ -44,15 +43,18 @@ def _scored_instance(records, label):
 
 def test_a_label_edited_in_place_with_its_mtime_restored_is_read_again(world, tmp_path, capsys):
     first, _ = _eval(world, tmp_path / "a", capsys)
-    path = world / "test" / "scene_1" / "0000_label.pkl"
-    raw, st = path.read_bytes(), path.stat()
-    label = pickle.loads(raw)
+    path = world / "test" / "scene_1" / "0000_label.json"
+    raw, st = path.read_text(), path.stat()
+    label = json.loads(raw)
     j = _scored_instance(first, label)
-    old = np.asarray(label["translations"], np.float32)
-    assert old.dtype == label["translations"].dtype and raw.count(old.tobytes()) == 1
+    old = np.asarray(label["translations"], np.float64)
+    x = json.dumps(label["translations"][j][0])
+    at = raw.index(x, raw.index('"translations"'))  # that entry, not the same number in "poses"
+    dot = x.index(".") + 1  # change the first decimal: x moves by 0.1 m, the file keeps its size
+    y = x[:dot] + str((int(x[dot]) + 1) % 10) + x[dot + 1:]
     new = old.copy()
-    new[j] += np.array([0.05, -0.02, 0.03], np.float32)
-    path.write_bytes(raw.replace(old.tobytes(), new.tobytes()))  # same size
+    new[j, 0] = float(y)
+    path.write_text(raw[:at] + y + raw[at + len(x):])
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
     assert (path.stat().st_size, path.stat().st_mtime_ns) == (st.st_size, st.st_mtime_ns)
 
@@ -78,7 +80,7 @@ def test_an_instance_erased_from_a_mask_is_gone(world, tmp_path, capsys):
     first, err = _eval(world, tmp_path / "a", capsys)
     skipped = _skipped(err)
     prefix = world / "test" / "scene_1" / "0000"
-    label = pickle.loads(prefix.with_name("0000_label.pkl").read_bytes())
+    label = json.loads(prefix.with_name("0000_label.json").read_text())
     inst = int(label["instance_ids"][_scored_instance(first, label)])
     mask = np.array(Image.open(f"{prefix}_mask.png"))
     assert (mask == inst).sum() >= 50
@@ -187,7 +189,7 @@ def test_cache_key_follows_contents_mtimes_and_sizes_and_not_the_folder_spelling
     key = settings_hash(split, frames, {})
     monkeypatch.chdir(world)
     assert settings_hash(split.relative_to(world), list_frames("test"), {}) == key
-    label = f"{frames[0]}_label.pkl"
+    label = f"{frames[0]}_label.json"
     st = os.stat(label)
     raw = open(label, "rb").read()
     open(label, "wb").write(raw[:-2] + bytes([raw[-2] ^ 1]) + raw[-1:])

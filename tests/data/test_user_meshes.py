@@ -1,7 +1,6 @@
 """A world from the user's own meshes (``data.world.meshes``): reading, units, errors."""
 
 import json
-import pickle
 
 import numpy as np
 import pytest
@@ -45,7 +44,7 @@ def test_a_world_of_only_the_users_meshes_renders_and_labels_them(tmp_path, user
     assert shapes["mug_train_user000"]["params"]["source"] == "mug/my_mug.obj"
     # metres, re-centred: the same box as the procedural mug it was written from
     assert shapes["mug_test_user000"]["scale"] == pytest.approx(mug.scale, rel=1e-5)
-    labels = [pickle.loads(p.read_bytes()) for p in world.glob("*/scene_*/*_label.pkl")]
+    labels = [json.loads(p.read_text()) for p in world.glob("*/scene_*/*_label.json")]
     classes = {int(c) for lab in labels for c in lab["class_ids"]}
     assert classes <= {3, 6} and classes  # camera and mug only
     mugs = [h for lab in labels for c, h in zip(lab["class_ids"], lab["handle_visibility"]) if c == 6]

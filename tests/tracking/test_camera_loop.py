@@ -9,7 +9,7 @@ def test_the_camera_loop_tracks_a_recording_frame_by_frame(tool, seq_dir, fm_ckp
     recording = tmp_path / "recording"
     recording.mkdir()
     for f in seq_dir.iterdir():
-        if not f.name.endswith("_label.pkl"):
+        if not f.name.endswith("_label.json"):
             shutil.copy(f, recording / f.name)
     assert tool("camera_loop").main(["--folder", str(recording), "--ckpt", str(fm_ckpt), "--frames", "3",
                                      "--threads", "1"]) == 0

@@ -120,7 +120,7 @@ def _recording(seq_dir, root):
     scene = root / "my_robot" / "recording_1"
     scene.mkdir(parents=True)
     for f in seq_dir.iterdir():
-        if not f.name.endswith("_label.pkl"):
+        if not f.name.endswith("_label.json"):
             shutil.copy(f, scene / f.name)
     return scene
 
