@@ -301,4 +301,60 @@ class Omni6DPoseDataModule(_ObjectDataModule):
             self.test_set = self._split("test", False)
 
 
-__all__ = ["SynthDataModule", "NocsDataModule", "Omni6DPoseDataModule"]
+@register("datamodule", "bop")
+class BopDataModule(_ObjectDataModule):
+    """BOP-layout split folders (``ROOT/SPLIT/SCENE/...``), the objects of a user's map as
+    their categories (:mod:`rfmpose.data.bop`).
+
+    Args:
+        root: The BOP dataset folder (holds the split folders and ``models/``).
+        objects: ``{obj_id: category}`` or ``{obj_id: {category, R}}`` (``R`` rotates model
+            coordinates into the category's NOCS frame), or a JSON/YAML file of it.
+        models: The ``models_info.json`` (None = ``root/models/models_info.json``).
+        num_points: Points per object sample.
+        batch_size: Batch size of every loader.
+        num_workers: DataLoader workers.
+        augment: Augmentation options (``rfmpose.data.augment.Augment``), training only.
+        train_split: Training folder, relative to ``root``.
+        val_split: Validation folder, relative to ``root``.
+        test_split: Test folder, relative to ``root``.
+        cache_dir: Crop cache (None = ``root/cache``).
+        cache_points: Points kept per crop in the crop cache.
+        min_points: Instances with fewer points are skipped (and counted).
+        seed: Seed of evaluation point sampling.
+    """
+
+    def __init__(self, root: str = "data/bop", objects: Any = None, models: str | None = None,
+                 num_points: int = 1024, batch_size: int = 32, num_workers: int = 2,
+                 augment: dict | None = None, train_split: str = "train_pbr", val_split: str = "test",
+                 test_split: str = "test", cache_dir: str | None = None, cache_points: int = 2048,
+                 min_points: int = 50, seed: int = 0) -> None:
+        from rfmpose.data.bop import parse_object_map
+
+        super().__init__(num_points, batch_size, num_workers, augment, seed)
+        self.root = Path(str(root))
+        self.objects = parse_object_map(objects) if objects is not None else None  # a bad map fails here
+        self.models = Path(str(models)) if models else self.root / "models" / "models_info.json"
+        self.splits = {"train": train_split, "val": val_split, "test": test_split}
+        self.cache_dir = Path(cache_dir) if cache_dir else self.root / "cache"
+        self.cache_points, self.min_points = int(cache_points), int(min_points)
+
+    def _split(self, which: str, train: bool) -> ObjectDataset:
+        from rfmpose.data.bop import build_bop_cropset
+
+        path = self.root / self.splits[which]
+        cs = build_bop_cropset(path, self.objects, self.models, self.min_points, self.cache_points,
+                               self.cache_dir, self.seed)
+        _nonempty(cs, path)
+        return ObjectDataset(cs, self.num_points, self.augment if train else None, train, self.seed)
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit") and self.train_set is None:
+            self.train_set = self._split("train", True)
+        if stage in (None, "fit", "validate") and self.val_set is None:
+            self.val_set = self._split("val", False)
+        if stage in (None, "test", "predict") and self.test_set is None:
+            self.test_set = self._split("test", False)
+
+
+__all__ = ["SynthDataModule", "NocsDataModule", "Omni6DPoseDataModule", "BopDataModule"]

@@ -176,3 +176,71 @@ def list_sequences(split_dir: str | Path) -> list[Path]:
         return (int(tail) if tail.isdigit() else 1 << 30, p.name)
 
     return sorted((p for p in split_dir.iterdir() if p.is_dir() and any(p.glob("*_meta.txt"))), key=key)
+
+
+def open_sequence(scene_dir: str | Path, num_points: int = 1024, min_pixels: int = 50, min_points: int = MIN_POINTS,
+                  seed: int = 0, intrinsics: Any = None, objects: Any = None, models: Any = None) -> Any:
+    """The frame source of a sequence folder: a BOP scene (it holds ``scene_camera.json``) as a
+    :class:`BopFrameSource` of the ``objects`` map, any other as a :class:`FrameSource`.
+
+    Raises:
+        UserError: ``intrinsics`` or no ``objects`` for a BOP scene (its cameras are in
+            scene_camera.json), or what the source raises.
+    """
+    if not (Path(scene_dir) / "scene_camera.json").is_file():
+        return FrameSource(scene_dir, num_points, None, min_pixels, min_points, seed, intrinsics)
+    if intrinsics is not None:
+        raise UserError(f"--intrinsics: the BOP scene {scene_dir} has its cameras in scene_camera.json; drop it")
+    if objects is None:
+        raise UserError(f"the BOP scene {scene_dir} needs a map of its obj_ids to categories: add data=bop "
+                        "data.objects='{1: mug, 5: bowl}' (or data.objects=FILE.yaml)")
+    return BopFrameSource(scene_dir, objects, models, num_points, min_pixels, min_points, seed)
+
+
+class BopFrameSource:
+    """Iterate a BOP scene folder (:class:`rfmpose.data.bop.BopScene`) image by image, in image-id order.
+
+    Args:
+        scene_dir: The scene folder (``SPLIT/000001``).
+        objects: The object map (:func:`rfmpose.data.bop.parse_object_map`) naming the category of
+            each tracked obj_id.
+        models: The ``models_info.json`` (None: ``SPLIT/../models/models_info.json``).
+        num_points, min_pixels, min_points, seed: As for :class:`FrameSource`.
+
+    Samples are keyed by model name (``obj_000005``, ``obj_000005#2`` for a second instance)
+    and carry the ground truth where ``scene_gt.json`` has the poses.
+    """
+
+    def __init__(self, scene_dir: str | Path, objects: Any, models: Any = None, num_points: int = 1024,
+                 min_pixels: int = 50, min_points: int = MIN_POINTS, seed: int = 0) -> None:
+        from rfmpose.data.bop import BopScene, parse_object_map
+
+        self.scene_dir = Path(scene_dir)
+        models = Path(str(models)) if models else self.scene_dir.parent.parent / "models" / "models_info.json"
+        self.scene = BopScene(self.scene_dir, parse_object_map(objects), models)
+        self.num_points, self.min_pixels, self.min_points, self.seed = num_points, min_pixels, min_points, seed
+        self.skipped = 0
+        self._keys = self.scene.instance_keys()
+
+    @property
+    def labelled(self) -> bool:
+        """Whether the first image has ground-truth poses to score against."""
+        return self.scene.labelled
+
+    def instances(self) -> list[str]:
+        """Keys of the scene's mapped instances (from the first image)."""
+        return list(self._keys.values())
+
+    def __len__(self) -> int:
+        return len(self.scene)
+
+    def __getitem__(self, index: int) -> SequenceFrame:
+        crops, counts = self.scene.frame_crops(index, self.min_points, self.min_pixels)
+        self.skipped += counts["few_points"]
+        samples = {self._keys.get(int(c["instance_id"]), f"{c['model']}#{int(c['instance_id'])}"):
+                   crop_sample(c, self.num_points, self.seed, index) for c in crops}
+        return SequenceFrame(index, self.scene.frame_id(self.scene.image_ids[index]), samples)
+
+    def __iter__(self) -> Iterator[SequenceFrame]:
+        for i in range(len(self)):
+            yield self[i]

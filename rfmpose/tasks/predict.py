@@ -6,7 +6,8 @@ Inputs (``cfg.predict.*``, set by the CLI flags):
   ``--category NAME`` for all of them when the file has no ``category``);
 - ``--input F.npy`` (``(N, 3)``, or ``(M, N, 3)``) or ``--input F.ply`` with ``--category NAME``;
 - ``--depth D.png --mask M.png --intrinsics fx,fy,cx,cy|FILE --category NAME [--instance ID]``:
-  the cloud is the back-projection of the mask ∧ depth > 0 pixels (depth in millimetres). A
+  the cloud is the back-projection of the mask ∧ depth > 0 pixels (depth in millimetres; with a
+  BOP ``scene_camera.json`` as FILE, the camera and depth scale of the depth file's image id). A
   binary mask (values in {0, 1} or {0, 255}) selects its non-zero pixels; an instance mask
   (NOCS style, 255 = background) selects ``--instance ID``, which may be left out when the mask
   holds one instance only.
@@ -169,9 +170,33 @@ def _load_ply(path: Path) -> list[np.ndarray]:
     return [points]
 
 
+def depth_and_camera(cfg: Any) -> tuple[np.ndarray, Any]:
+    """The ``--depth`` image in millimetres and its camera: ``--intrinsics``, or for a BOP
+    ``scene_camera.json`` the entry of the image id in the depth file's name (``depth/000012.png``:
+    image 12), its ``cam_K``, with its ``depth_scale`` applied to the depth.
+
+    Raises:
+        UserError: Bad intrinsics or depth image; a depth file not named by an image id, or an id
+            that the scene_camera.json does not list.
+    """
+    from rfmpose.data.bop import SCENE_CAMERA, image_camera
+    from rfmpose.data.readers import read_depth
+
+    depth_path, intr_path = Path(str(_get(cfg, "depth"))).expanduser(), Path(str(_get(cfg, "intrinsics"))).expanduser()
+    if intr_path.name != SCENE_CAMERA:
+        intr = parse_intrinsics(str(_get(cfg, "intrinsics")))
+        return read_depth(depth_path, strict=True), intr
+    if not depth_path.stem.isdigit():
+        raise UserError(f"--depth {depth_path}: with --intrinsics {intr_path} (BOP) the depth file must be named "
+                        f"by its image id, as depth/000012.png")
+    depth = read_depth(depth_path, strict=True)
+    intr, depth_scale = image_camera(intr_path, int(depth_path.stem), depth.shape)
+    return depth * depth_scale, intr
+
+
 def _load_depth_mask(cfg: Any) -> np.ndarray:
     from rfmpose.data.camera import backproject
-    from rfmpose.data.readers import read_depth, read_mask
+    from rfmpose.data.readers import read_mask
 
     depth_path, mask_path = _get(cfg, "depth"), _get(cfg, "mask")
     intr_text = _get(cfg, "intrinsics")
@@ -179,8 +204,7 @@ def _load_depth_mask(cfg: Any) -> np.ndarray:
                                     ("--intrinsics", intr_text)) if v is None]
     if missing:
         raise UserError(f"a depth input needs --depth, --mask and --intrinsics; missing {', '.join(missing)}")
-    intr = parse_intrinsics(str(intr_text))
-    depth = read_depth(Path(str(depth_path)).expanduser(), strict=True)
+    depth, intr = depth_and_camera(cfg)
     mask = read_mask(Path(str(mask_path)).expanduser())
     if depth.shape != mask.shape:
         raise UserError(f"--depth {depth_path} is {depth.shape[1]}x{depth.shape[0]} but --mask {mask_path} "
@@ -433,8 +457,7 @@ def save_candidates(cfg: Any, estimator: Any, clouds: list[np.ndarray], poses: l
         recorder.add_one(pose, cloud)
     if _get(cfg, "depth") is not None:
         from rfmpose.data.camera import backproject
-        from rfmpose.data.readers import read_depth
 
-        depth = read_depth(Path(str(_get(cfg, "depth"))).expanduser(), strict=True)
-        recorder.frame_points = backproject(depth, depth > 0, parse_intrinsics(str(_get(cfg, "intrinsics"))))
+        depth, intr = depth_and_camera(cfg)
+        recorder.frame_points = backproject(depth, depth > 0, intr)
     return recorder.save(candidates_path_of_output(output))

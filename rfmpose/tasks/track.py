@@ -4,7 +4,9 @@ PATH is a REAL275-layout scene folder (``NNNN_depth.png``, ``_mask.png``, ``_met
 ``_label.json`` / ``_label.pkl`` when there is ground truth), a synthetic world's sequence (``<world>/seq/scene_N``,
 the same layout) or a recording of your own without label files (the meta file names each mask
 id's category: ``inst_id class_id name`` lines); :class:`rfmpose.data.sequences.FrameSource`
-reads all three. Labels are used only for scoring. The camera is ``--intrinsics`` (``fx,fy,cx,cy``
+reads all three. A BOP scene folder (``scene_camera.json``, ``scene_gt.json``, ``depth/``,
+``mask_visib/``) is read with ``data=bop data.objects=MAP`` (:func:`rfmpose.data.sequences.open_sequence`).
+Labels are used only for scoring. The camera is ``--intrinsics`` (``fx,fy,cx,cy``
 or a file), else the folder's ``intrinsics.json`` / ``intrinsics.txt``, else the kind's (REAL275's).
 CKPT is any checkpoint of ``rfmpose fit`` or a model name (default: the bundled model). Writes
 into ``cfg.run_dir``: ``track.jsonl`` (one line per frame and instance, streamed) and
@@ -35,7 +37,7 @@ def _source_and_settings(cfg) -> tuple[Any, Any, Path]:
     Raises:
         UserError: No / missing / empty sequence folder, bad intrinsics or bad ``track`` settings.
     """
-    from rfmpose.data.sequences import FrameSource
+    from rfmpose.data.sequences import open_sequence
     from rfmpose.tracking import settings_from_config
 
     seq = cfg.track.get("seq")
@@ -55,8 +57,9 @@ def _source_and_settings(cfg) -> tuple[Any, Any, Path]:
     from rfmpose.config import int_setting
 
     counts = {key: int_setting(f"track.{key}", cfg.track.get(key), minimum=0) for key in ("min_pixels", "min_points")}
-    source = FrameSource(seq_path, num_points=int_setting("data.num_points", cfg.data.num_points), **counts,
-                         seed=int(cfg.get("seed", 0)), intrinsics=intrinsics)
+    source = open_sequence(seq_path, num_points=int_setting("data.num_points", cfg.data.num_points), **counts,
+                           seed=int(cfg.get("seed", 0)), intrinsics=intrinsics,
+                           objects=cfg.data.get("objects"), models=cfg.data.get("models"))  # a BOP scene's map
     try:
         settings = settings_from_config(cfg, labelled=source.labelled)
     except ValueError as exc:
