@@ -17,7 +17,7 @@ from rfmpose.data.sequences import FrameSource
 from rfmpose.inference.confidence import FEATURES, Calibrator
 from rfmpose.tracking import TRACK_FILE, TrackSettings, track_sequence
 
-from conftest import NUM_POINTS
+NUM_POINTS = 64  # of this file's estimator and of the frame source it is compared with
 
 FAST = {"num_candidates": 3, "steps": 3, "num_points": NUM_POINTS}
 
