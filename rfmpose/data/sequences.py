@@ -205,7 +205,10 @@ class BopFrameSource:
         objects: The object map (:func:`rfmpose.data.bop.parse_object_map`) naming the category of
             each tracked obj_id.
         models: The ``models_info.json`` (None: ``SPLIT/../models/models_info.json``).
-        num_points, min_pixels, min_points, seed: As for :class:`FrameSource`.
+        num_points: Points per object sample (as for :class:`FrameSource`).
+        min_pixels: Instances with fewer mask pixels are left out.
+        min_points: Instances with fewer valid depth points are skipped (and counted).
+        seed: Seed of the point sampling.
 
     Samples are keyed by model name (``obj_000005``, ``obj_000005#2`` for a second instance)
     and carry the ground truth where ``scene_gt.json`` has the poses.
