@@ -27,6 +27,8 @@ augment:
   jitter_clip: 0.005
   shift_std: 0.0
   prob: 1.0
+  truncate_prob: 0.0     # cut the cloud as an image border does (a fraction truncate_keep kept); 0: off
+  truncate_keep: [0.4, 0.9]
 world:
   train_scenes: 150
   test_scenes: 50

@@ -69,3 +69,32 @@ def test_disabled_and_config():
     assert isinstance(build_augment({"rot_deg": 5}), Augment)
     with pytest.raises(UserError, match="rot_dg"):
         build_augment({"rot_dg": 5})
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_truncation_cuts_at_a_plane_through_the_camera_keeping_its_share_and_the_labels(seed):
+    s = _sample(seed=seed)
+    s["points"] = s["points"] + torch.randn(len(s["points"]), 3, generator=torch.Generator().manual_seed(seed)) * 0.03
+    aug = Augment(rot_deg=0, scale_range=(1, 1), jitter_std=0, truncate_prob=1.0, truncate_keep=(0.5, 0.5),
+                  generator=torch.Generator().manual_seed(seed))
+    a = aug(s)
+    assert a["points"].shape == s["points"].shape
+    for key in ("R", "t", "size"):
+        assert torch.equal(a[key], s[key])
+    kept = {tuple(x) for x in a["points"].tolist()}
+    assert kept <= {tuple(x) for x in s["points"].tolist()}  # a subset, resampled to the count
+    out = a["points"]
+    shares = []  # per image edge: the share of the cloud on the kept side of the output's extreme
+    for axis in (0, 1):
+        for sign in (1, -1):
+            ratio, ratio_out = sign * s["points"][:, axis] / s["points"][:, 2], sign * out[:, axis] / out[:, 2]
+            shares.append(float((ratio <= ratio_out.max()).float().mean()))
+    assert min(shares) == pytest.approx(0.5, abs=0.01)  # one edge cut half the cloud away
+    assert sorted(shares)[1] > 0.6  # the other three did not
+
+
+def test_truncation_options_are_checked():
+    assert Augment().truncate_prob == 0.0  # off by default
+    with pytest.raises(UserError, match=r"data.augment: truncate_keep=\[0.0, 0.5\]; expected 0 < lo <= hi <= 1"):
+        build_augment({"truncate_keep": [0.0, 0.5]})
+    assert build_augment({"truncate_prob": 0.3, "truncate_keep": [0.4, 0.9]}).truncate_prob == 0.3
