@@ -15,7 +15,7 @@ frame, per cut.
 
 Run (CPU, about a minute or two on one thread):
 
-    python experiments/probes/laptop_truncation.py --world data_cache/synth/default [--seed 0] [--min-in-image 0.9] [--json OUT.json]
+    python experiments/probes/laptop_truncation.py --world data_cache/synth/default [--seed 0] [--ckpt bundled] [--min-in-image 0.9] [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--world", type=Path, default=Path("data_cache/synth/default"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ckpt", default="bundled", help="the model (a checkpoint or a model name)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--min-in-image", type=float, default=0.9)
     ap.add_argument("--json", type=Path, default=None)
@@ -74,7 +75,7 @@ def main(argv=None) -> int:
             if world.in_image(str(c["model"]), R, np.asarray(c["t"], float), float(c["scale"])) >= args.min_in_image:
                 crops.append(c)
     print(f"{len(crops)} test-split laptops with at least {args.min_in_image:.0%} of their surface in view")
-    est = PoseEstimator.from_checkpoint("bundled", seed=args.seed)
+    est = PoseEstimator.from_checkpoint(args.ckpt, seed=args.seed)
     result = {}
     print("| cut | keep (points) | n | 5°5cm | rot≤5° | trans≤5cm | median rot | median trans | |E axis| in object frame | mean dt object frame (cm) |")
     print("|:--|--:|--:|--:|--:|--:|--:|--:|:--|:--|")
