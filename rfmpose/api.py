@@ -103,9 +103,10 @@ def validate_points(points: Any, index: int | None = None) -> np.ndarray:
 
 def check_plausible(points: np.ndarray, who: str = "points") -> None:
     """Refuse a finite ``(N, 3)`` cloud that no object on a table gives: its median farther than
-    :data:`MAX_DISTANCE_M` or nearer than :data:`MIN_DISTANCE_M`, its bulk wider than
-    :data:`MAX_EXTENT_M` (millimetres, or the whole scene) or narrower than :data:`MIN_EXTENT_M`
-    (a smaller unit than metres), or degenerate (all points equal, or on one line).
+    :data:`MAX_DISTANCE_M` or nearer than :data:`MIN_DISTANCE_M`, behind the camera (median
+    z <= 0: another camera convention than OpenCV's), its bulk wider than :data:`MAX_EXTENT_M`
+    (millimetres, or the whole scene) or narrower than :data:`MIN_EXTENT_M` (a smaller unit than
+    metres), or degenerate (all points equal, or on one line).
 
     Raises:
         InputError: Naming ``who`` and what is wrong.
@@ -125,6 +126,10 @@ def check_plausible(points: np.ndarray, who: str = "points") -> None:
         raise InputError(f"{who}: all {len(pts)} points are the same point; expected the object's surface")
     if spread[1] <= 1e-10 * spread[0]:
         raise InputError(f"{who}: the points lie on one line; expected the object's surface")
+    if median[2] <= 0:
+        raise InputError(f"{who}: the cloud is behind the camera (median z = {median[2]:.3g} m); rfmpose's camera frame "
+                         "is OpenCV's (x right, y down, z forward: an object in view has z > 0): a cloud in OpenGL's "
+                         "frame (y up, looking down -z) converts by flipping y and z, points * [1, -1, -1]")
     if distance < MIN_DISTANCE_M:
         raise InputError(f"{who}: the cloud is {distance:.3g} m from the camera; expected an object at least "
                          f"{MIN_DISTANCE_M:g} m away: are the points metres (a depth in metres read as millimetres, "

@@ -15,9 +15,7 @@ import sys
 from dataclasses import dataclass
 from typing import Any, Sequence
 
-#: Environment variable holding the run folder, so DDP children re-launched from ``sys.argv``
-#: write into the parent's folder instead of making a new one.
-RUN_DIR_ENV = "RFMPOSE_RUN_DIR"
+from rfmpose.rundir import RUN_DIR_ENV, config_text, make_run_dir, save_config  # noqa: F401  (light; re-exported)
 
 OVERRIDES_HELP = (
     "Hydra overrides, e.g. stage=ppo encoder=pointnet2 trainer=gpu trainer.max_epochs=5 "
@@ -289,37 +287,86 @@ def compose_config(task: str, overrides: Sequence[str] = (), check: Sequence[str
 
 
 #: Sections whose keys are all known (no component's free options below them): a key appended
-#: to one with ``+`` is a typo, since the known keys are there already.
-CLOSED_SECTIONS = ("sampling", "sampling.refine", "eval", "track", "calibrate", "data", "data.world", "data.augment")
+#: to one with ``+`` is a typo, since the known keys are there already. So is a new top-level key.
+CLOSED_SECTIONS = ("sampling", "sampling.refine", "eval", "track", "calibrate", "predict", "data", "data.world",
+                   "data.augment")
+#: Keys of ``predict`` that its flags add (``++predict.KEY``), beyond those of configs/config.yaml.
+PREDICT_FLAG_KEYS = ("instance", "device", "format", "bop_scene", "bop_image", "bop_obj_ids", "candidates")
+#: Sections that are a registered component (``name`` and options), by kind: an appended key
+#: must be one of the component's options (a parameter of its constructor).
+COMPONENT_SECTIONS = {"encoder": "encoder", "pose": "pose", "integrator": "integrator", "ranker": "ranker",
+                      "aggregator": "aggregator", "cloud_filter": "cloud_filter", "data.mask_noise": "mask_noise",
+                      "data.train_mask_noise": "mask_noise"}
+
+
+def _is_group(name: str) -> bool:
+    """Whether ``name`` is a config group (``+debug=fast`` adds a group option, not a key)."""
+    from importlib.resources import files
+
+    if name == "hydra" or os.path.isdir(os.path.join(config_dir(), name)):
+        return True
+    for entry in plugin_search_path():
+        try:
+            if (files(entry[len("pkg://"):]) / name).is_dir():
+                return True
+        except Exception:  # a plugin package that cannot be read: not this key's group
+            continue
+    return False
+
+
+def _component_options(section: str, node: Any) -> set[str] | None:
+    """The options of the component at ``section`` (None: it takes any, or is unknown)."""
+    import inspect
+
+    from rfmpose.registry import RegistryError, get
+
+    try:
+        params = inspect.signature(get(COMPONENT_SECTIONS[section], str(node.get("name")))).parameters.values()
+    except (RegistryError, TypeError, ValueError):  # an unknown name is reported when it is built
+        return None
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        return None
+    return {p.name for p in params if p.kind is not inspect.Parameter.POSITIONAL_ONLY}
 
 
 def check_appended_keys(task: str, overrides: Sequence[str], check: Sequence[str]) -> None:
-    """Refuse ``+SECTION.KEY=VALUE`` (or ``++``) for a :data:`CLOSED_SECTIONS` section that has no
-    such key in the config composed without it, where Hydra would add the misspelt key
-    (``+eval.maxbatches=2``) and nothing would read it.
+    """Refuse ``+KEY=VALUE`` (or ``++``) that adds a key nothing reads, where Hydra would add the
+    misspelt key (``+eval.maxbatches=2``, ``+seeed=3``) silently: a new top-level key (not a
+    group), a key of a :data:`CLOSED_SECTIONS` section (``predict``: also its flags' keys) that
+    the config composed without it lacks, or a key of a :data:`COMPONENT_SECTIONS` component
+    that is not one of its options.
 
     Raises:
         UserError: Naming the override and the section's known keys.
     """
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.core.override_parser.types import OverrideType
-    from omegaconf import OmegaConf
+    from omegaconf import DictConfig, OmegaConf
 
     from rfmpose.errors import UserError
 
+    def checked(key: str) -> bool:
+        section, _, name = key.rpartition(".")
+        return section in CLOSED_SECTIONS or section in COMPONENT_SECTIONS or (not section and not _is_group(name))
+
     parsed = OverridesParser.create().parse_overrides(list(check))
     appended = {text: o.key_or_group for text, o in zip(check, parsed)
-                if o.type in (OverrideType.ADD, OverrideType.FORCE_ADD) and not o.package
-                and o.key_or_group.rpartition(".")[0] in CLOSED_SECTIONS}
+                if o.type in (OverrideType.ADD, OverrideType.FORCE_ADD) and not o.package and checked(o.key_or_group)}
     if not appended:
         return
     base = compose_config(task, [o for o in overrides if o not in appended])
     for text, key in appended.items():
         section, _, name = key.rpartition(".")
-        node = OmegaConf.select(base, section)
-        known = sorted(str(k) for k in (node.keys() if node is not None else ()))
+        node = OmegaConf.select(base, section) if section else base
+        known = {str(k) for k in node.keys()} if isinstance(node, DictConfig) else set()
+        known |= set(PREDICT_FLAG_KEYS) if section == "predict" else set()
+        if section in COMPONENT_SECTIONS and isinstance(node, DictConfig):
+            options = _component_options(section, node)
+            if options is None:
+                continue
+            known |= options
         if name not in known:
-            raise UserError(f"{text}: {section} has no key {name!r}; its keys: {', '.join(known)}")
+            raise UserError(f"{text}: {section or 'the config'} has no key {name!r}; its keys: {', '.join(sorted(known))}")
 
 
 #: Config keys whose values are handed to Lightning, which accepts several types for many of
@@ -384,50 +431,6 @@ def check_override_types(task: str, overrides: Sequence[str], check: Sequence[st
                 kind = "an integer" if isinstance(default, int) else "a number"
                 raise UserError(f"{text}: {key} is {kind} (default {default}); got {type(value).__name__} "
                                 f"{value!r}")
-
-
-def make_run_dir(cfg) -> str:
-    """Create the run folder of ``cfg`` (reusing the parent's under DDP) and store it in cfg."""
-    from datetime import datetime
-
-    run_dir = cfg.get("run_dir")
-    if not run_dir and os.environ.get("LOCAL_RANK", "0") != "0":
-        # A DDP child that Lightning re-launched from sys.argv: the parent's folder.
-        run_dir = os.environ.get(RUN_DIR_ENV)
-    if not run_dir:
-        stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
-        base = os.path.join(str(cfg.output_root), str(cfg.task), stamp)
-        run_dir, n = base, 1
-        while os.path.exists(run_dir):
-            run_dir, n = f"{base}_{n}", n + 1
-    run_dir = os.path.abspath(str(run_dir))
-    if os.path.exists(run_dir) and not os.path.isdir(run_dir):
-        from rfmpose.errors import UserError
-
-        raise UserError(f"run_dir={run_dir} is a file; expected a folder (new or of an earlier run)")
-    os.makedirs(run_dir, exist_ok=True)
-    os.environ[RUN_DIR_ENV] = run_dir
-    cfg.run_dir = run_dir
-    return run_dir
-
-
-def config_text(cfg) -> str:
-    """The composed config as the YAML of ``<run_dir>/config.yaml``."""
-    from omegaconf import OmegaConf
-
-    try:
-        return OmegaConf.to_yaml(cfg, resolve=True)
-    except Exception:  # an interpolation that only resolves later (e.g. a missing env var)
-        return OmegaConf.to_yaml(cfg)
-
-
-def save_config(cfg) -> str:
-    """Write the composed config to ``<run_dir>/config.yaml`` (atomically); returns its path."""
-    from rfmpose.fileio import write_text
-
-    path = os.path.join(str(cfg.run_dir), "config.yaml")
-    write_text(path, config_text(cfg))
-    return path
 
 
 def _hydra_errors() -> tuple[type[BaseException], ...]:
@@ -557,11 +560,18 @@ def _run(name: str, opts: argparse.Namespace) -> int:
                             "the CPUs of this machine")
     if hasattr(module, "check"):
         module.check(cfg)  # refusals before the run folder gets anything
-    if name in ("fit", "eval", "track", "calibrate"):
-        make_run_dir(cfg)
-    if name in ("fit", "track"):
-        save_config(cfg)  # at the start: these runs are long and write as they go
-    return _run_with_threads(module, cfg)  # eval writes its config.yaml with its outputs, in one transaction
+    if name not in ("fit", "eval", "track", "calibrate"):
+        return _run_with_threads(module, cfg)
+    from rfmpose.rundir import prepare_run_dir, remove_if_unused
+
+    run_dir, made = prepare_run_dir(cfg)
+    try:
+        if name == "fit":
+            save_config(cfg)  # at the start: a long run that writes as it goes
+        return _run_with_threads(module, cfg)  # the others write config.yaml with their outputs, in one transaction
+    except BaseException:
+        remove_if_unused(run_dir, made)  # a folder this run made and wrote nothing into
+        raise
 
 
 def _quote(value: str) -> str:

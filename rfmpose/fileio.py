@@ -17,7 +17,7 @@ import math
 import os
 import secrets
 import shutil
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -183,35 +183,103 @@ def torch_save(obj: Any, path: str | os.PathLike) -> None:
         torch.save(obj, fh)
 
 
-def write_files(files: Mapping[str | os.PathLike, str | bytes]) -> None:
+@contextlib.contextmanager
+def _naming(path: str) -> Iterator[None]:
+    """Re-raise an ``OSError`` as one whose ``filename`` is the target ``path`` (not its staging
+    file; ENOSPC names none), of the same type."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno is None:
+            raise
+        raise OSError(exc.errno, exc.strerror, path) from exc
+
+
+class StreamedFile:
+    """A text file written as it goes into a hidden staging file beside ``path`` (the names of
+    :func:`write_files`), flushed per :meth:`write`; it gets ``path``'s name only when
+    :func:`write_files` commits it with the other files of its transaction, and
+    :meth:`discard` removes it (a SIGKILL can leave the hidden file).
+
+    Raises:
+        UserError: ``path`` is refused by :func:`check_writable` (nothing is written).
+    """
+
+    def __init__(self, path: str | os.PathLike, encoding: str = "utf-8") -> None:
+        self.path = os.fspath(path)
+        check_writable(self.path)
+        directory, base = os.path.split(os.path.abspath(self.path))
+        os.makedirs(directory, exist_ok=True)
+        fd, self.staging = _open_named(directory, base)
+        try:
+            _keep_mode(fd, self.staging, self.path)
+            self._fh: IO | None = os.fdopen(fd, "w", encoding=encoding)
+        except BaseException:
+            os.close(fd)
+            os.unlink(self.staging)
+            raise
+
+    def write(self, text: str) -> None:
+        """Append ``text`` (one write, then a flush: a reader never sees half of it)."""
+        self._fh.write(text)
+        self._fh.flush()
+
+    def close(self) -> None:
+        """Sync and close the staging file (it keeps its hidden name)."""
+        if self._fh is not None:
+            fh, self._fh = self._fh, None
+            with fh:
+                fh.flush()
+                os.fsync(fh.fileno())
+
+    def discard(self) -> None:
+        """Close and remove the staging file (nothing if it was committed)."""
+        if self._fh is not None:
+            fh, self._fh = self._fh, None
+            fh.close()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.staging)
+
+
+def write_files(files: Mapping[str | os.PathLike, str | bytes], streamed: Sequence[StreamedFile] = ()) -> None:
     """Write several files as one transaction: each is staged beside its target (a hidden file,
     synced), and only when all are staged are they renamed into place, so a failure (a full
     disk, a read-only target) leaves every previous file as it was.
 
+    Args:
+        files: Target path -> content.
+        streamed: :class:`StreamedFile` s already written, renamed into place with the others
+            (on a failure they stay staged: their owner discards them).
+
     Raises:
         UserError: A target that :func:`check_writable` refuses (nothing is written).
+        OSError: A write that failed (nothing is replaced); its ``filename`` is the target.
     """
     targets = [(os.fspath(path), data) for path, data in files.items()]
-    for path, _ in targets:
+    for path in [p for p, _ in targets] + [s.path for s in streamed]:
         check_writable(path)
     staged: list[tuple[str, str]] = []
     try:
+        for stream in streamed:
+            with _naming(stream.path):
+                stream.close()
         for path, data in targets:
-            directory, base = os.path.split(os.path.abspath(path))
-            os.makedirs(directory, exist_ok=True)
-            fd, name = _open_named(directory, base)
-            staged.append((name, path))
-            _keep_mode(fd, name, path)
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data.encode("utf-8") if isinstance(data, str) else data)
-                fh.flush()
-                os.fsync(fh.fileno())
+            with _naming(path):
+                directory, base = os.path.split(os.path.abspath(path))
+                os.makedirs(directory, exist_ok=True)
+                fd, name = _open_named(directory, base)
+                staged.append((name, path))
+                _keep_mode(fd, name, path)
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(data.encode("utf-8") if isinstance(data, str) else data)
+                    fh.flush()
+                    os.fsync(fh.fileno())
     except BaseException:
         for name, _ in staged:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(name)
         raise
-    for name, path in staged:
+    for name, path in [(s.staging, s.path) for s in streamed] + staged:
         os.replace(name, path)
 
 

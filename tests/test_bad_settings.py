@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -127,3 +129,70 @@ def test_a_run_dir_that_is_a_file_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"run_dir={target} is a file; expected a folder" in err and err.count("\n") == 1
     assert target.read_text() == "mine"
+
+
+@pytest.mark.parametrize("where", ["under_a_file", "proc"])
+def test_a_run_dir_that_cannot_be_made_is_a_one_line_error(tmp_path, capsys, where):
+    target = tmp_path / "notes.txt"
+    target.write_text("mine")
+    run_dir = {"under_a_file": target / "sub", "proc": "/proc/rfmpose_run"}[where]
+    assert main(["eval", "ckpt=baseline:centroid", f"run_dir={run_dir}"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert {"under_a_file": f"run_dir={run_dir}: {target} is a file, so no folder can be made in it",
+            "proc": f"run_dir={run_dir}: cannot make the folder ("}[where] in err
+    assert target.read_text() == "mine" and sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_a_cloud_behind_the_camera_is_refused_by_the_api_and_predict(objects, capsys):
+    """An OpenGL camera looks down -z: its clouds have z < 0, which gives a pose behind the camera."""
+    from rfmpose import PoseEstimator
+    from rfmpose.api import InputError, validate_points
+
+    rng = np.random.default_rng(0)
+    opencv = rng.normal(0, 0.04, (300, 3)) + [0.1, 0.0, 0.8]
+    opengl = opencv * [1, -1, -1]
+    message = ("the cloud is behind the camera (median z = -0.8 m); rfmpose's camera frame is OpenCV's (x right, "
+               "y down, z forward: an object in view has z > 0): a cloud in OpenGL's frame (y up, looking down -z) "
+               "converts by flipping y and z, points * [1, -1, -1]")
+    with pytest.raises(InputError, match=r"^points: " + re.escape(message)):
+        validate_points(opengl)
+    validate_points(opengl * [1, -1, -1])  # converted: accepted
+    with pytest.raises(InputError, match=r"^points: the cloud is behind the camera"):
+        PoseEstimator.from_checkpoint().estimate(opengl, "mug")
+    np.save("gl.npy", opengl)
+    assert main(["predict", "--input", "gl.npy", "--category", "mug", "--output", "p.json"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"rfmpose predict: error: object 0: {message}\n"
+    assert not (objects / "p.json").exists()
+
+
+@pytest.mark.parametrize(("task", "override", "message"), [
+    ("predict", "+seeed=3", "+seeed=3: the config has no key 'seeed'; its keys: aggregator, backend,"),
+    ("predict", "+predict.candidats=true", "+predict.candidats=true: predict has no key 'candidats'; its keys: "
+                                           "bop_image, bop_obj_ids, bop_scene, candidates, category, ckpt"),
+    ("predict", "+encoder.widht=3", "+encoder.widht=3: encoder has no key 'widht'; its keys: input_scale, name, widths"),
+    ("predict", "++ranker.topk=3", "++ranker.topk=3: ranker has no key 'topk'; its keys: margin, name"),
+    ("track", "+seeed=3", "+seeed=3: the config has no key 'seeed'"),
+    ("track", "+cloud_filter.factr=2", "+cloud_filter.factr=2: cloud_filter has no key 'factr'; its keys: factor"),
+    ("calibrate", "+calibrate.l3=0.1", "+calibrate.l3=0.1: calibrate has no key 'l3'"),
+    ("fit", "+seeed=3", "+seeed=3: the config has no key 'seeed'"),
+    ("fit", "+data.mask_noise.dilatoin=0.1", "+data.mask_noise.dilatoin=0.1: data.mask_noise has no key 'dilatoin'; "
+                                            "its keys: closing, cut_max,"),
+])
+def test_a_misspelt_appended_key_is_an_error_in_every_task(objects, capsys, task, override, message):
+    # with arguments that end each run at once should the key be taken (no --seq, no checkpoint, no world)
+    args = {"predict": ["--input", "objs.npz", "--output", "p.json"], "track": ["run_dir=run"],
+            "calibrate": ["run_dir=run", "data.root=nowhere"], "fit": ["run_dir=run", "init_from=nowhere.ckpt"]}[task]
+    assert main([task, *args, override]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+    assert sorted(p.name for p in objects.iterdir()) == ["objs.npz"]
+
+
+@pytest.mark.parametrize("override", ["+predict.candidates=true", "+cloud_filter.factor=2.0",
+                                      "+data.train_mask_noise.dilation=0.1", "++seed=3"])
+def test_appended_keys_that_something_reads_still_compose(override):
+    from rfmpose.cli import compose_config
+
+    compose_config("predict", [override], check=[override])

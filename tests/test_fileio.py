@@ -140,3 +140,58 @@ def test_non_regular_targets_are_refused_and_left_as_they_are(tmp_path):
     assert real.read_text() == "keep\n"
     with pytest.raises(UserError, match="not a regular file"):
         write_text("/dev/null", "x")
+
+
+def test_a_streamed_file_is_committed_with_the_other_files_or_discarded(tmp_path, monkeypatch):
+    """rfmpose track's transaction: lines stream into a hidden file beside track.jsonl and get its
+    name only with summary.json; a discarded stream or a failed commit changes nothing, and the
+    error names the target whose write failed."""
+    import errno
+
+    from rfmpose.fileio import StreamedFile, write_files
+
+    track, summary = tmp_path / "track.jsonl", tmp_path / "summary.json"
+    track.write_text("old lines\n")
+    summary.write_text("old summary\n")
+    stream = StreamedFile(track)
+    stream.write("line 1\n")
+    assert open(stream.staging).read() == "line 1\n" and os.path.basename(stream.staging).startswith(".track.jsonl.")
+    stream.discard()
+    assert sorted(os.listdir(tmp_path)) == ["summary.json", "track.jsonl"] and track.read_text() == "old lines\n"
+
+    stream = StreamedFile(track)
+    stream.write("line 1\n")
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left")))
+    with pytest.raises(OSError, match="No space left") as failed:
+        write_files({summary: "new summary\n"}, streamed=[stream])
+    assert failed.value.filename in (str(track), str(summary))
+    stream.discard()
+    assert sorted(os.listdir(tmp_path)) == ["summary.json", "track.jsonl"] and summary.read_text() == "old summary\n"
+
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    stream = StreamedFile(track)
+    stream.write("line 1\n")
+    write_files({summary: "new summary\n"}, streamed=[stream])
+    assert (track.read_text(), summary.read_text()) == ("line 1\n", "new summary\n")
+    assert sorted(os.listdir(tmp_path)) == ["summary.json", "track.jsonl"]
+
+
+def test_write_files_names_the_target_whose_write_failed(tmp_path, monkeypatch):
+    import errno
+
+    from rfmpose.fileio import write_files
+
+    real_fsync, calls = os.fsync, []
+
+    def second_fails(fd):
+        calls.append(fd)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", second_fails)
+    with pytest.raises(OSError) as failed:
+        write_files({tmp_path / "a.txt": "a", tmp_path / "b.txt": "b"})
+    assert failed.value.filename == str(tmp_path / "b.txt") and failed.value.errno == errno.ENOSPC
+    assert os.listdir(tmp_path) == []

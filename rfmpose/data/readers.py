@@ -34,6 +34,27 @@ def _open_image(path: Path) -> np.ndarray:
         raise UserError(f"cannot read image {path}: {one_line(exc)}") from None
 
 
+#: How to turn a float depth map in metres into the PNG rfmpose reads (in an error message).
+FLOAT_DEPTH_HINT = ("a float depth is usually metres; convert it with "
+                    "PIL.Image.fromarray(np.round(depth_m * 1000).astype(np.uint16)).save('depth.png')")
+#: The first bytes of a .npy file.
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+def _refuse_arrays(path: Path) -> None:
+    """Refuse a NumPy ``.npy`` / ``.npz`` given as a depth image, saying how to convert it."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(len(_NPY_MAGIC))
+    except OSError:
+        return  # missing or unreadable: _open_image says so
+    if path.suffix.lower() in (".npy", ".npz") or head == _NPY_MAGIC:
+        raise UserError(f"depth image {path} is a NumPy array file, not an image; depth must be a single-channel "
+                        f"16-bit PNG in millimetres: convert it with d = np.load({str(path)!r}) and "
+                        "PIL.Image.fromarray(np.round(d * 1000).astype(np.uint16)).save('depth.png') for metres "
+                        "(d.astype(np.uint16) for millimetres)")
+
+
 def read_depth(path: str | Path, strict: bool = False) -> np.ndarray:
     """Depth in millimetres, ``(H, W)`` uint16.
 
@@ -51,8 +72,12 @@ def read_depth(path: str | Path, strict: bool = False) -> np.ndarray:
         UserError: Missing or unreadable, a channel count other than 1 or 3, a non-integer
             dtype, values outside 0..65535, or (strict) an 8-bit or colour image.
     """
-    arr = _open_image(Path(path))
     expected = "expected a single-channel 16-bit PNG in millimetres (or CAMERA25's 3-channel encoding)"
+    try:
+        arr = _open_image(Path(path))
+    except UserError:
+        _refuse_arrays(Path(path))  # a .npy says how to convert it
+        raise
     if arr.ndim == 3:
         if arr.shape[2] != 3:
             raise UserError(f"depth image {path} has {arr.shape[2]} channels; {expected}")
@@ -63,7 +88,8 @@ def read_depth(path: str | Path, strict: bool = False) -> np.ndarray:
         depth[depth == 32001] = 0
         return depth.astype(np.uint16)
     if arr.ndim != 2 or arr.dtype not in (np.uint16, np.int32, np.uint8, np.int16):
-        raise UserError(f"depth image {path} has dtype {arr.dtype} and shape {arr.shape}; {expected}")
+        hint = f": {FLOAT_DEPTH_HINT}" if arr.dtype.kind == "f" else ""
+        raise UserError(f"depth image {path} has dtype {arr.dtype} and shape {arr.shape}; {expected}{hint}")
     if strict and arr.dtype == np.uint8:
         raise UserError(f"depth image {path} is 8-bit (at most 255 mm), likely a visualisation; {expected}")
     if arr.size and arr.dtype in (np.int32, np.int16) and (arr.min() < 0 or arr.max() > 65535):

@@ -440,13 +440,16 @@ def run(cfg: Any) -> int:
 
 
 def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candidates: Any) -> None:
-    """``predictions.jsonl``, ``metrics.json``, ``config.yaml`` (and ``candidates.npz``) as one
-    transaction: a failed write leaves the run folder as it was, never half of two runs.
+    """``predictions.jsonl``, ``metrics.json``, ``config.yaml`` (and ``candidates.npz``, the
+    figures, ``nocs_results/``) as one transaction: a failed write leaves the run folder as it
+    was, never half of two runs. Once they are in place, the outputs of an earlier eval that this
+    one did not write (``candidates.npz``, a figure, NOCS result files) are removed: the folder
+    holds one run.
 
     Raises:
         UserError: A target that cannot be written, or a write that failed (nothing replaced).
     """
-    from rfmpose.cli import config_text
+    from rfmpose.rundir import config_text
     from rfmpose.viewer.candidates import CANDIDATES_FILE
 
     outputs = {run_dir / PREDICTIONS_FILE: "".join(json.dumps(json_safe(r), allow_nan=False) + "\n" for r in records),
@@ -468,10 +471,12 @@ def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candid
     except OSError as exc:
         raise UserError(f"run_dir={run_dir}: cannot write the results ({exc.strerror or exc}); the folder "
                         "was left as it was") from None
-    if nocs_dir.is_dir():  # an earlier run's result files of frames this run has not written
-        for stale in nocs_dir.glob("results_*.pkl"):
-            if stale not in outputs:
-                stale.unlink()
+    stale = [run_dir / name for name in (CANDIDATES_FILE, MAP_FIGURE, CONFIDENCE_FIGURE)]
+    if nocs_dir.is_dir():  # an earlier run's result files (of frames this run has not written)
+        stale += sorted(nocs_dir.glob("results_*.pkl"))
+    for path in stale:
+        if path not in outputs and (path.is_file() or path.is_symlink()):
+            path.unlink()
 
 
 def _candidate_recorder(estimator: Any, ckpt: str) -> Any:

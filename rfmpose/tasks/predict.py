@@ -15,13 +15,15 @@ Inputs (``cfg.predict.*``, set by the CLI flags):
 Output (``--output F.json``, written atomically): a list with one entry per object in input
 order, ``{"index", "category", "R" (3×3), "t" (3)}`` plus ``"size"`` when the model predicts
 one. With ``--candidates``, also ``OUT.candidates.npz`` next to it: every object's K candidates,
-their scores and what the ranker kept (:mod:`rfmpose.viewer.candidates`), for ``rfmpose view OUT.json``.
+their scores and what the ranker kept (:mod:`rfmpose.viewer.candidates`), for ``rfmpose view OUT.json``;
+the two are one transaction (:func:`rfmpose.fileio.write_files`): both are replaced, or neither.
 Every bad input raises :class:`rfmpose.errors.UserError` before the output is touched; an
 output that is one of the input files, or read-only, is refused before any work.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import sys
@@ -408,7 +410,7 @@ def run(cfg: Any) -> int:
     """
     from rfmpose.api import PoseEstimator, validate_inputs
     from rfmpose.config import int_setting
-    from rfmpose.fileio import write_json, write_text
+    from rfmpose.fileio import json_safe
     from rfmpose.inference.loading import BASELINE_PREFIX
     from rfmpose.inference.settings import from_config
 
@@ -427,15 +429,14 @@ def run(cfg: Any) -> int:
     start = time.perf_counter()
     poses = estimator.estimate_batch(clouds, categories, return_candidates=with_candidates)
     seconds = time.perf_counter() - start
-    try:  # the candidates first: a failure there leaves the previous JSON and candidates as they were
-        saved = save_candidates(cfg, estimator, clouds, poses, output) if with_candidates else None
-        if obj_ids is not None:
-            write_text(output, bop_csv(poses, int(_get(cfg, "bop_scene", 0) or 0), int(_get(cfg, "bop_image", 0) or 0),
-                                       obj_ids, seconds))
-        else:
-            write_json(output, records(poses))
-    except OSError as exc:
-        raise UserError(f"--output {output}: cannot write ({exc.strerror or exc})") from None
+    outputs = candidate_file(cfg, estimator, clouds, poses, output) if with_candidates else {}
+    saved = next(iter(outputs), None)
+    if obj_ids is not None:
+        outputs[output] = bop_csv(poses, int(_get(cfg, "bop_scene", 0) or 0), int(_get(cfg, "bop_image", 0) or 0),
+                                  obj_ids, seconds)
+    else:
+        outputs[output] = json.dumps(json_safe(records(poses)), indent=2, allow_nan=False) + "\n"
+    write_outputs(outputs, output)
     print(f"rfmpose predict: {len(poses)} pose(s) -> {output}")
     for p in poses:
         if p.get("inlier_fraction", 1.0) < LOW_INLIER_FRACTION:
@@ -446,10 +447,28 @@ def run(cfg: Any) -> int:
     return 0
 
 
-def save_candidates(cfg: Any, estimator: Any, clouds: list[np.ndarray], poses: list[dict[str, Any]],
-                    output: Path) -> Path:
-    """Write ``OUT.candidates.npz`` of ``--candidates`` (with the depth image's cloud for a
-    ``--depth`` input); returns its path."""
+def write_outputs(outputs: dict[Path, str | bytes], output: Path) -> None:
+    """Write the JSON (or CSV) and the candidates file as one transaction.
+
+    Raises:
+        UserError: A write that failed, naming the file (``--output`` or ``--candidates``); both
+            outputs are then as they were.
+    """
+    from rfmpose.fileio import write_files
+
+    flags = {path: "--output" if path == output else "--candidates" for path in outputs}
+    try:
+        write_files(outputs)
+    except OSError as exc:  # write_files names the target whose write failed
+        failed = Path(exc.filename) if exc.filename and Path(exc.filename) in flags else output
+        both = "; neither file was replaced" if len(outputs) > 1 else ""
+        raise UserError(f"{flags[failed]} {failed}: cannot write it ({exc.strerror or exc}){both}") from None
+
+
+def candidate_file(cfg: Any, estimator: Any, clouds: list[np.ndarray], poses: list[dict[str, Any]],
+                   output: Path) -> dict[Path, bytes]:
+    """``OUT.candidates.npz`` of ``--candidates`` (with the depth image's cloud for a ``--depth``
+    input): its path and content."""
     from rfmpose.viewer.candidates import CandidateRecorder, candidates_path_of_output
 
     recorder = CandidateRecorder("predict", estimator.ranker, estimator.keep_ratio, estimator.model)
@@ -460,4 +479,4 @@ def save_candidates(cfg: Any, estimator: Any, clouds: list[np.ndarray], poses: l
 
         depth, intr = depth_and_camera(cfg)
         recorder.frame_points = backproject(depth, depth > 0, intr)
-    return recorder.save(candidates_path_of_output(output))
+    return {candidates_path_of_output(output): recorder.to_bytes()}

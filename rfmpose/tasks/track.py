@@ -9,8 +9,10 @@ reads all three. A BOP scene folder (``scene_camera.json``, ``scene_gt.json``, `
 Labels are used only for scoring. The camera is ``--intrinsics`` (``fx,fy,cx,cy``
 or a file), else the folder's ``intrinsics.json`` / ``intrinsics.txt``, else the kind's (REAL275's).
 CKPT is any checkpoint of ``rfmpose fit`` or a model name (default: the bundled model). Writes
-into ``cfg.run_dir``: ``track.jsonl`` (one line per frame and instance, streamed) and
-``summary.json`` (atomically, with the frame rates), and prints the summary table.
+into ``cfg.run_dir``, as one transaction when the run completes: ``track.jsonl`` (one line per
+frame and instance, streamed into a hidden staging file beside it), ``summary.json`` (with the
+frame rates) and ``config.yaml``; a run that stops early leaves the folder as it was. Prints the
+summary table.
 
 Settings (``configs/config.yaml``, ``track:``): ``init`` (``auto``: ``gt_noise`` with label
 files, ``detect`` without | ``gt_noise`` | ``detect``),
@@ -89,6 +91,7 @@ def run(cfg) -> int:
             instead of a trained model, or bad ``track`` settings.
     """
     from rfmpose.inference.loading import load_estimator
+    from rfmpose.rundir import config_text
     from rfmpose.tracking import SUMMARY_FILE, TRACK_FILE, format_summary, track_sequence
 
     source, settings, seq_path = _source_and_settings(cfg)
@@ -103,7 +106,8 @@ def run(cfg) -> int:
             "model": getattr(estimator, "name", None),
             "settings": settings.as_dict()}
     callback = track_sequence(model, source, run_dir, settings, device=device, info=info,
-                              networks=getattr(estimator, "networks", None), progress=True)
+                              networks=getattr(estimator, "networks", None), progress=True,
+                              files={"config.yaml": config_text(cfg)})
     print(format_summary(callback.summary, title=f"tracking {seq_path.name} ({info['model']}, init={settings.init})"))
     if source.skipped:
         print(f"{source.skipped} instance-frames had fewer than {int(cfg.track.min_points)} points (counted absent)")

@@ -74,7 +74,8 @@ class FrameProgress(L.Callback):
 
 def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, settings: TrackSettings, device: str = "cpu",
                    info: dict[str, Any] | None = None, callbacks: Sequence[L.Callback] = (),
-                   networks: Any = None, progress: bool = False) -> TrackingCallback:
+                   networks: Any = None, progress: bool = False,
+                   files: dict[str, str | bytes] | None = None) -> TrackingCallback:
     """Track every instance of ``frames`` with ``model`` (a :class:`~rfmpose.models.pose_model.PoseModel`).
 
     Args:
@@ -88,17 +89,19 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
         networks: The runner of the model's networks (``PoseEstimator.networks``, a backend's);
             None: the model's modules in torch.
         progress: Report the frames done and the time left on stderr (:mod:`rfmpose.progress`).
+        files: More files of the run (name in ``run_dir`` -> content: ``config.yaml``), put in
+            place with ``track.jsonl`` and ``summary.json`` when the run completes.
 
     Returns:
         The :class:`TrackingCallback` (``records``, ``summary``, ``states``).
 
     Raises:
-        KeyboardInterrupt: On Ctrl-C (after ``track.jsonl`` got every finished frame; no
-            ``summary.json``), with the SIGINT handler restored.
+        KeyboardInterrupt: On Ctrl-C, with the SIGINT handler restored; as after any error, the
+            run wrote nothing (its staging file is removed) and ``run_dir`` is as it was.
     """
     module = TrackingModule(model, settings, networks=networks)
     module.eval()
-    callback = TrackingCallback(run_dir, settings, info=info)
+    callback = TrackingCallback(run_dir, settings, info=info, files=files)
     dataset = FrameDataset(frames)
     loader = DataLoader(dataset, batch_size=None, shuffle=False, num_workers=0)
     if progress:
@@ -119,8 +122,8 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
         if not callback.interrupted:
             raise
         frames_done = len({r["frame"] for r in callback.records})
-        print(f"tracking interrupted after {frames_done} frames; {callback.track_path} keeps them",
-              file=sys.stderr)
+        print(f"tracking interrupted after {frames_done} frames; nothing was written ({callback.run_dir} "
+              "was left as it was)", file=sys.stderr)
         raise KeyboardInterrupt from None
     finally:
         if signal.getsignal(signal.SIGINT) != handler and handler is not None:

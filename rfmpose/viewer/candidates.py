@@ -185,6 +185,27 @@ class CandidateFile:
     frame_points: np.ndarray | None
 
 
+#: The fields of ``info`` the reader checks, with their JSON types (any may be missing).
+INFO_FIELDS: dict[str, tuple[tuple[type, ...], str]] = {
+    "version": ((int,), "an integer"),
+    "source": ((str,), "a string"),
+    "ranker": ((str,), "a string"),
+    "score": ((str, type(None)), "a string or null"),
+    "keep_ratio": ((int, float, type(None)), "a number or null"),
+    "num_candidates": ((int,), "an integer"),
+}
+
+
+def _check_info(path: Path, info: dict[str, Any], expected: str) -> None:
+    """Refuse an ``info`` field of the wrong JSON type (one line naming the field)."""
+    for key, (types, what) in INFO_FIELDS.items():
+        value = info.get(key)
+        if key in info and (not isinstance(value, types) or isinstance(value, bool)):
+            shown = json.dumps(value)
+            shown = shown if len(shown) <= 40 else shown[:37] + "..."
+            raise UserError(f"{path}: its info's {key} is {shown}; expected {what} in {expected}")
+
+
 def _scores(values: np.ndarray) -> np.ndarray | None:
     return None if np.isnan(values).all() else values
 
@@ -230,6 +251,7 @@ def read_candidates(path: str | Path) -> CandidateFile:
         raise UserError(f"{path}: its info is not JSON ({exc}); expected {expected}") from None
     if not isinstance(info, dict):
         raise UserError(f"{path}: its info is {type(info).__name__}, not a JSON object; expected {expected}")
+    _check_info(path, info, expected)
     _check_shapes(path, arrays, expected)
     offsets = arrays["offsets"]
     sets = [CandidateSet(arrays["R"][i], arrays["t"][i], arrays["keep_rot"][i], arrays["keep_trans"][i],

@@ -77,7 +77,8 @@ def test_the_model_gives_a_valid_pose_or_a_one_line_error(estimator, n, magnitud
         pose = estimator.estimate(pts, "mug")
     except Exception as exc:  # noqa: BLE001
         _one_line(exc)
-        assert any(text in str(exc) for text in ("non-finite pose", "m from the camera", "spans", "same point")), exc
+        assert any(text in str(exc) for text in ("non-finite pose", "m from the camera", "behind the camera", "spans",
+                                                 "same point")), exc
         return
     assert_rotation(pose["R"])
     assert np.isfinite(pose["t"]).all()

@@ -222,6 +222,7 @@ def _hostile_files(tmp_path):
     Image.fromarray(rng.integers(0, 255, (48, 64, 4)).astype(np.uint8)).save(tmp_path / "rgba.png")
     Image.fromarray((depth // 10).astype(np.uint8)).save(tmp_path / "depth8.png")
     Image.fromarray(depth.astype(np.float32) / 1000).save(tmp_path / "depth_m.tiff")
+    np.save(tmp_path / "dm.npy", depth.astype(np.float32) / 1000)
     Image.fromarray(np.zeros_like(depth)).save(tmp_path / "zero_depth.png")
     Image.fromarray(np.full_like(mask, 255)).save(tmp_path / "background.png")
     Image.fromarray(np.zeros_like(mask)).save(tmp_path / "zeros.png")
@@ -250,7 +251,12 @@ HOSTILE = {
     "8-bit depth": (_depth_case("depth8.png", "mask.png", "--instance", "1", "--category", "mug"),
                     "depth8.png is 8-bit (at most 255 mm)"),
     "float depth": (_depth_case("depth_m.tiff", "mask.png", "--instance", "1", "--category", "mug"),
-                    "depth_m.tiff has dtype float32"),
+                    "depth_m.tiff has dtype float32 and shape (48, 64); expected a single-channel 16-bit PNG in "
+                    "millimetres (or CAMERA25's 3-channel encoding): a float depth is usually metres; convert it with "
+                    "PIL.Image.fromarray(np.round(depth_m * 1000).astype(np.uint16)).save('depth.png')"),
+    "npy depth": (_depth_case("dm.npy", "mask.png", "--instance", "1", "--category", "mug"),
+                  "dm.npy is a NumPy array file, not an image; depth must be a single-channel 16-bit PNG in "
+                  "millimetres: convert it with d = np.load("),
     "all-zero depth": (_depth_case("zero_depth.png", "mask.png", "--instance", "1", "--category", "mug"),
                        "the selected pixels have no valid depth (> 0)"),
     "mask without instance": (_depth_case("depth.png", "background.png", "--category", "mug"),
@@ -273,7 +279,7 @@ def test_hostile_depth_mask_and_files_exit_2_and_keep_the_previous_output(tmp_pa
     out.parent.mkdir()
     for name, (args, message) in HOSTILE.items():
         out.write_text("previous run\n")
-        args = [tmp_path / a if str(a).endswith((".png", ".tiff", ".npz", ".ply")) else a for a in args]
+        args = [tmp_path / a if str(a).endswith((".png", ".tiff", ".npz", ".npy", ".ply")) else a for a in args]
         code = predict("--ckpt", fm_ckpt, *args, "--output", out)
         err = capsys.readouterr().err
         assert code == 2, name
@@ -373,6 +379,35 @@ def test_candidates_output_is_checked_with_the_json_before_anything_is_written(t
     assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.npy", "--category", "mug", "--output", out,
                    "--candidates") == 0
     assert read(out)[0]["category"] == "mug" and np.load(clash)["R"].shape[0] == 1
+
+
+@pytest.mark.parametrize("failing", ["candidates", "json"])
+def test_a_failed_write_replaces_neither_the_json_nor_the_candidates(tmp_path, fm_ckpt, capsys, monkeypatch, failing):
+    """The JSON and its candidates file are one transaction: a write that fails (a full disk) on
+    either leaves both as they were, and the message names the file that failed."""
+    import errno
+    import os
+
+    np.save(tmp_path / "c.npy", cloud(300, (0.1, 0.0, 0.8)))
+    out, cands = tmp_path / "p.json", tmp_path / "p.candidates.npz"
+    out.write_text("previous\n")
+    cands.write_bytes(b"previous candidates")
+    real_fsync, calls = os.fsync, []
+
+    def full_disk(fd):  # the candidates are synced first, then the JSON
+        calls.append(fd)
+        if len(calls) == {"candidates": 1, "json": 2}[failing]:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", full_disk)
+    assert predict("--ckpt", fm_ckpt, "--input", tmp_path / "c.npy", "--category", "mug", "--output", out,
+                   "--candidates") == 2
+    err = capsys.readouterr().err.strip()
+    named = {"candidates": f"--candidates {cands}", "json": f"--output {out}"}[failing]
+    assert err == f"rfmpose predict: error: {named}: cannot write it (No space left on device); neither file was replaced"
+    assert out.read_text() == "previous\n" and cands.read_bytes() == b"previous candidates"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npy", "p.candidates.npz", "p.json"]  # no staging left
 
 
 def test_bop_csv_has_the_bop19_columns_rotations_and_millimetres(tmp_path, fm_ckpt, capsys):

@@ -290,3 +290,58 @@ def test_a_failed_write_leaves_the_earlier_run_folder_as_it_was(tiny_world, tmp_
     assert main([*args, "seed=5"]) == 0
     assert "replacing the results of an earlier eval" in capsys.readouterr().err
     assert "seed: 5" in (run_dir / "config.yaml").read_text()
+
+
+@pytest.mark.parametrize("holds", ["track", "yours"])
+def test_eval_into_a_folder_of_another_run_or_of_your_files_is_refused(holds, tiny_world, tmp_path, capsys):
+    """A run folder is new, empty or an earlier eval's: an eval into a track run's folder, or one
+    holding a config.yaml of yours without metrics.json, would mix runs: refused, nothing changed."""
+    from rfmpose.cli import main
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    files = {"track": {"track.jsonl": "{}\n", "summary.json": "{}\n", "config.yaml": "task: track\n"},
+             "yours": {"config.yaml": "my: settings\n", "notes.txt": "mine\n"}}[holds]
+    for name, text in files.items():
+        (run_dir / name).write_text(text)
+    assert main(["eval", "ckpt=baseline:centroid", "data=synth_tiny", f"run_dir={run_dir}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert {"track": f"run_dir={run_dir} holds the results of an earlier track run (summary.json, track.jsonl); eval "
+                     "writes into a new or empty folder or an earlier eval run's (replacing its results); choose "
+                     "another run_dir",
+            "yours": f"run_dir={run_dir} is not empty and not an earlier eval run (no metrics.json; it holds "
+                     "config.yaml, notes.txt)"}[holds] in err
+    assert {p.name: p.read_text() for p in run_dir.iterdir()} == files
+
+
+def test_a_later_eval_without_candidates_or_figures_removes_the_earlier_ones(tiny_world, tmp_path, capsys):
+    """candidates.npz (and map_curves.png) of an earlier eval are not left beside the new
+    predictions they do not belong to: removed once the new results are in place."""
+    from rfmpose.cli import main
+
+    run_dir = tmp_path / "run"
+    args = ["eval", "ckpt=bundled", "data=synth_tiny", f"run_dir={run_dir}", "sampling.num_candidates=4",
+            "sampling.steps=2", "eval.max_batches=1"]
+    assert main([*args, "eval.save_candidates=true"]) == 0
+    assert {"candidates.npz", "map_curves.png"} <= {p.name for p in run_dir.iterdir()}
+    assert main([*args, "eval.map=false"]) == 0
+    capsys.readouterr()
+    # (the bundled model is calibrated: each run writes its confidence.png)
+    assert sorted(p.name for p in run_dir.iterdir()) == ["confidence.png", "config.yaml", "metrics.json",
+                                                         "predictions.jsonl"]
+
+
+@pytest.mark.parametrize("refusal", ["empty_checkpoint", "missing_data_root"])
+def test_a_refused_eval_leaves_no_new_run_folder(refusal, tiny_world, tmp_path, capsys):
+    from rfmpose.cli import main
+
+    (tmp_path / "empty.ckpt").write_bytes(b"")
+    run_dir = tmp_path / "new" / "run"
+    extra = {"empty_checkpoint": [f"ckpt={tmp_path / 'empty.ckpt'}", "data=synth_tiny"],
+             "missing_data_root": ["ckpt=baseline:centroid", f"data.root={tmp_path / 'nowhere'}"]}[refusal]
+    assert main(["eval", *extra, f"run_dir={run_dir}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and {"empty_checkpoint": "is empty (0 bytes)",
+                                           "missing_data_root": "no synthetic world at"}[refusal] in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.ckpt"]  # neither run nor new/ is left

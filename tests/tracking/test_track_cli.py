@@ -198,3 +198,73 @@ def test_a_frame_with_its_own_intrinsics(seq_dir, fm_ckpt, tmp_path, capsys):
                   for run in ("same", "zoom"))
     assert [r["t"] for r in same if r["frame"] < 3] == [r["t"] for r in zoom if r["frame"] < 3]
     assert [r["t"] for r in same if r["frame"] == 3] != [r["t"] for r in zoom if r["frame"] == 3]
+
+
+def _earlier_track(seq_dir, fm_ckpt, run, capsys):
+    """A finished track run in ``run``; returns its files' bytes."""
+    assert _track(seq_dir, fm_ckpt, run) == 0
+    capsys.readouterr()
+    return {p.name: p.read_bytes() for p in run.iterdir()}
+
+
+@pytest.mark.parametrize("kind", ["link", "fifo"])
+def test_track_outputs_that_are_links_or_devices_are_refused_before_any_work(kind, seq_dir, fm_ckpt, tmp_path,
+                                                                              capsys):
+    """track.jsonl a link (to any file) or not a regular file: refused as every output is, nothing changed."""
+    import os
+
+    run = tmp_path / "run"
+    _earlier_track(seq_dir, fm_ckpt, run, capsys)
+    elsewhere = tmp_path / "elsewhere.txt"
+    elsewhere.write_text("not yours\n")
+    (run / TRACK_FILE).unlink()
+    if kind == "link":
+        (run / TRACK_FILE).symlink_to(elsewhere)
+    else:
+        os.mkfifo(run / TRACK_FILE)  # opened for writing, a FIFO would block: as a device, never written
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and not p.is_symlink()}
+    assert _track(seq_dir, fm_ckpt, run) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    what = "is a symbolic link; rfmpose does not replace links" if kind == "link" else "is not a regular file"
+    assert err.startswith(f"rfmpose track: error: {run / TRACK_FILE} {what}")
+    assert elsewhere.read_text() == "not yours\n"
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and not p.is_symlink()} == before
+    assert sorted(p.name for p in run.iterdir()) == ["config.yaml", SUMMARY_FILE, TRACK_FILE]
+
+
+def test_a_track_that_fails_mid_run_leaves_the_earlier_run_as_it_was(seq_dir, fm_ckpt, tmp_path, capsys):
+    """A truncated 0003_depth.png stops the run at frame 3: the folder keeps the earlier run's
+    track.jsonl, summary.json and config.yaml (not a mix of two runs), and no staging file."""
+    scene = tmp_path / "scene_1"
+    shutil.copytree(seq_dir, scene)
+    run = tmp_path / "run"
+    before = _earlier_track(scene, fm_ckpt, run, capsys)
+    depth = scene / "0003_depth.png"
+    depth.write_bytes(depth.read_bytes()[:200])
+    assert _track(scene, fm_ckpt, run, "seed=7") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"rfmpose track: error: cannot read image {depth}")
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before  # every name, hidden ones too
+    fresh = tmp_path / "fresh"
+    assert _track(scene, fm_ckpt, fresh) == 2
+    capsys.readouterr()
+    assert not fresh.exists()  # a folder the failed run made is removed again
+
+
+@pytest.mark.parametrize("holds", ["eval", "yours"])
+def test_track_into_a_folder_of_another_run_or_of_your_files_is_refused(holds, seq_dir, fm_ckpt, tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    files = {"eval": {"metrics.json": "{}\n", "predictions.jsonl": "", "config.yaml": "task: eval\n"},
+             "yours": {"config.yaml": "my: settings\n"}}[holds]
+    for name, text in files.items():
+        (run / name).write_text(text)
+    assert _track(seq_dir, fm_ckpt, run) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert {"eval": f"run_dir={run} holds the results of an earlier eval run (metrics.json, predictions.jsonl); "
+                    "track writes into a new or empty folder or an earlier track run's",
+            "yours": f"run_dir={run} is not empty and not an earlier track run (no summary.json; it holds "
+                     "config.yaml)"}[holds] in err
+    assert {p.name: p.read_text() for p in run.iterdir()} == files

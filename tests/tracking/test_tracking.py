@@ -143,32 +143,47 @@ def test_an_instance_back_after_a_gap_is_reinitialised(fm, frames, tmp_path, mon
 
 
 class _StopAt(L.Callback):
-    """Raises at the start of frame ``n``; first reads the stream as another process would
-    (before the tracking callback closes its file), so the test sees what was flushed."""
+    """Raises at the start of frame ``n``; first reads the stream as another process would (the
+    hidden staging file beside track.jsonl), so the test sees what was flushed."""
 
-    def __init__(self, n, path):
-        self.n, self.path, self.seen = n, path, None
+    def __init__(self, n, folder):
+        self.n, self.folder, self.seen = n, folder, None
 
     def on_predict_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0):
         if batch_idx == self.n:
-            self.seen = self.path.read_text()
+            (staging,) = self.folder.glob(f".{TRACK_FILE}.*.tmp")
+            self.seen = staging.read_text()
             raise RuntimeError(f"stop at frame {self.n}")
 
 
-def test_streamed_lines_survive_an_interrupt(fm, frames, tmp_path):
+def _earlier_run(folder):
+    """The files of an earlier track run in ``folder``; returns their contents."""
+    files = {TRACK_FILE: '{"frame": 0}\n', SUMMARY_FILE: '{"earlier": true}\n', "config.yaml": "earlier: run\n"}
+    for name, text in files.items():
+        (folder / name).write_text(text)
+    return files
+
+
+def _contents(folder):
+    return {p.name: p.read_text() for p in folder.iterdir()}
+
+
+def test_a_run_that_stops_early_leaves_the_earlier_run_and_no_staging_file(fm, frames, tmp_path):
+    """Lines stream frame by frame into a hidden staging file; a failure part way (a truncated
+    depth image, ...) removes it and leaves the folder's earlier run as it was, not a mix."""
+    earlier = _earlier_run(tmp_path)
     n = 3
-    stop = _StopAt(n, tmp_path / TRACK_FILE)
+    stop = _StopAt(n, tmp_path)
     with pytest.raises(RuntimeError, match="stop at frame 3"):
-        track_sequence(fm, frames, tmp_path, TrackSettings(**FAST), callbacks=[stop])
-    text = (tmp_path / TRACK_FILE).read_text()
-    assert stop.seen == text  # flushed frame by frame, nothing left for the close
-    assert text.endswith("\n")
-    lines = [json.loads(line) for line in text.splitlines()]
-    per_frame = len(frames[0].samples)
-    assert len(lines) == n * per_frame
-    assert sorted({r["frame"] for r in lines}) == list(range(n))
+        track_sequence(fm, frames, tmp_path, TrackSettings(**FAST), callbacks=[stop], files={"config.yaml": "new\n"})
+    assert stop.seen.endswith("\n")  # flushed frame by frame, never half a frame
+    lines = [json.loads(line) for line in stop.seen.splitlines()]
+    assert len(lines) == n * len(frames[0].samples) and sorted({r["frame"] for r in lines}) == list(range(n))
     assert all(len(r["R"]) == 3 and len(r["t"]) == 3 for r in lines)
-    assert not (tmp_path / SUMMARY_FILE).exists()
+    assert _contents(tmp_path) == earlier  # the earlier run's three files, nothing hidden beside them
+    cb = track_sequence(fm, frames, tmp_path, TrackSettings(**FAST), files={"config.yaml": "new\n"})
+    assert _contents(tmp_path).keys() == earlier.keys() and (tmp_path / "config.yaml").read_text() == "new\n"
+    assert len(_lines(tmp_path)) == len(cb.records) and json.loads((tmp_path / SUMMARY_FILE).read_text())["frames"] == 6
 
 
 class _CtrlC(L.Callback):
@@ -177,14 +192,29 @@ class _CtrlC(L.Callback):
             raise KeyboardInterrupt
 
 
-def test_ctrl_c_keeps_the_finished_frames_and_raises_keyboard_interrupt(fm, frames, tmp_path, capsys):
+def test_ctrl_c_raises_keyboard_interrupt_and_leaves_the_folder_as_it_was(fm, frames, tmp_path, capsys):
     handler = signal.getsignal(signal.SIGINT)
+    earlier = _earlier_run(tmp_path)
     with pytest.raises(KeyboardInterrupt):
         track_sequence(fm, frames, tmp_path, TrackSettings(**FAST), callbacks=[_CtrlC()])
     assert signal.getsignal(signal.SIGINT) == handler
-    assert "interrupted after 2 frames" in capsys.readouterr().err
-    assert {r["frame"] for r in _lines(tmp_path)} == {0, 1}
-    assert not (tmp_path / SUMMARY_FILE).exists()
+    assert f"interrupted after 2 frames; nothing was written ({tmp_path} was left as it was)" in capsys.readouterr().err
+    assert _contents(tmp_path) == earlier
+
+
+@pytest.mark.parametrize("output", [TRACK_FILE, SUMMARY_FILE, "config.yaml"])
+@pytest.mark.parametrize("kind", ["to_a_file", "to_dev_null"])
+def test_an_output_that_is_a_link_is_refused_before_anything_is_written(fm, frames, tmp_path, output,
+                                                                                   kind):
+    from rfmpose.errors import UserError
+
+    target = tmp_path / "elsewhere.txt"
+    target.write_text("not yours\n")
+    (tmp_path / output).symlink_to(target if kind == "to_a_file" else "/dev/null")
+    with pytest.raises(UserError, match="symbolic link; rfmpose does not replace links or write through them"):
+        track_sequence(fm, frames, tmp_path, TrackSettings(**FAST), files={"config.yaml": "new\n"})
+    assert target.read_text() == "not yours\n" and sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["elsewhere.txt", output])
 
 
 def test_summary_against_hand_computed_values():

@@ -112,3 +112,36 @@ def test_a_corrupt_candidates_file_is_a_one_line_error(eval_run, tmp_path, corru
     with pytest.raises(UserError, match=str(path)) as info:
         read_candidates(path)
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(("field", "value", "expected"), [
+    ("score", [1], 'its info\'s score is [1]; expected a string or null'),
+    ("keep_ratio", "<b>x</b>", 'its info\'s keep_ratio is "<b>x</b>"; expected a number or null'),
+    ("keep_ratio", True, "its info's keep_ratio is true; expected a number or null"),
+    ("num_candidates", {"k": 1}, 'its info\'s num_candidates is {"k": 1}; expected an integer'),
+])
+def test_candidates_info_of_the_wrong_types_is_a_one_line_error_naming_the_field(eval_run, tmp_path, field, value,
+                                                                                 expected):
+    """Valid JSON of the wrong types (a list as the score kind, markup as rho) used to end the
+    viewer in a TypeError / ValueError; the reader refuses it, naming the file and the field."""
+    import json
+    import shutil
+
+    import numpy as np
+
+    from rfmpose.errors import UserError
+    from rfmpose.viewer.app import legend_html, panel_markdown
+    from rfmpose.viewer.runs import load_run
+
+    run = tmp_path / "run"
+    shutil.copytree(eval_run, run)
+    with np.load(run / "candidates.npz", allow_pickle=False) as data:
+        arrays = {key: data[key] for key in data.files}
+    info = json.loads(str(arrays["info"]))
+    arrays["info"] = np.array(json.dumps({**info, field: value}))
+    np.savez(run / "candidates.npz", **arrays)
+    with pytest.raises(UserError) as raised:
+        view = load_run(run)
+        panel_markdown(view), legend_html(view)  # where the wrong types used to fail
+    assert str(raised.value).startswith(f"{run / 'candidates.npz'}: {expected} in a candidates.npz written by")
+    assert "\n" not in str(raised.value)
