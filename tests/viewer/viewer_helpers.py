@@ -37,7 +37,7 @@ def stop_view(proc):
 
     proc.send_signal(signal.SIGINT)
     try:
-        proc.wait(timeout=20)
+        proc.wait(timeout=60)  # the server's threads stop within a second idle, far slower on busy cores
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
