@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 
 from rfmpose.viewer.browser import HeadlessBrowser, find_chromium
-from viewer_helpers import K, start_view, stop_view
+from viewer_helpers import K, start_view, stop_view, view_output
 
 pytestmark = pytest.mark.skipif(
     find_chromium() is None,
@@ -46,7 +46,7 @@ def test_the_page_of_an_eval_run_shows_its_frame_objects_and_candidates(eval_run
                                            *(f"/objects/{i}/label" for i in frame)])
     finally:
         stop_view(proc)
-    assert proc.returncode == 0 and "rfmpose view: stopped" in proc.stdout.read()  # Ctrl-C stops it cleanly
+    assert proc.returncode == 0 and "rfmpose view: stopped" in view_output(proc)  # Ctrl-C stops it cleanly
     assert _count(tree, r"/frame/cloud", "PointCloudMessage") == 1
     assert _count(tree, r"/objects/\d+/cloud", "PointCloudMessage") == len(frame)
     assert _count(tree, r"/objects/\d+/(truth|estimate)", "LineSegmentsMessage") == 2 * len(frame)

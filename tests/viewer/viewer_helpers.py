@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 
 #: Candidates per object in the tiny runs.
@@ -16,16 +18,23 @@ URL = re.compile(r"rfmpose view: (http://\S+)")
 
 def start_view(*args, timeout=60.0):
     """``rfmpose view ARGS`` in a child process (the real console script's code path); returns
-    ``(process, url)`` once it printed its URL."""
+    ``(process, url)`` once it printed its URL. Its stderr goes to a file and the rest of its
+    stdout is read by a thread (:func:`view_output`), so that a chatty child never blocks on a
+    full pipe."""
+    err = tempfile.TemporaryFile("w+")
     proc = subprocess.Popen([sys.executable, "-m", "rfmpose", "view", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=err, text=True)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
         if not line and proc.poll() is not None:
-            raise AssertionError(f"rfmpose view exited with {proc.returncode}: {proc.stderr.read()}")
+            err.seek(0)
+            raise AssertionError(f"rfmpose view exited with {proc.returncode}: {err.read()}")
         found = URL.search(line)
         if found:
+            proc.rest = []
+            proc.drain = threading.Thread(target=lambda: proc.rest.extend(proc.stdout), daemon=True)
+            proc.drain.start()
             return proc, found.group(1)
     proc.kill()
     raise AssertionError("rfmpose view printed no URL")
@@ -37,7 +46,13 @@ def stop_view(proc):
 
     proc.send_signal(signal.SIGINT)
     try:
-        proc.wait(timeout=60)  # the server's threads stop within a second idle, far slower on busy cores
+        proc.wait(timeout=60)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
+
+
+def view_output(proc) -> str:
+    """What a stopped :func:`start_view` child printed on stdout after its URL."""
+    proc.drain.join(timeout=10)
+    return "".join(proc.rest)
