@@ -21,9 +21,13 @@ def start_view(*args, timeout=60.0):
     ``(process, url)`` once it printed its URL. Its stderr goes to a file and the rest of its
     stdout is read by a thread (:func:`view_output`), so that a chatty child never blocks on a
     full pipe."""
+    import signal
+
     err = tempfile.TemporaryFile("w+")
+    # Ctrl-C as in a terminal: a test run started in the background (`cmd &`) ignores SIGINT, and
+    # a child would inherit that and never stop on stop_view's SIGINT.
     proc = subprocess.Popen([sys.executable, "-m", "rfmpose", "view", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=err, text=True)
+                            stderr=err, text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
