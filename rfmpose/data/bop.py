@@ -29,7 +29,7 @@ from rfmpose.categories import CATEGORIES
 from rfmpose.data.camera import Intrinsics, backproject
 from rfmpose.data.crops import (
     BOX_KEYS, FIELD_KEYS, MIN_POINTS, CropSet, add_crops, cached_cropset, files_fingerprint, mask_box, save_cropset,
-    settings_hash,
+    settings_hash, stack_crops,
 )
 from rfmpose.data.readers import one_line, read_depth, read_mask
 from rfmpose.errors import UserError
@@ -412,10 +412,7 @@ def build_bop_cropset(split_dir: str | Path, objects: Any, models_info: str | Pa
             return cs
     scenes = [BopScene(d, objects, models_info) for d in scene_dirs]
     clouds, fields, totals = _crop_scenes(scenes, split_dir.name, min_points, cache_points, progress, seed)
-    offsets = np.zeros(len(clouds) + 1, np.int64)
-    offsets[1:] = np.cumsum([len(c) for c in clouds])
-    cs = CropSet(np.concatenate(clouds) if clouds else np.zeros((0, 3), np.float32), offsets,
-                 {k: np.asarray(v) for k, v in fields.items()}, totals["few_points"], sum(len(s) for s in scenes))
+    cs = stack_crops(clouds, fields, totals["few_points"], sum(len(s) for s in scenes))
     print(f"[rfmpose.data] {cs.summary(str(split_dir))}; left out {totals['unmapped']} instances of objects "
           f"not in {OBJECTS_SETTING}", file=sys.stderr)
     if cache_file is not None:

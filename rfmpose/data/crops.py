@@ -359,7 +359,9 @@ def add_crops(crops: list[dict[str, Any]], clouds: list[np.ndarray], fields: dic
             fields[k].append(c[k])
 
 
-def _stack_crops(clouds: list[np.ndarray], fields: dict[str, list], skipped: int, frames: int) -> CropSet:
+def stack_crops(clouds: list[np.ndarray], fields: dict[str, list], skipped: int, frames: int) -> CropSet:
+    """The :class:`CropSet` of crops appended by :func:`add_crops` (empty arrays of the right shapes
+    for none)."""
     offsets = np.zeros(len(clouds) + 1, np.int64)
     offsets[1:] = np.cumsum([len(c) for c in clouds])
     cs = CropSet(
@@ -422,7 +424,7 @@ def build_cropset(
     rng = np.random.default_rng(seed)
     parts = _crop_frames(frames, split_dir.name, kind, min_points, cache_points, detections,
                          load_mug_meta(mug_meta), rng, progress)
-    cs = _stack_crops(*parts, len(frames))
+    cs = stack_crops(*parts, len(frames))
     print(f"[rfmpose.data] {cs.summary(str(split_dir))}", file=sys.stderr)
     if cache_file is not None:
         save_cropset(cs, cache_file)

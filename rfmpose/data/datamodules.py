@@ -249,8 +249,23 @@ class NocsDataModule(_ObjectDataModule):
             self.test_set = self._split(self.test_split, False, self.detections)
 
 
+class _SplitFolderDataModule(_ObjectDataModule):
+    """A data module whose train/val/test sets come from :meth:`_split`, one split folder each."""
+
+    def _split(self, which: str, train: bool) -> ObjectDataset:
+        raise NotImplementedError
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit") and self.train_set is None:
+            self.train_set = self._split("train", True)
+        if stage in (None, "fit", "validate") and self.val_set is None:
+            self.val_set = self._split("val", False)
+        if stage in (None, "test", "predict") and self.test_set is None:
+            self.test_set = self._split("test", False)
+
+
 @register("datamodule", "omni6dpose")
-class Omni6DPoseDataModule(_ObjectDataModule):
+class Omni6DPoseDataModule(_SplitFolderDataModule):
     """Omni6DPose: SOPE (simulated) for training, ROPE (real) for testing.
 
     Args:
@@ -292,17 +307,9 @@ class Omni6DPoseDataModule(_ObjectDataModule):
         _nonempty(cs, self.root / self.splits[which])
         return ObjectDataset(cs, self.num_points, self.augment if train else None, train, self.seed)
 
-    def setup(self, stage: str | None = None) -> None:
-        if stage in (None, "fit") and self.train_set is None:
-            self.train_set = self._split("train", True)
-        if stage in (None, "fit", "validate") and self.val_set is None:
-            self.val_set = self._split("val", False)
-        if stage in (None, "test", "predict") and self.test_set is None:
-            self.test_set = self._split("test", False)
-
 
 @register("datamodule", "bop")
-class BopDataModule(_ObjectDataModule):
+class BopDataModule(_SplitFolderDataModule):
     """BOP-layout split folders (``ROOT/SPLIT/SCENE/...``), the objects of a user's map as
     their categories (:mod:`rfmpose.data.bop`).
 
@@ -347,14 +354,6 @@ class BopDataModule(_ObjectDataModule):
                                self.cache_dir, self.seed)
         _nonempty(cs, path)
         return ObjectDataset(cs, self.num_points, self.augment if train else None, train, self.seed)
-
-    def setup(self, stage: str | None = None) -> None:
-        if stage in (None, "fit") and self.train_set is None:
-            self.train_set = self._split("train", True)
-        if stage in (None, "fit", "validate") and self.val_set is None:
-            self.val_set = self._split("val", False)
-        if stage in (None, "test", "predict") and self.test_set is None:
-            self.test_set = self._split("test", False)
 
 
 __all__ = ["SynthDataModule", "NocsDataModule", "Omni6DPoseDataModule", "BopDataModule"]

@@ -27,7 +27,7 @@ from rfmpose.categories import CATEGORIES
 from rfmpose.data.camera import Intrinsics
 from rfmpose.data.crops import (
     BOX_KEYS, FIELD_KEYS, MIN_POINTS, CropSet, add_crops, cached_cropset, files_fingerprint, mask_box, save_cropset,
-    settings_hash,
+    settings_hash, stack_crops,
 )
 from rfmpose.errors import UserError
 
@@ -204,10 +204,7 @@ def build_omni_cropset(split_dir: str | Path, obj_meta: str | Path | list | None
         for k in totals:
             totals[k] += counts[k]
         add_crops(crops, clouds, fields, cache_points, rng)
-    offsets = np.zeros(len(clouds) + 1, np.int64)
-    offsets[1:] = np.cumsum([len(c) for c in clouds])
-    cs = CropSet(np.concatenate(clouds) if clouds else np.zeros((0, 3), np.float32), offsets,
-                 {k: np.asarray(v) for k, v in fields.items()}, totals["few_points"], len(frames))
+    cs = stack_crops(clouds, fields, totals["few_points"], len(frames))
     print(f"[rfmpose.data] {cs.summary(str(split_dir))}; left out {totals['invalid']} invalid "
           f"objects and {totals['other_class']} objects outside the NOCS categories", file=sys.stderr)
     if cache_file is not None:
