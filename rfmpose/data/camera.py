@@ -27,10 +27,17 @@ REAL_INTRINSICS = Intrinsics(591.0125, 590.16775, 322.525, 244.11084)
 CAMERA_INTRINSICS = Intrinsics(577.5, 577.5, 319.5, 239.5)
 
 
-def backproject(depth_mm: np.ndarray, select: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """Camera-frame points ``(M, 3)`` float32 (metres) of the selected pixels with depth > 0."""
+def backproject(depth_mm: np.ndarray, select: np.ndarray, intr: Intrinsics,
+                origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """Camera-frame points ``(M, 3)`` float32 (metres) of the selected pixels with depth > 0.
+
+    ``origin`` is the image row and column of ``depth_mm[0, 0]`` when the arrays are a window of
+    the image (the points are the same as the whole image's, in the same order).
+    """
     v, u = np.nonzero(select & (depth_mm > 0))
-    z = depth_mm[v, u].astype(np.float64) / 1000.0
+    depth_mm = depth_mm[v, u]
+    v, u = v + origin[0], u + origin[1]
+    z = depth_mm.astype(np.float64) / 1000.0
     x = (u - intr.cx) * z / intr.fx
     y = (v - intr.cy) * z / intr.fy
     return np.stack([x, y, z], 1).astype(np.float32)

@@ -48,6 +48,33 @@ def mask_box(mask: np.ndarray) -> np.ndarray:
     return np.array([rows[0], cols[0], rows[-1] + 1, cols[-1] + 1], np.int32)
 
 
+def instance_boxes(mask: np.ndarray, ids: Iterable[int]) -> dict[int, tuple[np.ndarray, int]]:
+    """The :func:`mask_box` and pixel count of each id of an instance-id map, from one pass over
+    the image (an absent id: a zero box and 0 pixels)."""
+    ids = [int(i) for i in ids]
+    if mask.dtype.kind == "u" and mask.dtype.itemsize <= 2:  # a lookup table beats np.isin
+        lut = np.zeros(1 << (8 * mask.dtype.itemsize), bool)
+        lut[[i for i in ids if 0 <= i < len(lut)]] = True
+        ys, xs = np.nonzero(lut[mask])
+    else:
+        ys, xs = np.nonzero(np.isin(mask, ids))
+    values = mask[ys, xs]
+    boxes = {}
+    for i in ids:
+        hit = values == i
+        y, x = ys[hit], xs[hit]
+        boxes[i] = ((np.array([y[0], x.min(), y[-1] + 1, x.max() + 1], np.int32), len(y)) if len(y)
+                    else (np.zeros(4, np.int32), 0))
+    return boxes
+
+
+def instance_cloud(depth_mm: np.ndarray, mask: np.ndarray, inst: int, box: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """:func:`~rfmpose.data.camera.backproject` of ``mask == inst`` read in its ``box`` only
+    (the same points, in the same order, as from the whole image)."""
+    y1, x1, y2, x2 = (int(v) for v in box)
+    return backproject(depth_mm[y1:y2, x1:x2], mask[y1:y2, x1:x2] == inst, intr, (y1, x1))
+
+
 # -- crops of one frame ------------------------------------------------------------------------
 class _Frame(NamedTuple):
     """What the crops of one frame are made from."""
@@ -89,10 +116,9 @@ def _instance_pose(label: dict, j: int, mug_meta: dict | None) -> tuple[np.ndarr
 
 
 def _crop(frame: _Frame, points: np.ndarray, j: int | None, class_id: int, score: float,
-          inst_id: int, sel: np.ndarray) -> dict[str, Any]:
+          inst_id: int, bbox: np.ndarray, gt_bbox: np.ndarray | None = None) -> dict[str, Any]:
     """The crop of labelled instance ``j``, or (``j`` None) an unmatched detection of ``class_id``,
-    cut out by the mask ``sel``."""
-    bbox = mask_box(sel)
+    cut out by a mask of box ``bbox`` (``gt_bbox``: the instance's own mask box, None: found here)."""
     if j is None:
         R, t, s, nocs = np.eye(3), np.zeros(3), 0.0, np.zeros(3)
         cls, handle, model, gt_bbox = class_id, True, "", np.zeros(4, np.int32)
@@ -102,7 +128,8 @@ def _crop(frame: _Frame, points: np.ndarray, j: int | None, class_id: int, score
         cls = int(label["class_ids"][j])
         handle = bool(label["handle_visibility"][j]) if cls == MUG_CLASS_ID else True
         model = str(label["model_list"][j])
-        gt_bbox = mask_box(frame.mask == int(label["instance_ids"][j]))
+        if gt_bbox is None:
+            gt_bbox = mask_box(frame.mask == int(label["instance_ids"][j]))
     return {
         "points": points, "R": R.astype(np.float32), "t": t.astype(np.float32),
         "size": (nocs * s).astype(np.float32), "scale": np.float32(s),
@@ -115,15 +142,16 @@ def _crop(frame: _Frame, points: np.ndarray, j: int | None, class_id: int, score
 def _label_crops(frame: _Frame, min_points: int, min_pixels: int) -> tuple[list[dict[str, Any]], int]:
     """Crops of the labelled instances' masks."""
     crops, skipped = [], 0
+    boxes = instance_boxes(frame.mask, frame.label["instance_ids"])
     for j, inst in enumerate(frame.label["instance_ids"]):
-        sel = frame.mask == int(inst)
-        if min_pixels and sel.sum() < min_pixels:
+        box, pixels = boxes[int(inst)]
+        if min_pixels and pixels < min_pixels:
             continue
-        pts = backproject(frame.depth, sel, frame.intr)
+        pts = instance_cloud(frame.depth, frame.mask, int(inst), box, frame.intr)
         if len(pts) < min_points:
             skipped += 1
             continue
-        crops.append(_crop(frame, pts, j, 0, 1.0, int(inst), sel))
+        crops.append(_crop(frame, pts, j, 0, 1.0, int(inst), box, box))
     return crops, skipped
 
 
@@ -145,7 +173,7 @@ def _detection_crops(frame: _Frame, prefix: Path, detections: Path,
             continue
         best = match_instance(frame.label, frame.mask, m, det_cls)
         inst_id = int(frame.label["instance_ids"][best]) if best is not None else -1
-        crops.append(_crop(frame, pts, best, det_cls, float(scores[d]), inst_id, m))
+        crops.append(_crop(frame, pts, best, det_cls, float(scores[d]), inst_id, mask_box(m)))
     return crops, skipped
 
 
@@ -179,11 +207,17 @@ def mask_crops(depth_mm: np.ndarray, mask: Any, instances: Iterable[tuple[int, i
         The crops (points, category, instance id, ...) and the count skipped for too few points.
     """
     crops, skipped = [], 0
+    instances = list(instances)
+    boxes = None if isinstance(mask, Mapping) else instance_boxes(mask, [inst for inst, _, _ in instances])
     for inst, category, model in instances:
-        sel = (np.asarray(mask.get(inst, False), bool) if isinstance(mask, Mapping) else mask == int(inst))
-        if min_pixels and sel.sum() < min_pixels:
+        if boxes is None:
+            sel = np.asarray(mask.get(inst, False), bool)
+            pixels = int(sel.sum())
+        else:
+            box, pixels = boxes[int(inst)]
+        if min_pixels and pixels < min_pixels:
             continue
-        pts = backproject(depth_mm, sel, intr)
+        pts = backproject(depth_mm, sel, intr) if boxes is None else instance_cloud(depth_mm, mask, int(inst), box, intr)
         if len(pts) < min_points:
             skipped += 1
             continue
