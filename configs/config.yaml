@@ -51,11 +51,13 @@ track:
   start_time: 0.7      # t0 of the warm-started flow
   num_candidates: 10   # K of a tracked frame
   steps: null          # H' of a tracked frame; null: round((1 - start_time) * sampling.steps)
+  num_points: null     # points of a tracked instance (a random subset of data.num_points); null: all
   min_points: 50       # fewer valid points: the instance counts as absent (keeps its last pose)
   min_pixels: 50       # mask pixels of a tracked instance (CAPTRA)
   rot_noise_deg: 5.0   # gt_noise: |N(0,1)| * this about a random axis
   trans_noise_cm: 3.0  # gt_noise: N(0,1) * this in a random direction
   reinit_confidence: null  # init=detect, calibrated model: detect afresh below this confidence (null: never)
+  workers: 0           # processes reading the next frames while the networks run (0: none)
   device: cpu
 
 # rfmpose predict: filled from its --flags.

@@ -17,9 +17,11 @@ summary table.
 Settings (``configs/config.yaml``, ``track:``): ``init`` (``auto``: ``gt_noise`` with label
 files, ``detect`` without | ``gt_noise`` | ``detect``),
 ``start_time`` (t0), ``num_candidates`` (K of a tracked frame), ``steps`` (H' of a tracked
-frame; null: ``round((1 − t0)·sampling.steps)``), ``min_points`` (an instance with fewer valid
+frame; null: ``round((1 − t0)·sampling.steps)``), ``num_points`` (points of a tracked instance,
+a random subset of ``data.num_points``; null: all), ``min_points`` (an instance with fewer valid
 points counts as absent), ``min_pixels`` (mask pixels, CAPTRA's 50), ``rot_noise_deg`` /
-``trans_noise_cm`` (the ``gt_noise`` perturbation), ``device``. A full single-frame estimate
+``trans_noise_cm`` (the ``gt_noise`` perturbation), ``workers`` (processes reading the next
+frames while the networks run), ``device``. A full single-frame estimate
 (``init=detect``) uses ``sampling.num_candidates`` / ``sampling.steps``; ``sampling.keep_ratio``,
 ``ranker`` and ``aggregator`` apply to both.
 """
@@ -90,11 +92,13 @@ def run(cfg) -> int:
         UserError: No / missing / empty sequence folder, no or a bad checkpoint, a baseline
             instead of a trained model, or bad ``track`` settings.
     """
+    from rfmpose.config import int_setting
     from rfmpose.inference.loading import load_estimator
     from rfmpose.rundir import config_text
     from rfmpose.tracking import SUMMARY_FILE, TRACK_FILE, format_summary, track_sequence
 
     source, settings, seq_path = _source_and_settings(cfg)
+    workers = int_setting("track.workers", cfg.track.get("workers", 0), minimum=0)
     device = str(cfg.track.get("device") or "cpu")
     estimator = load_estimator(cfg.get("ckpt") or "bundled", device=device, cfg=cfg)
     model = getattr(estimator, "model", None)
@@ -107,7 +111,8 @@ def run(cfg) -> int:
             "settings": settings.as_dict()}
     callback = track_sequence(model, source, run_dir, settings, device=device, info=info,
                               networks=getattr(estimator, "networks", None), progress=True,
-                              files={"config.yaml": config_text(cfg)})
+                              files={"config.yaml": config_text(cfg)},
+                              workers=workers)
     print(format_summary(callback.summary, title=f"tracking {seq_path.name} ({info['model']}, init={settings.init})"))
     if source.skipped:
         print(f"{source.skipped} instance-frames had fewer than {int(cfg.track.min_points)} points (counted absent)")

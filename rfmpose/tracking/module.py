@@ -54,6 +54,9 @@ class TrackSettings:
         seed: Seed of the perturbations and the prior draws.
         reinit_confidence: With ``init=detect`` and a calibrated model: a tracked instance whose
             last confidence is below this is detected afresh (None: never for its confidence).
+        num_points: Points of a tracked instance: the first this many of the frame's sample (a
+            random subset; None: all of them). Detections use them all. The encoder's cost is
+            proportional to it.
     """
 
     init: str = GT_NOISE
@@ -65,6 +68,7 @@ class TrackSettings:
     trans_noise_cm: float = 3.0
     seed: int = 0
     reinit_confidence: float | None = None
+    num_points: int | None = None
 
     def __post_init__(self) -> None:
         if self.init not in INIT_MODES:
@@ -74,6 +78,8 @@ class TrackSettings:
         if int(self.num_candidates) < 1 or int(self.steps) < 1:
             raise ValueError("track.num_candidates and track.steps must be >= 1")
         self.detect = InferenceSettings.of(self.detect)
+        if self.num_points is not None and (isinstance(self.num_points, bool) or int(self.num_points) < 16):
+            raise ValueError(f"track.num_points must be an integer >= 16 or null, got {self.num_points!r}")
         if self.reinit_confidence is not None and not 0.0 <= float(self.reinit_confidence) <= 1.0:
             raise ValueError(f"track.reinit_confidence must be in [0, 1] or null, got {self.reinit_confidence}")
 
@@ -179,8 +185,11 @@ class TrackingModule(L.LightningModule):
             or None without a calibration)``.
         """
         s = self.settings
+        points = batch["points"].to(self.device)
+        if s.num_points is not None:
+            points = points[:, :int(s.num_points)]
         # filtered first, so that the seed is encoded about the centroid the flow decodes with
-        points = self.model.observe(batch["points"].to(self.device), s.detect.cloud_filter)[0]
+        points = self.model.observe(points, s.detect.cloud_filter)[0]
         x_init = self.model.encode_pose(seed_R.to(points), seed_t.to(points), points)
         return self._estimate({**batch, "points": points}, self.track_settings, x_init=x_init, t0=float(s.start_time))
 

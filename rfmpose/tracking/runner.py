@@ -47,6 +47,7 @@ def settings_from_config(cfg: Any, labelled: bool = True) -> TrackSettings:
         steps=steps, detect=detect, rot_noise_deg=float(tr.get("rot_noise_deg", 5.0)),
         trans_noise_cm=float(tr.get("trans_noise_cm", 3.0)), seed=int(cfg.get("seed", 0)),
         reinit_confidence=None if tr.get("reinit_confidence") is None else float(tr.reinit_confidence),
+        num_points=None if tr.get("num_points") is None else int_setting("track.num_points", tr.num_points),
     )
 
 
@@ -75,7 +76,7 @@ class FrameProgress(L.Callback):
 def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, settings: TrackSettings, device: str = "cpu",
                    info: dict[str, Any] | None = None, callbacks: Sequence[L.Callback] = (),
                    networks: Any = None, progress: bool = False,
-                   files: dict[str, str | bytes] | None = None) -> TrackingCallback:
+                   files: dict[str, str | bytes] | None = None, workers: int = 0) -> TrackingCallback:
     """Track every instance of ``frames`` with ``model`` (a :class:`~rfmpose.models.pose_model.PoseModel`).
 
     Args:
@@ -91,6 +92,8 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
         progress: Report the frames done and the time left on stderr (:mod:`rfmpose.progress`).
         files: More files of the run (name in ``run_dir`` -> content: ``config.yaml``), put in
             place with ``track.jsonl`` and ``summary.json`` when the run completes.
+        workers: Processes that read the next frames while the networks run (0: read each frame
+            in this process before its networks).
 
     Returns:
         The :class:`TrackingCallback` (``records``, ``summary``, ``states``).
@@ -103,7 +106,7 @@ def track_sequence(model: Any, frames: Sequence[Any], run_dir: str | Path, setti
     module.eval()
     callback = TrackingCallback(run_dir, settings, info=info, files=files)
     dataset = FrameDataset(frames)
-    loader = DataLoader(dataset, batch_size=None, shuffle=False, num_workers=0)
+    loader = DataLoader(dataset, batch_size=None, shuffle=False, num_workers=int(workers))
     if progress:
         callbacks = [*callbacks, FrameProgress(len(dataset))]
     for name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda"):

@@ -86,7 +86,9 @@ def test_track_without_ckpt_runs_the_bundled_model(seq_dir, tmp_path, capsys):
 @pytest.mark.parametrize("override, named", [("track.init=noisy", "noisy"), ("track.start_time=1.0", "start_time"),
                                              ("track.num_candidates=2.5", "track.num_candidates=2.5: track.num_candidates is an integer"),
                                              ("track.steps=0", "track.steps=0; expected an integer >= 1"),
-                                             ("track.min_points=many", "track.min_points is an integer")])
+                                             ("track.min_points=many", "track.min_points is an integer"),
+                                             ("track.num_points=8", "track.num_points"),
+                                             ("track.workers=-1", "track.workers=-1; expected an integer >= 0")])
 def test_bad_track_settings_are_one_line_errors(override, named, seq_dir, fm_ckpt, tmp_path, capsys):
     assert _track(seq_dir, fm_ckpt, tmp_path, override) == 2
     err = capsys.readouterr().err.strip()
@@ -268,3 +270,12 @@ def test_track_into_a_folder_of_another_run_or_of_your_files_is_refused(holds, s
             "yours": f"run_dir={run} is not empty and not an earlier track run (no summary.json; it holds "
                      "config.yaml)"}[holds] in err
     assert {p.name: p.read_text() for p in run.iterdir()} == files
+
+
+def test_frames_read_by_a_worker_process_give_the_same_run(seq_dir, fm_ckpt, tmp_path, capsys):
+    for workers in (0, 1):
+        assert _track(seq_dir, fm_ckpt, tmp_path / f"w{workers}", f"track.workers={workers}") == 0
+    runs = [[json.loads(x) for x in (tmp_path / f"w{w}" / TRACK_FILE).read_text().splitlines()] for w in (0, 1)]
+    strip = ("frame_net_ms", "frame_data_ms")
+    assert [{k: v for k, v in r.items() if k not in strip} for r in runs[0]] == \
+        [{k: v for k, v in r.items() if k not in strip} for r in runs[1]]

@@ -88,6 +88,20 @@ def test_tracked_frames_are_refined_from_their_own_estimate(fm, frames, tmp_path
     assert starts == [(0.7, 2), (DEFAULT_REFINE.start, DEFAULT_REFINE.steps)] * 2
 
 
+def test_tracked_instances_read_the_first_num_points_of_their_sample_and_detections_all(fm, frames, tmp_path,
+                                                                                      monkeypatch):
+    spy = _Spy(monkeypatch, fm, "sample")
+    detect = {**FAST["detect"], "refine": {"passes": 0}, "cloud_filter": "none"}
+    track_sequence(fm, frames[:3], tmp_path, TrackSettings(init="detect", num_points=24, **{**FAST, "detect": detect}))
+    keys = list(frames[0].samples)
+    shapes = [args[0].shape for args, _ in spy.calls]
+    assert shapes == [(len(keys), 64, 3), (len(keys), 24, 3), (len(keys), 24, 3)]  # detected, then tracked
+    for k, (args, _) in enumerate(spy.calls[1:], start=1):
+        assert torch.equal(args[0], torch.stack([frames[k].samples[key]["points"][:24] for key in keys]))
+    with pytest.raises(ValueError, match="track.num_points"):
+        TrackSettings(num_points=8)
+
+
 def test_gt_noise_initialisation_is_seeded(fm, frames, tmp_path):
     runs = []
     for seed, sub in ((3, "a"), (3, "b"), (4, "c")):
