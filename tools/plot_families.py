@@ -62,7 +62,7 @@ def main() -> None:
                 mesh = make_mesh(cat, np.random.default_rng([args.seed, row, j, k]), family=name)
                 draw(ax, mesh)
                 size = "×".join(f"{100 * s:.0f}" for s in mesh.extent)
-                tag = " (held out)" if family.heldout else ""
+                tag = {"heldout": " (held out)", "calibration": " (calibration)"}.get(family.role, "")
                 ax.set_title(f"{cat} · {name}{tag}\n{size} cm", fontsize=7)
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.93, wspace=0, hspace=0.3)
     fig.suptitle("Shape families (x × y × z extents; orange: the mug's handle part)", fontsize=10)

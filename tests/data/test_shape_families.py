@@ -8,7 +8,7 @@ import pytest
 
 from rfmpose.categories import CATEGORIES
 from rfmpose.data.meshes import make_mesh, make_shape_set
-from rfmpose.data.shapes import FAMILIES, SELECTIONS, family_names
+from rfmpose.data.shapes import FAMILIES, SELECTIONS, Family, family_names
 from rfmpose.errors import UserError
 
 SEEDS = range(8)
@@ -83,14 +83,23 @@ def test_round_categories_stay_round_about_y(cat):
 
 def test_selections_split_the_families():
     for cat in CATEGORIES:
-        train, held, every = (family_names(cat, s) for s in ("train", "heldout", "all"))
+        train, held, calib, every = (family_names(cat, s) for s in ("train", "heldout", "calibration", "all"))
         assert family_names(cat, "classic") == ["classic"]
-        assert "classic" in train and held and not set(train) & set(held)
-        assert sorted(train + held) == sorted(every) == sorted(FAMILIES[cat])
-        assert all(FAMILIES[cat][n].heldout for n in held)
+        assert "classic" in train and held and calib
+        assert not set(train) & set(held) and not set(train) & set(calib) and not set(held) & set(calib)
+        assert sorted(train + held + calib) == sorted(every) == sorted(FAMILIES[cat])
+        assert all(FAMILIES[cat][n].heldout for n in held) and not any(FAMILIES[cat][n].heldout for n in calib)
+    # the training families of the bundled models' worlds, unchanged by the calibration-only ones
+    assert {cat: family_names(cat, "train") for cat in CATEGORIES} == {
+        "bottle": ["classic", "wine", "beer", "jug"], "bowl": ["classic", "salad", "footed"],
+        "camera": ["classic", "dslr", "compact"], "can": ["classic", "drink", "tin"],
+        "laptop": ["classic", "thin", "thick"], "mug": ["classic", "straight", "tapered"]}
     with pytest.raises(UserError, match="families='unseen'; expected one of classic, train"):
         family_names("mug", "unseen")
-    assert SELECTIONS == ("classic", "train", "heldout", "all", "none") and family_names("mug", "none") == []
+    assert SELECTIONS == ("classic", "train", "heldout", "calibration", "all", "none")
+    assert family_names("mug", "none") == []
+    with pytest.raises(ValueError, match="role 'secret'"):
+        Family("x", lambda rng: None, "secret")
 
 
 def test_classic_selection_draws_the_default_world_shapes_unchanged():

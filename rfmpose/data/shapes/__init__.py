@@ -3,12 +3,15 @@
 Each category has the ``classic`` family (the shapes of the default world) and styles of real
 products (DSLR and compact cameras, barrel mugs, wedge laptops, ...). Some families are
 *held out*: no training world draws them, so a world of them measures how a model generalises to
-styles it has never seen (docs/data.md, "Shape families"). A world picks its families with one
-of the :data:`SELECTIONS`:
+styles it has never seen (docs/data.md, "Shape families"). Others are for *calibration* only:
+neither a training nor a validation world draws them, so a confidence fitted on them has seen
+estimates of styles the model never trained on, as a robot's objects are. A world picks its
+families with one of the :data:`SELECTIONS`:
 
 - ``classic``: the classic family only (the default world);
-- ``train``: the classic family and every family that is not held out;
+- ``train``: the classic family and every family that is neither held out nor for calibration;
 - ``heldout``: the held-out families only;
+- ``calibration``: the calibration-only families only;
 - ``all``: every family;
 - ``none``: no procedural shapes (a world of the user's own meshes, ``data.world.meshes``).
 
@@ -24,7 +27,9 @@ from typing import Callable
 from rfmpose.data.shapes import cameras, classic, laptops, mugs, vessels
 from rfmpose.errors import UserError
 
-SELECTIONS = ("classic", "train", "heldout", "all", "none")
+SELECTIONS = ("classic", "train", "heldout", "calibration", "all", "none")
+#: The roles of a family: which selection draws it (``all`` draws every one).
+ROLES = ("train", "heldout", "calibration")
 
 
 @dataclass(frozen=True)
@@ -34,12 +39,22 @@ class Family:
     Attributes:
         name: Unique within its category.
         build: ``rng -> (parts, part_ids, params)``.
-        heldout: Never drawn by a ``train`` world.
+        role: ``train`` (drawn by ``train`` worlds), ``heldout`` (only by ``heldout`` worlds) or
+            ``calibration`` (only by ``calibration`` worlds).
     """
 
     name: str
     build: Callable
-    heldout: bool = False
+    role: str = "train"
+
+    def __post_init__(self) -> None:
+        if self.role not in ROLES:
+            raise ValueError(f"family {self.name}: role {self.role!r}; expected one of {', '.join(ROLES)}")
+
+    @property
+    def heldout(self) -> bool:
+        """Drawn only by a ``heldout`` world."""
+        return self.role == "heldout"
 
     @property
     def description(self) -> str:
@@ -55,20 +70,25 @@ def _families(*families: Family) -> dict[str, Family]:
 FAMILIES: dict[str, dict[str, Family]] = {
     "bottle": _families(Family("classic", classic.classic_bottle), Family("wine", vessels.wine_bottle),
                         Family("beer", vessels.beer_bottle), Family("jug", vessels.jug_bottle),
-                        Family("pump", vessels.pump_bottle, heldout=True)),
+                        Family("pump", vessels.pump_bottle, "heldout"),
+                        Family("sauce", vessels.sauce_bottle, "calibration")),
     "bowl": _families(Family("classic", classic.classic_bowl), Family("salad", vessels.salad_bowl),
-                      Family("footed", vessels.footed_bowl), Family("rimmed", vessels.rimmed_bowl, heldout=True)),
+                      Family("footed", vessels.footed_bowl), Family("rimmed", vessels.rimmed_bowl, "heldout"),
+                      Family("deep", vessels.deep_bowl, "calibration")),
     "camera": _families(Family("classic", classic.classic_camera), Family("dslr", cameras.dslr_camera),
                         Family("compact", cameras.compact_camera),
-                        Family("mirrorless", cameras.mirrorless_camera, heldout=True),
-                        Family("action", cameras.action_camera, heldout=True)),
+                        Family("mirrorless", cameras.mirrorless_camera, "heldout"),
+                        Family("action", cameras.action_camera, "heldout"),
+                        Family("instant", cameras.instant_camera, "calibration")),
     "can": _families(Family("classic", classic.classic_can), Family("drink", vessels.drink_can),
-                     Family("tin", vessels.food_tin), Family("ribbed", vessels.ribbed_tin, heldout=True)),
+                     Family("tin", vessels.food_tin), Family("ribbed", vessels.ribbed_tin, "heldout"),
+                     Family("paint", vessels.paint_can, "calibration")),
     "laptop": _families(Family("classic", classic.classic_laptop), Family("thin", laptops.thin_laptop),
-                        Family("thick", laptops.thick_laptop), Family("wedge", laptops.wedge_laptop, heldout=True)),
+                        Family("thick", laptops.thick_laptop), Family("wedge", laptops.wedge_laptop, "heldout"),
+                        Family("gaming", laptops.gaming_laptop, "calibration")),
     "mug": _families(Family("classic", classic.classic_mug), Family("straight", mugs.straight_mug),
-                     Family("tapered", mugs.tapered_mug), Family("barrel", mugs.barrel_mug, heldout=True),
-                     Family("conical", mugs.conical_mug, heldout=True)),
+                     Family("tapered", mugs.tapered_mug), Family("barrel", mugs.barrel_mug, "heldout"),
+                     Family("conical", mugs.conical_mug, "heldout"), Family("cup", mugs.cup_mug, "calibration")),
 }
 
 
@@ -85,4 +105,4 @@ def family_names(category: str, selection: str) -> list[str]:
     check_selection(selection)
     if selection in ("classic", "none"):
         return ["classic"] if selection == "classic" else []
-    return [n for n, f in fams.items() if selection == "all" or f.heldout == (selection == "heldout")]
+    return [n for n, f in fams.items() if selection == "all" or f.role == selection]

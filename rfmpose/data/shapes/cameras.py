@@ -1,4 +1,4 @@
-"""Camera families beyond ``classic``: DSLR, mirrorless, compact and action cameras.
+"""Camera families beyond ``classic``: DSLR, mirrorless, compact, action and instant cameras.
 
 NOCS frame: y up, the lens pointing along +z, the body's long side along x. A camera is chiral:
 held from behind (looking along +z) the user's right hand is on −x, so the grip and the shutter
@@ -154,4 +154,26 @@ def action_camera(rng: np.random.Generator) -> Built:
     parts.append(rounded_box((s, s, reach), 0.15 * s, (cx, cy, d / 2 + reach / 2 - 0.001)))
     parts.append(transform(cylinder(s * 0.32, reach * 0.6, 24), Y_TO_Z, (cx, cy, d / 2 + reach)))
     parts.append(transform(cylinder(w * 0.07, h * 0.05, 16), None, (w * 0.25, h / 2 + h * 0.02, 0.0)))
+    return parts, [0] * len(parts), p
+
+
+def instant_camera(rng: np.random.Generator) -> Built:
+    """An instant camera (calibration-only style): a tall, deep block, a large lens barrel low
+    and centred, a flash window and a viewfinder on the top corners."""
+    p = {
+        "width": rng.uniform(0.1, 0.15),
+        "height_ratio": rng.uniform(0.68, 0.85),
+        "depth_ratio": rng.uniform(0.6, 0.85),
+        "lens_radius_ratio": rng.uniform(0.22, 0.3),
+        "lens_length_ratio": rng.uniform(0.12, 0.3),
+        "lens_height": rng.uniform(-0.2, 0.0),
+    }
+    w = p["width"]
+    h, d = w * p["height_ratio"], w * p["depth_ratio"]
+    rl = min(w * p["lens_radius_ratio"], 0.4 * h)
+    parts = [rounded_box((w, h, d), rng.uniform(0.05, 0.15) * h)]
+    lens = _lens(rl, w * p["lens_length_ratio"], rng.uniform(1.0, 1.06), False)
+    parts.append(transform(lens, Y_TO_Z, (0.0, p["lens_height"] * h, d / 2 - 0.002)))
+    parts.append(box((w * 0.26, h * 0.12, 0.004), (w * 0.28, h * 0.36, d / 2)))  # flash window
+    parts.append(box((w * 0.14, h * 0.1, d * 0.3), (-w * 0.32, h / 2 + h * 0.05 - 0.002, d * 0.2)))  # finder
     return parts, [0] * len(parts), p

@@ -96,3 +96,24 @@ def wedge_laptop(rng: np.random.Generator) -> Built:
     parts = [base, _keyboard(w, d, (tf + tk) / 2, 0.0)]
     parts += _lid(w, d, p["screen_thickness"], 0.004, p["opening_deg"], tk, -d / 2, p["bezel"])
     return parts, [0] * len(parts), p
+
+
+def gaming_laptop(rng: np.random.Generator) -> Built:
+    """A gaming notebook (calibration-only style): a thick base that extends behind the hinge
+    (a vent block), a thick lid opened 80–130° from a hinge set forward of the back."""
+    p = {
+        "width": rng.uniform(0.34, 0.42),
+        "depth_ratio": rng.uniform(0.68, 0.8),
+        "base_thickness": rng.uniform(0.022, 0.032),
+        "screen_thickness": rng.uniform(0.008, 0.014),
+        "opening_deg": rng.uniform(80.0, 130.0),
+        "vent_fraction": rng.uniform(0.08, 0.16),
+        "bezel": rng.uniform(0.005, 0.015),
+    }
+    w, d, tb = p["width"], p["width"] * p["depth_ratio"], p["base_thickness"]
+    vent = d * p["vent_fraction"]
+    hinge_z = -d / 2 + vent
+    parts = [_slab(w, d, tb, 0.006), _keyboard(w, d, tb, vent / 2 - d * 0.02)]
+    parts.append(box((w * 0.9, tb * 1.1, vent * 0.9), (0.0, tb * 0.55, -d / 2 + vent * 0.45)))
+    parts += _lid(w, d - vent, p["screen_thickness"], 0.006, p["opening_deg"], tb, hinge_z, p["bezel"])
+    return parts, [0] * len(parts), p

@@ -98,3 +98,12 @@ def conical_mug(rng: np.random.Generator) -> Built:
     p["flare"] = rng.uniform(0.7, 0.9)  # rim radius / foot radius
     R = p["width"] / 2
     return _mug(rng, p, lambda s: R * (1 - (1 - p["flare"]) * s), ("square", "c"))
+
+
+def cup_mug(rng: np.random.Generator) -> Built:
+    """A tea or espresso cup (calibration-only style): short, flaring from a narrow foot to a
+    wide rim, with a small C or ring handle."""
+    p = _size(rng, (0.06, 0.095), (0.045, 0.07))
+    p["foot"] = rng.uniform(0.55, 0.75)  # foot radius / rim radius
+    R = p["width"] / 2
+    return _mug(rng, p, lambda s: R * (p["foot"] + (1 - p["foot"]) * s ** 0.6), ("c", "ring"))

@@ -170,3 +170,35 @@ def ribbed_tin(rng: np.random.Generator) -> Built:
          "rib_depth": rng.uniform(0.001, 0.003)}
     prof = _tin_profile(p["width"] / 2, p["height"], p["rim"], int(p["ribs"]), p["rib_depth"])
     return [lathe(prof)], [0], p
+
+
+# -- calibration-only styles (no training or validation world draws them) ---------------------
+def sauce_bottle(rng: np.random.Generator) -> Built:
+    """A squeeze bottle (sauce, dressing): a wide body that narrows into a conical cap with a
+    small flat tip."""
+    p = {"height": rng.uniform(0.16, 0.24), "body_radius": rng.uniform(0.03, 0.042),
+         "cap_fraction": rng.uniform(0.18, 0.3), "waist": rng.uniform(0.8, 0.97)}
+    h, r = p["height"], p["body_radius"]
+    hb = h * (1 - p["cap_fraction"])
+    prof = [(0.0, 0.0), (r * 0.92, 0.0), (r, 0.006), (r * p["waist"], hb * 0.5), (r, hb * 0.92),
+            (r * 0.92, hb), (r * 0.85, hb + 0.004), (r * 0.2, h - 0.006), (r * 0.12, h), (0.0, h)]
+    return [lathe(prof)], [0], p
+
+
+def deep_bowl(rng: np.random.Generator) -> Built:
+    """A deep, steep bowl (ramen, mixing): nearly straight walls, as deep as half its width or more."""
+    p = {"width": rng.uniform(0.13, 0.22), "height_ratio": rng.uniform(0.5, 0.7),
+         "foot_ratio": rng.uniform(0.55, 0.75), "wall": rng.uniform(0.003, 0.007),
+         "curvature": rng.uniform(0.0, 0.35)}
+    R = p["width"] / 2
+    return [_bowl_shell(R, p["width"] * p["height_ratio"], p["wall"], p["foot_ratio"], p["curvature"])], [0], p
+
+
+def paint_can(rng: np.random.Generator) -> Built:
+    """A paint can: a wide, squat body, a raised lid rim and a rolled bottom rim."""
+    p = {"width": rng.uniform(0.1, 0.17), "height_ratio": rng.uniform(0.75, 1.1),
+         "rim": rng.uniform(0.003, 0.006)}
+    r, h, rim = p["width"] / 2, p["width"] * p["height_ratio"], p["rim"]
+    prof = [(0.0, rim * 0.5), (r - rim, 0.0), (r, rim), (r, h - rim * 2), (r + rim * 0.4, h - rim),
+            (r - rim * 0.5, h), (r - rim * 1.5, h - rim * 0.8), (0.0, h - rim * 0.8)]
+    return [lathe(prof)], [0], p
