@@ -85,6 +85,7 @@ eval:
 # rfmpose calibrate: fit a checkpoint's per-estimate confidence (docs/evaluation.md, "Confidence").
 calibrate:
   split: test        # test | val: the split of data.root it is fitted on (a world of other shapes than the test's)
+  also: []           # more data roots whose split is pooled with data.root's (e.g. a world of unseen styles)
   output: null       # the calibrated checkpoint; null: RUN/calibrated.ckpt
   l2: 0.01           # penalty on the logistic weights
   device: cpu

@@ -10,8 +10,10 @@ Runs the model with the inference settings of the config over ``calibrate.split`
 - ``calibration.json``: the calibrator, what it was fitted on and its metrics there (in-sample);
 - ``confidence.png``: the reliability diagram and the accuracy-coverage curve, in-sample.
 
-Settings (``configs/config.yaml``, ``calibrate:``): ``split`` (test | val), ``output`` (null:
-``RUN/calibrated.ckpt``), ``l2`` (the logistic weights' penalty), ``device``.
+Settings (``configs/config.yaml``, ``calibrate:``): ``split`` (test | val), ``also`` (more data
+roots, of the same layout, whose split is pooled with ``data.root``'s: for example a world of the
+trained styles and one of styles the model never saw), ``output`` (null: ``RUN/calibrated.ckpt``),
+``l2`` (the logistic weights' penalty), ``device``.
 """
 
 from __future__ import annotations
@@ -54,6 +56,37 @@ def _estimates(estimator: Any, loader: Any) -> tuple[Any, Any, Any]:
     return torch.cat(features), torch.cat(categories), torch.cat(successes)
 
 
+def data_roots(cfg: Any) -> list[str]:
+    """``data.root`` and the roots of ``calibrate.also``, in order.
+
+    Raises:
+        UserError: ``also`` is not a list of folder paths, or names a missing folder.
+    """
+    from omegaconf import ListConfig
+
+    also = cfg.calibrate.get("also") or []
+    if isinstance(also, str) or not isinstance(also, (list, tuple, ListConfig)):
+        raise UserError(f"calibrate.also={also!r}; expected a list of data roots, e.g. calibrate.also=[WORLD]")
+    for root in also:
+        if not Path(str(root)).is_dir():
+            raise UserError(f"calibrate.also: {root} is not a folder; expected a data root of data.root's layout")
+    return [str(cfg.data.get("root", "")), *map(str, also)]
+
+
+def _pooled_estimates(estimator: Any, cfg: Any, split: str) -> tuple[Any, Any, Any]:
+    """:func:`_estimates` of ``split`` of every root of :func:`data_roots`, concatenated."""
+    import torch
+    from omegaconf import OmegaConf
+
+    from rfmpose.tasks.eval import _dataloader
+
+    parts = []
+    for root in data_roots(cfg):
+        world = OmegaConf.merge(cfg, {"data": {"root": root}})
+        parts.append(_estimates(estimator, _dataloader(world, split)))
+    return tuple(torch.cat(x) for x in zip(*parts))
+
+
 def check(cfg: Any) -> None:
     """Refuse a missing checkpoint, a baseline or a bad output before the run folder gets anything."""
     from rfmpose.fileio import check_writable
@@ -68,6 +101,7 @@ def check(cfg: Any) -> None:
     split = str(cfg.calibrate.split)
     if split not in ("test", "val"):
         raise UserError(f"calibrate.split must be test or val, got {split!r}")
+    data_roots(cfg)
     if cfg.calibrate.get("output"):
         check_writable(str(cfg.calibrate.output))
 
@@ -88,15 +122,14 @@ def run(cfg: Any) -> int:
     from rfmpose.inference.loading import load_estimator
     from rfmpose.inference.named_models import checkpoint_path
     from rfmpose.inference.settings import from_config
-    from rfmpose.tasks.eval import _dataloader
 
     ckpt = str(cfg.get("ckpt") or "bundled")  # checked before the run folder was made (check)
     opts = cfg.calibrate
     estimator = load_estimator(ckpt, device=str(opts.device), cfg=cfg)
-    loader = _dataloader(cfg, str(opts.split))
     torch.manual_seed(int(cfg.get("seed", 0) or 0))
-    features, category, success = _estimates(estimator, loader)
-    fitted_on = {"data_root": str(cfg.data.get("root", "")), "split": str(opts.split), "objects": len(success),
+    features, category, success = _pooled_estimates(estimator, cfg, str(opts.split))
+    roots = data_roots(cfg)
+    fitted_on = {"data_root": " + ".join(roots), "split": str(opts.split), "objects": len(success),
                  "settings": from_config(cfg).as_dict(), "seed": int(cfg.get("seed", 0) or 0)}
     calibrator = Calibrator.fit(features, category, success, l2=float(opts.l2), fitted_on=fitted_on)
     metrics = calibration_metrics(calibrator(features, category).tolist(), success.numpy())

@@ -89,3 +89,24 @@ def test_a_checkpoint_with_a_broken_calibration_is_refused(calibrated, tmp_path)
     torch.save(data, bad)
     with pytest.raises(UserError, match="bad.ckpt: its confidence calibration has"):
         PoseEstimator.from_checkpoint(bad)
+
+
+def test_calibrate_pools_the_worlds_of_calibrate_also(calibration_world, tiny_world, calibrated, tmp_path, capsys):
+    run = tmp_path / "pooled"
+    assert main(["calibrate", f"data.root={calibration_world}", f"calibrate.also=[{tiny_world}]", f"run_dir={run}",
+                 *FAST]) == 0
+    fitted = json.loads((run / "calibration.json").read_text())["calibrator"]["fitted_on"]
+    alone = json.loads((calibrated / "calibration.json").read_text())["calibrator"]["fitted_on"]
+    tiny_test = json.loads((tiny_world / "world.json").read_text())["labelled_instances"]["test"]
+    assert fitted["data_root"] == f"{calibration_world} + {tiny_world}"
+    assert alone["objects"] < fitted["objects"] <= alone["objects"] + tiny_test
+
+
+@pytest.mark.parametrize("also, message", [("calibrate.also=nowhere", "expected a list of data roots"),
+                                           ("calibrate.also=[/no/such/world]", "/no/such/world is not a folder")])
+def test_a_bad_calibrate_also_is_a_one_line_error_before_any_work(also, message, calibration_world, tmp_path,
+                                                                   capsys):
+    run = tmp_path / "run"
+    assert main(["calibrate", f"data.root={calibration_world}", also, f"run_dir={run}", *FAST]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and not run.exists()
