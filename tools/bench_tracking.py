@@ -89,9 +89,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from bench_speed import load, machine_rows
+    """Run the benchmark (see the module docstring); returns 0."""
+    import torch
 
     args = parse_args(argv)
+    threads = torch.get_num_threads()
+    try:
+        if args.threads:
+            torch.set_num_threads(args.threads)  # the runs' (torch_threads): the machine table says so
+        return _run(args)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from bench_speed import load, machine_rows
+
     if not Path(args.seq).is_dir():
         raise SystemExit(f"--seq {args.seq}: not a folder (make the default world with `rfmpose data synth`)")
     settings = dict(parse_setting(s) for s in (args.setting or DEFAULT_SETTINGS))
