@@ -129,6 +129,30 @@ def test_inference_config_defaults_are_the_apis():
     assert TrackSettings().detect == default
 
 
+def test_eval_config_defaults_are_the_settings_class():
+    """The ``eval:`` section of config.yaml holds EvalSettings' defaults, key for key."""
+    import dataclasses
+
+    from omegaconf import OmegaConf
+
+    from rfmpose.tasks.eval import EvalSettings
+
+    section = OmegaConf.to_container(compose_config("eval", []).eval)
+    assert section == dataclasses.asdict(EvalSettings())
+    assert EvalSettings.from_config(compose_config("eval", ["eval.split=val"])).split == "val"
+
+
+def test_track_config_defaults_are_the_settings_class():
+    """The ``track:`` keys of TrackSettings default as in config.yaml (``steps: null`` is H′ of the
+    single-frame steps, the class's 6 for H = 20)."""
+    from rfmpose.tracking.module import TrackSettings
+    from rfmpose.tracking.runner import settings_from_config
+
+    read = settings_from_config(compose_config("track", []))
+    default = TrackSettings(init=read.init, detect=read.detect)  # the detect settings: the test above
+    assert read == default
+
+
 def test_k_h_and_rho_have_one_default_in_the_code():
     """The one grep of the issue: K, H and ρ are given a default once, in InferenceSettings."""
     import re

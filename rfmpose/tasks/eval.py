@@ -58,19 +58,60 @@ from rfmpose.metrics.nocs_results import NOCS_RESULTS_DIR, nocs_result_files
 from rfmpose.metrics.pose_accuracy import PoseAccuracy
 from rfmpose.metrics.report import eval_tables, map_curves_figure
 
-DEFAULTS: dict[str, Any] = {
-    "split": "test",
-    "device": "cpu",
-    "max_batches": None,
-    "map": True,
-    "strict": False,
-    "size": "model",
-    "iou": "catre",
-    "save_candidates": False,
-    "nocs_results": False,
-}
-
 SIZE_SOURCES = ("model", "train_mean")
+
+
+@dataclass
+class EvalSettings:
+    """The settings of ``rfmpose eval`` (config ``eval:``, docs/evaluation.md).
+
+    Attributes:
+        split: ``test`` or ``val``.
+        device: Torch device of the networks.
+        max_batches: Stop after this many batches (None: the whole split).
+        map: Also compute the NOCS mAP.
+        strict: ``<`` instead of ``<=`` at the thresholds (Omni6DPose's convention).
+        size: The sizes of the mAP's boxes: ``model`` (the size head) or ``train_mean`` (each
+            category's mean training size).
+        iou: The 3D IoU of the mAP: ``catre`` or ``nocs``.
+        save_candidates: Also write ``candidates.npz`` (``rfmpose view``).
+        nocs_results: Also write NOCS-format result files (needs sizes).
+
+    Raises:
+        UserError: A value out of its choices, or of the wrong type, named.
+    """
+
+    split: str = "test"
+    device: str = "cpu"
+    max_batches: int | None = None
+    map: bool = True
+    strict: bool = False
+    size: str = "model"
+    iou: str = "catre"
+    save_candidates: bool = False
+    nocs_results: bool = False
+
+    def __post_init__(self) -> None:
+        if self.split not in ("test", "val"):
+            raise UserError(f"eval.split={self.split!r}; expected test or val")
+        if self.size not in SIZE_SOURCES:
+            raise UserError(f"eval.size={self.size!r}; expected one of {', '.join(SIZE_SOURCES)}")
+        if self.iou not in IOU_FORMS:
+            raise UserError(f"eval.iou={self.iou!r}; expected one of {', '.join(IOU_FORMS)} (docs/evaluation.md, 3D IoU)")
+        if self.max_batches is not None:
+            self.max_batches = int_setting("eval.max_batches", self.max_batches)
+        for key in ("map", "strict", "save_candidates", "nocs_results"):
+            if not isinstance(getattr(self, key), bool):
+                raise UserError(f"eval.{key}={getattr(self, key)!r}; expected true or false")
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> "EvalSettings":
+        """The ``eval`` section of a composed config (absent or null keys: the defaults)."""
+        import dataclasses
+
+        section = cfg.get("eval", None) or {}
+        return cls(**{f.name: section[f.name] for f in dataclasses.fields(cls)
+                      if f.name in section and section[f.name] is not None})
 
 METRICS_FILE = "metrics.json"
 PREDICTIONS_FILE = "predictions.jsonl"
@@ -329,26 +370,6 @@ def _resolved_config(cfg: Any) -> Any:
     return cfg
 
 
-def _settings(cfg: Any) -> dict[str, Any]:
-    ev = cfg.get("eval", None) or {}
-    out = dict(DEFAULTS)
-    for k in DEFAULTS:
-        if k in ev and ev[k] is not None:
-            out[k] = ev[k]
-    if out["split"] not in ("test", "val"):
-        raise UserError(f"eval.split={out['split']!r}; expected test or val")
-    if out["size"] not in SIZE_SOURCES:
-        raise UserError(f"eval.size={out['size']!r}; expected one of {', '.join(SIZE_SOURCES)}")
-    if out["iou"] not in IOU_FORMS:
-        raise UserError(f"eval.iou={out['iou']!r}; expected one of {', '.join(IOU_FORMS)} (docs/evaluation.md, 3D IoU)")
-    if out["max_batches"] is not None:
-        out["max_batches"] = int_setting("eval.max_batches", out["max_batches"])
-    for key in ("map", "strict", "save_candidates", "nocs_results"):
-        if not isinstance(out[key], bool):
-            raise UserError(f"eval.{key}={out[key]!r}; expected true or false")
-    return out
-
-
 def _datamodule(cfg: Any) -> Any:
     from rfmpose import registry
 
@@ -375,7 +396,7 @@ def check(cfg: Any) -> None:
     """Refuse bad ``eval`` and inference settings before the run folder is made."""
     from rfmpose.inference.settings import from_config
 
-    _settings(cfg)
+    EvalSettings.from_config(cfg)
     from_config(cfg)
 
 
@@ -396,28 +417,27 @@ def run(cfg: Any) -> int:
     if cfg.get("run_dir", None) is None:
         raise UserError("run_dir is not set; run eval through the rfmpose CLI or set run_dir=")
     run_dir = Path(str(cfg.run_dir))
-    opts = _settings(cfg)
-    estimator = load_estimator(str(ckpt), device=str(opts["device"]), cfg=cfg)
-    candidates = _candidate_recorder(estimator, str(ckpt)) if opts["save_candidates"] else None
-    if opts["size"] == "train_mean":
+    opts = EvalSettings.from_config(cfg)
+    estimator = load_estimator(str(ckpt), device=str(opts.device), cfg=cfg)
+    candidates = _candidate_recorder(estimator, str(ckpt)) if opts.save_candidates else None
+    if opts.size == "train_mean":
         estimator = TrainMeanSize(estimator, train_mean_sizes(cfg))
-    loader = _dataloader(cfg, opts["split"])
+    loader = _dataloader(cfg, opts.split)
     # Seeded right before the loop, so that runs differing only in what happened before it
     # (eval.size=train_mean reads the training split) sample the same candidates.
     torch.manual_seed(int(cfg.get("seed", 0) or 0))
-    max_batches = opts["max_batches"]
     result = evaluate(
         estimator,
         loader,
-        max_batches=max_batches,
-        compute_map=bool(opts["map"]),
-        strict=bool(opts["strict"]),
+        max_batches=opts.max_batches,
+        compute_map=opts.map,
+        strict=opts.strict,
         candidates=candidates,
         progress=True,
-        iou_form=str(opts["iou"]),
+        iou_form=opts.iou,
     )
     method = getattr(estimator, "name", None) or str(ckpt)
-    metrics = {"method": method, "ckpt": str(ckpt), "split": opts["split"], **result.metrics,
+    metrics = {"method": method, "ckpt": str(ckpt), "split": opts.split, **result.metrics,
                "config": _resolved_config(cfg)}
     metrics_path = run_dir / METRICS_FILE
     preds_path = run_dir / PREDICTIONS_FILE
@@ -433,7 +453,7 @@ def run(cfg: Any) -> int:
     print(f"predictions: {preds_path}")
     if candidates is not None:
         print(f"candidates: {run_dir / 'candidates.npz'} (see them: rfmpose view {run_dir})")
-    if opts["nocs_results"]:
+    if opts.nocs_results:
         frames = len({r["frame_id"] for r in result.records})
         print(f"NOCS result files: {run_dir / NOCS_RESULTS_DIR} ({frames} images)")
     return 0
@@ -462,7 +482,7 @@ def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candid
     if "confidence" in metrics:
         outputs[run_dir / CONFIDENCE_FIGURE] = reliability_figure(metrics["confidence"], str(metrics.get("method", "")))
     nocs_dir = run_dir / NOCS_RESULTS_DIR
-    if _settings(cfg)["nocs_results"]:
+    if EvalSettings.from_config(cfg).nocs_results:
         outputs.update({nocs_dir / name: data for name, data in nocs_result_files(records).items()})
     if (run_dir / METRICS_FILE).exists():
         print(f"note: replacing the results of an earlier eval in {run_dir}", file=sys.stderr)
