@@ -48,10 +48,11 @@ track:
   seq: null
   init: auto           # auto: gt_noise with label files, detect without | gt_noise (CAPTRA) | detect (full estimate)
   intrinsics: null     # fx,fy,cx,cy or a file (--intrinsics); null: the folder's intrinsics.json/.txt, else REAL275's
-  start_time: 0.7      # t0 of the warm-started flow
+  start_time: 0.9      # t0 of the warm-started flow
   num_candidates: 10   # K of a tracked frame
   steps: null          # H' of a tracked frame; null: round((1 - start_time) * sampling.steps)
   num_points: null     # points of a tracked instance (a random subset of data.num_points); null: all
+  turns: 3             # of a tracked mug's K candidates, this many start from its pose turned about its axis
   min_points: 50       # fewer valid points: the instance counts as absent (keeps its last pose)
   min_pixels: 50       # mask pixels of a tracked instance (CAPTRA)
   rot_noise_deg: 5.0   # gt_noise: |N(0,1)| * this about a random axis

@@ -266,7 +266,9 @@ def tracking_section(model: Any, runners: dict[str, Any], seq: Path, frames: int
     source = FrameSource(seq, num_points=n_points)
     subset = _FirstFrames(source, frames)
     per_frame = len(source[0].samples)
-    lines = [f"### Tracking `{seq}` ({frames} frames, {per_frame} objects in the first; K = 10, H' = 6, t0 = 0.7)",
+    d = TrackSettings()
+    lines = [f"### Tracking `{seq}` ({frames} frames, {per_frame} objects in the first; K = {d.num_candidates}, "
+             f"H' = {d.steps}, t0 = {d.start_time})",
              "", "| backend | FPS end to end | FPS network | FPS data |", "|---|---|---|---|"]
     for label, nets in runners.items():
         with tempfile.TemporaryDirectory() as run_dir:

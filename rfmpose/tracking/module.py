@@ -57,18 +57,24 @@ class TrackSettings:
         num_points: Points of a tracked instance: the first this many of the frame's sample (a
             random subset; None: all of them). Detections use them all. The encoder's cost is
             proportional to it.
+        turns: Of a tracked mug's K candidates, this many start from its previous pose turned
+            about its axis (by 360°/(turns + 1) steps), so that a handle that comes into view on
+            another side than the track's can win the ranking (0: none). A late ``start_time``
+            keeps a track steady; these candidates let it still find a handle that reappears.
+            At most K − 1 of them.
     """
 
     init: str = GT_NOISE
-    start_time: float = 0.7
+    start_time: float = 0.9
     num_candidates: int = 10
-    steps: int = 6
+    steps: int = 2
     detect: Any = field(default_factory=InferenceSettings)
     rot_noise_deg: float = 5.0
     trans_noise_cm: float = 3.0
     seed: int = 0
     reinit_confidence: float | None = None
     num_points: int | None = None
+    turns: int = 3
 
     def __post_init__(self) -> None:
         if self.init not in INIT_MODES:
@@ -80,6 +86,8 @@ class TrackSettings:
         self.detect = InferenceSettings.of(self.detect)
         if self.num_points is not None and (isinstance(self.num_points, bool) or int(self.num_points) < 16):
             raise ValueError(f"track.num_points must be an integer >= 16 or null, got {self.num_points!r}")
+        if isinstance(self.turns, bool) or int(self.turns) < 0:
+            raise ValueError(f"track.turns must be an integer >= 0, got {self.turns!r}")
         if self.reinit_confidence is not None and not 0.0 <= float(self.reinit_confidence) <= 1.0:
             raise ValueError(f"track.reinit_confidence must be in [0, 1] or null, got {self.reinit_confidence}")
 
@@ -93,6 +101,21 @@ class TrackSettings:
         """Plain data (``summary.json``)."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         return {**out, "detect": self.detect.as_dict()}
+
+
+def turned_seeds(R: Tensor, t: Tensor, category: Tensor, k: int, turns: int) -> tuple[Tensor, Tensor]:
+    """Per-candidate seeds ``(B, K, 3, 3)``, ``(B, K, 3)``: each instance's pose K times, the last
+    ``turns`` of a mug's turned about its own y axis by ``j·360°/(turns + 1)``, ``j = 1..turns``."""
+    from rfmpose.categories import CATEGORIES
+
+    R_k, t_k = R[:, None].repeat(1, k, 1, 1), t[:, None].repeat(1, k, 1)
+    angles = torch.arange(1, turns + 1, dtype=R.dtype, device=R.device) * (2 * torch.pi / (turns + 1))
+    c, s_ = torch.cos(angles), torch.sin(angles)
+    turn = torch.zeros(turns, 3, 3, dtype=R.dtype, device=R.device)
+    turn[:, 0, 0], turn[:, 0, 2], turn[:, 1, 1], turn[:, 2, 0], turn[:, 2, 2] = c, s_, 1.0, -s_, c
+    mugs = torch.as_tensor(category).reshape(-1).to(R.device) == CATEGORIES.index("mug")
+    R_k[mugs, k - turns:] = R[mugs][:, None] @ turn
+    return R_k, t_k
 
 
 def collate_frame(frame: Any) -> dict[str, Any]:
@@ -190,7 +213,11 @@ class TrackingModule(L.LightningModule):
             points = points[:, :int(s.num_points)]
         # filtered first, so that the seed is encoded about the centroid the flow decodes with
         points = self.model.observe(points, s.detect.cloud_filter)[0]
-        x_init = self.model.encode_pose(seed_R.to(points), seed_t.to(points), points)
+        seed_R, seed_t = seed_R.to(points), seed_t.to(points)
+        turns = min(int(s.turns), int(s.num_candidates) - 1)
+        if turns:
+            seed_R, seed_t = turned_seeds(seed_R, seed_t, batch["category"], int(s.num_candidates), turns)
+        x_init = self.model.encode_pose(seed_R, seed_t, points)
         return self._estimate({**batch, "points": points}, self.track_settings, x_init=x_init, t0=float(s.start_time))
 
     @torch.no_grad()

@@ -48,7 +48,8 @@ class _Spy:
 
 def test_each_frame_starts_from_the_previous_estimate(fm, frames, tmp_path, monkeypatch):
     spy = _Spy(monkeypatch, fm, "sample")
-    settings = TrackSettings(start_time=0.7, **{**FAST, "detect": {**FAST["detect"], "refine": {"passes": 0}}})  # one pass: one sample per frame
+    settings = TrackSettings(start_time=0.7, turns=0,  # one pass: one sample per frame, every candidate from the seed
+                             **{**FAST, "detect": {**FAST["detect"], "refine": {"passes": 0}}})
     cb = track_sequence(fm, frames, tmp_path, settings)
     lines = _lines(tmp_path)
     keys = list(frames[0].samples)
@@ -102,6 +103,41 @@ def test_tracked_instances_read_the_first_num_points_of_their_sample_and_detecti
         TrackSettings(num_points=8)
 
 
+def test_turned_seeds_turn_only_mugs_about_their_own_axis():
+    from rfmpose.categories import CATEGORIES
+    from rfmpose.geometry.rotations import random_rotation
+    from rfmpose.tracking.module import turned_seeds
+
+    R, t = random_rotation(3, generator=torch.Generator().manual_seed(0)), torch.randn(3, 3)
+    category = torch.tensor([CATEGORIES.index("mug"), CATEGORIES.index("bowl"), CATEGORIES.index("mug")])
+    R_k, t_k = turned_seeds(R, t, category, 8, 3)
+    assert R_k.shape == (3, 8, 3, 3) and torch.equal(t_k, t[:, None].expand(3, 8, 3))
+    assert torch.equal(R_k[1], R[1].expand(8, 3, 3)) and torch.equal(R_k[:, :5], R[:, None].expand(3, 5, 3, 3))
+    for i in (0, 2):
+        for j, angle in zip(range(5, 8), (90.0, 180.0, 270.0)):
+            relative = R[i].T @ R_k[i, j]  # a turn about the object's own y axis
+            torch.testing.assert_close(relative[:, 1], torch.tensor([0.0, 1.0, 0.0]), atol=1e-5, rtol=0)
+            got = math.degrees(math.atan2(float(relative[0, 2]), float(relative[0, 0]))) % 360
+            assert got == pytest.approx(angle, abs=1e-3)
+
+
+def test_a_tracked_mug_starts_some_candidates_from_its_pose_turned(fm, frames, tmp_path, monkeypatch):
+    from rfmpose.categories import CATEGORIES
+
+    spy = _Spy(monkeypatch, fm, "estimate")
+    settings = TrackSettings(turns=2, **{**FAST, "num_candidates": 4})
+    track_sequence(fm, frames[:2], tmp_path, settings)
+    ((args, kwargs),) = [(a, k) for a, k in spy.calls if "x_init" in k]
+    keys = list(frames[1].samples)
+    category = torch.stack([frames[1].samples[k]["category"] for k in keys])
+    x = kwargs["x_init"]
+    assert x.shape[:2] == (len(keys), 4) and CATEGORIES.index("mug") in category.tolist()
+    for i, cat in enumerate(category.tolist()):
+        same = torch.allclose(x[i, 3], x[i, 0])
+        assert same == (cat != CATEGORIES.index("mug")), CATEGORIES[cat]
+        assert torch.equal(x[i, 1], x[i, 0])  # the first K − turns are the pose itself
+
+
 def test_gt_noise_initialisation_is_seeded(fm, frames, tmp_path):
     runs = []
     for seed, sub in ((3, "a"), (3, "b"), (4, "c")):
@@ -128,7 +164,8 @@ def test_an_instance_back_after_a_gap_is_reinitialised(fm, frames, tmp_path, mon
     tracked = [(args, kwargs) for args, kwargs in est.calls if "x_init" in kwargs]
     detected = [(args, kwargs) for args, kwargs in est.calls if "x_init" not in kwargs]
     assert len(tracked) == len(frames) - 1  # frames 1..5, one batched call each
-    assert all(kwargs["t0"] == 0.7 and (args[1].num_candidates, args[1].steps) == (3, 2) for args, kwargs in tracked)
+    assert all(kwargs["t0"] == TrackSettings().start_time and (args[1].num_candidates, args[1].steps) == (3, 2)
+               for args, kwargs in tracked)
     lines = _lines(tmp_path)
     last = _by(lines, 1, key)
     for k in (2, 3):  # absent: keeps its last pose, not scored
