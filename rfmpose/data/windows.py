@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from rfmpose.data.camera import Intrinsics, backproject
-from rfmpose.data.crops import BOX_KEYS, FIELD_KEYS, MIN_POINTS, _crop, _Frame, _read_frame, settings_hash
+from rfmpose.data.crops import BOX_KEYS, FIELD_KEYS, MIN_POINTS, _crop, _Frame, _read_frame, mask_box, settings_hash
 from rfmpose.data.frames import KINDS, detect_kind, frame_id, list_frames
 from rfmpose.data.readers import load_mug_meta
 from rfmpose.errors import UserError
@@ -85,7 +85,8 @@ def frame_windows(frame: _Frame, min_points: int, margin: float,
         region = (slice(v0, v1, s), slice(u0, u1, s))
         labels = np.where(sel[region], THIS, np.where(labelled[region], OTHER, ELSE))
         window = Window(frame.depth[region].copy(), labels.astype(np.uint8), (int(v0), int(u0)), frame.intr, s)
-        out.append((window, _crop(frame, np.zeros((0, 3), np.float32), j, 0, 1.0, int(inst), sel)))
+        box = mask_box(sel)
+        out.append((window, _crop(frame, np.zeros((0, 3), np.float32), j, 0, 1.0, int(inst), box, box)))
     return out
 
 

@@ -139,6 +139,8 @@ def test_windows_hold_the_instance_and_its_neighbours_and_back_project_like_crop
                        verbose=False)
     assert len(ws) == len(cs) > 0
     assert list(ws.fields["instance_id"]) == list(cs.fields["instance_id"])
+    for key in ("bbox", "gt_bbox"):  # the 2D boxes of the instance masks, as the crops have them
+        assert np.array_equal(ws.fields[key], cs.fields[key]), key
     for i in range(len(ws)):
         w = ws.window(i)
         if w.stride == 1:  # the exact window cloud is the crop cloud
