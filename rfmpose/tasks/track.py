@@ -18,7 +18,8 @@ Settings (``configs/config.yaml``, ``track:``): ``init`` (``auto``: ``gt_noise``
 files, ``detect`` without | ``gt_noise`` | ``detect``),
 ``start_time`` (t0), ``num_candidates`` (K of a tracked frame), ``steps`` (H' of a tracked
 frame; null: ``round((1 − t0)·sampling.steps)``), ``num_points`` (points of a tracked instance,
-a random subset of ``data.num_points``; null: all), ``min_points`` (an instance with fewer valid
+a random subset of ``data.num_points``; null: all), ``turns`` (of a tracked mug's candidates, how
+many start from its pose turned about its axis), ``min_points`` (an instance with fewer valid
 points counts as absent), ``min_pixels`` (mask pixels, CAPTRA's 50), ``rot_noise_deg`` /
 ``trans_noise_cm`` (the ``gt_noise`` perturbation), ``workers`` (processes reading the next
 frames while the networks run), ``device``. A full single-frame estimate
