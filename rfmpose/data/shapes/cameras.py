@@ -158,7 +158,7 @@ def action_camera(rng: np.random.Generator) -> Built:
 
 
 def instant_camera(rng: np.random.Generator) -> Built:
-    """An instant camera (calibration-only style): a tall, deep block, a large lens barrel low
+    """An instant camera (calibration-only style): a deep block, a large lens barrel low
     and centred, a flash window and a viewfinder on the top corners."""
     p = {
         "width": rng.uniform(0.1, 0.15),
