@@ -441,7 +441,7 @@ def run(cfg: Any) -> int:
                "config": _resolved_config(cfg)}
     metrics_path = run_dir / METRICS_FILE
     preds_path = run_dir / PREDICTIONS_FILE
-    _write_outputs(cfg, run_dir, result.records, metrics, candidates)
+    _write_outputs(cfg, run_dir, result.records, metrics, candidates, opts.nocs_results)
     print(eval_tables(metrics, method))
     med = metrics["median"]
     print(f"\nMedian errors: rotation {med['rot_err']:.2f}°, translation {med['trans_err']:.2f} cm")
@@ -459,12 +459,13 @@ def run(cfg: Any) -> int:
     return 0
 
 
-def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candidates: Any) -> None:
+def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candidates: Any,
+                   nocs_results: bool) -> None:
     """``predictions.jsonl``, ``metrics.json``, ``config.yaml`` (and ``candidates.npz``, the
     figures, ``nocs_results/``) as one transaction: a failed write leaves the run folder as it
     was, never half of two runs. Once they are in place, the outputs of an earlier eval that this
     one did not write (``candidates.npz``, a figure, NOCS result files) are removed: the folder
-    holds one run.
+    holds one run. ``nocs_results``: also write the NOCS result files (``eval.nocs_results``).
 
     Raises:
         UserError: A target that cannot be written, or a write that failed (nothing replaced).
@@ -482,7 +483,7 @@ def _write_outputs(cfg: Any, run_dir: Path, records: list, metrics: dict, candid
     if "confidence" in metrics:
         outputs[run_dir / CONFIDENCE_FIGURE] = reliability_figure(metrics["confidence"], str(metrics.get("method", "")))
     nocs_dir = run_dir / NOCS_RESULTS_DIR
-    if EvalSettings.from_config(cfg).nocs_results:
+    if nocs_results:
         outputs.update({nocs_dir / name: data for name, data in nocs_result_files(records).items()})
     if (run_dir / METRICS_FILE).exists():
         print(f"note: replacing the results of an earlier eval in {run_dir}", file=sys.stderr)
