@@ -103,13 +103,17 @@ def _bowl_shell(R: float, H: float, wall: float, foot: float, curvature: float,
     return lathe(prof + [(0.0, foot_ring + wall)])
 
 
-def salad_bowl(rng: np.random.Generator) -> Built:
-    """A wide, shallow bowl (salad, serving): 20–30 cm across."""
-    p = {"width": rng.uniform(0.2, 0.3), "height_ratio": rng.uniform(0.25, 0.4),
-         "foot_ratio": rng.uniform(0.3, 0.45), "wall": rng.uniform(0.003, 0.008),
-         "curvature": rng.uniform(0.6, 1.0)}
+def _plain_bowl(rng: np.random.Generator, width, height_ratio, foot_ratio, wall, curvature) -> Built:
+    """A bowl of :func:`_bowl_shell` without rim or foot ring, its parameters drawn from the ranges."""
+    p = {"width": rng.uniform(*width), "height_ratio": rng.uniform(*height_ratio),
+         "foot_ratio": rng.uniform(*foot_ratio), "wall": rng.uniform(*wall), "curvature": rng.uniform(*curvature)}
     R = p["width"] / 2
     return [_bowl_shell(R, p["width"] * p["height_ratio"], p["wall"], p["foot_ratio"], p["curvature"])], [0], p
+
+
+def salad_bowl(rng: np.random.Generator) -> Built:
+    """A wide, shallow bowl (salad, serving): 20–30 cm across."""
+    return _plain_bowl(rng, (0.2, 0.3), (0.25, 0.4), (0.3, 0.45), (0.003, 0.008), (0.6, 1.0))
 
 
 def footed_bowl(rng: np.random.Generator) -> Built:
@@ -187,11 +191,7 @@ def sauce_bottle(rng: np.random.Generator) -> Built:
 
 def deep_bowl(rng: np.random.Generator) -> Built:
     """A deep, steep bowl (ramen, mixing): nearly straight walls, as deep as half its width or more."""
-    p = {"width": rng.uniform(0.13, 0.22), "height_ratio": rng.uniform(0.5, 0.7),
-         "foot_ratio": rng.uniform(0.55, 0.75), "wall": rng.uniform(0.003, 0.007),
-         "curvature": rng.uniform(0.0, 0.35)}
-    R = p["width"] / 2
-    return [_bowl_shell(R, p["width"] * p["height_ratio"], p["wall"], p["foot_ratio"], p["curvature"])], [0], p
+    return _plain_bowl(rng, (0.13, 0.22), (0.5, 0.7), (0.55, 0.75), (0.003, 0.007), (0.0, 0.35))
 
 
 def paint_can(rng: np.random.Generator) -> Built:
