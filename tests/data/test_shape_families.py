@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import re
 
 import numpy as np
 import pytest
@@ -100,6 +101,18 @@ def test_selections_split_the_families():
     assert family_names("mug", "none") == []
     with pytest.raises(ValueError, match="role 'secret'"):
         Family("x", lambda rng: None, "secret")
+
+
+def test_selections_join_with_plus():
+    for cat in CATEGORIES:
+        train, calib = family_names(cat, "train"), family_names(cat, "calibration")
+        assert family_names(cat, "train+calibration") == [n for n in FAMILIES[cat] if n in train + calib]
+        assert family_names(cat, "calibration+train") == family_names(cat, "train+calibration")
+        assert family_names(cat, "classic+heldout") == ["classic"] + family_names(cat, "heldout")
+        assert family_names(cat, "all+heldout") == family_names(cat, "all")
+    for bad in ("train+unseen", "train+none", "train+"):
+        with pytest.raises(UserError, match=re.escape(f"families={bad!r}; expected one of") + ".* '\\+'-join"):
+            family_names("mug", bad)
 
 
 def test_classic_selection_draws_the_default_world_shapes_unchanged():

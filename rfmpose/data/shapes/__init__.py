@@ -15,6 +15,8 @@ families with one of the :data:`SELECTIONS`:
 - ``all``: every family;
 - ``none``: no procedural shapes (a world of the user's own meshes, ``data.world.meshes``).
 
+Selections join with ``+``: ``train+calibration`` draws the families of both.
+
 Every generator takes a numpy Generator and returns ``(parts, part_ids, params)``; the mesh is
 centred on its bounding box afterwards (:func:`rfmpose.data.meshes.make_mesh`).
 """
@@ -93,16 +95,19 @@ FAMILIES: dict[str, dict[str, Family]] = {
 
 
 def check_selection(selection: str) -> str:
-    """``selection`` if it is one of :data:`SELECTIONS`, else a one-line error."""
-    if selection not in SELECTIONS:
-        raise UserError(f"world families={selection!r}; expected one of {', '.join(SELECTIONS)}")
+    """``selection`` if it is one of :data:`SELECTIONS` or a ``+``-join of them, else a one-line error."""
+    parts = selection.split("+")
+    if any(p not in SELECTIONS for p in parts) or (len(parts) > 1 and "none" in parts):
+        raise UserError(f"world families={selection!r}; expected one of {', '.join(SELECTIONS)} "
+                        "or a '+'-join of them (none alone)")
     return selection
 
 
 def family_names(category: str, selection: str) -> list[str]:
     """The families of ``category`` that ``selection`` draws, in a fixed order."""
     fams = FAMILIES[category]
-    check_selection(selection)
-    if selection in ("classic", "none"):
-        return ["classic"] if selection == "classic" else []
-    return [n for n, f in fams.items() if selection == "all" or f.role == selection]
+    parts = check_selection(selection).split("+")
+    if parts == ["none"]:
+        return []
+    roles = {"train", "heldout", "calibration"} if "all" in parts else set(parts) - {"classic"}
+    return [n for n, f in fams.items() if f.role in roles or (n == "classic" and "classic" in parts)]
