@@ -62,6 +62,14 @@ class TrackSettings:
             another side than the track's can win the ranking (0: none). A late ``start_time``
             keeps a track steady; these candidates let it still find a handle that reappears.
             At most K − 1 of them.
+        motion: How a tracked instance's previous pose is carried to this frame before the
+            flow refines it: ``centroid`` (its rotation kept, re-centred on the new centroid)
+            or ``icp`` (moved by the ICP motion of its observed cloud,
+            :func:`rfmpose.tracking.motion.register`).
+        smoothing: The weight of a tracked frame's estimate against the carried pose, in (0, 1]
+            (:func:`rfmpose.tracking.motion.smooth`; 1: the estimate as it is). Below 1 it
+            averages the estimates over frames; use it with ``motion=icp``, whose carried pose
+            moves with the object.
     """
 
     init: str = GT_NOISE
@@ -75,6 +83,8 @@ class TrackSettings:
     reinit_confidence: float | None = None
     num_points: int | None = None
     turns: int = 3
+    motion: str = "centroid"
+    smoothing: float = 1.0
 
     def __post_init__(self) -> None:
         if self.init not in INIT_MODES:
@@ -86,6 +96,12 @@ class TrackSettings:
         self.detect = InferenceSettings.of(self.detect)
         if self.num_points is not None and (isinstance(self.num_points, bool) or int(self.num_points) < 16):
             raise ValueError(f"track.num_points must be an integer >= 16 or null, got {self.num_points!r}")
+        from rfmpose.tracking.motion import MOTIONS
+
+        if self.motion not in MOTIONS:
+            raise ValueError(f"track.motion must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
+        if not 0.0 < float(self.smoothing) <= 1.0:
+            raise ValueError(f"track.smoothing must be in (0, 1], got {self.smoothing}")
         if isinstance(self.turns, bool) or int(self.turns) < 0:
             raise ValueError(f"track.turns must be an integer >= 0, got {self.turns!r}")
         if self.reinit_confidence is not None and not 0.0 <= float(self.reinit_confidence) <= 1.0:
@@ -107,12 +123,11 @@ def turned_seeds(R: Tensor, t: Tensor, category: Tensor, k: int, turns: int) -> 
     """Per-candidate seeds ``(B, K, 3, 3)``, ``(B, K, 3)``: each instance's pose K times, the last
     ``turns`` of a mug's turned about its own y axis by ``j·360°/(turns + 1)``, ``j = 1..turns``."""
     from rfmpose.categories import CATEGORIES
+    from rfmpose.geometry.rotations import rotation_about_y
 
     R_k, t_k = R[:, None].repeat(1, k, 1, 1), t[:, None].repeat(1, k, 1)
     angles = torch.arange(1, turns + 1, dtype=R.dtype, device=R.device) * (2 * torch.pi / (turns + 1))
-    c, s_ = torch.cos(angles), torch.sin(angles)
-    turn = torch.zeros(turns, 3, 3, dtype=R.dtype, device=R.device)
-    turn[:, 0, 0], turn[:, 0, 2], turn[:, 1, 1], turn[:, 2, 0], turn[:, 2, 2] = c, s_, 1.0, -s_, c
+    turn = rotation_about_y(angles)
     mugs = torch.as_tensor(category).reshape(-1).to(R.device) == CATEGORIES.index("mug")
     R_k[mugs, k - turns:] = R[mugs][:, None] @ turn
     return R_k, t_k

@@ -5,7 +5,8 @@
 
 - :meth:`TrackState.plan`: an instance with a live state is *tracked* from its previous pose,
   re-centred on the new observed centroid (``t_seed = t_prev − c_prev + c_new``, the rotation
-  kept), i.e. the same pose vector relative to the cloud; an instance seen for the first time,
+  kept), i.e. the same pose vector relative to the cloud, or with ``track.motion=icp`` carried
+  by the motion of its cloud (:func:`rfmpose.tracking.motion.register`); an instance seen for the first time,
   back after frames without enough points, or (``track.reinit_confidence``, with ``init=detect``
   and a calibrated model) whose last confidence fell below the threshold is (re-)initialised
   from ``track.init``: ``gt_noise`` (CAPTRA: the frame's ground truth rotated by |N(0,1)|·5°
@@ -24,10 +25,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from rfmpose.categories import CATEGORIES
+from rfmpose.categories import CATEGORIES, SYMMETRIC_CATEGORIES
 from rfmpose.errors import UserError
 from rfmpose.geometry.rotations import perturb_rotation
 from rfmpose.metrics.errors import pose_errors
@@ -49,6 +51,7 @@ class InstanceState:
         last_frame: Index of the frame of the last pose.
         lost: True while the instance has too few points (re-initialised when it returns).
         confidence: The last pose's confidence (None: the model is not calibrated).
+        points: The observed cloud of that frame ``(N, 3)`` (kept for ``track.motion=icp``).
     """
 
     R: Tensor
@@ -58,6 +61,7 @@ class InstanceState:
     last_frame: int
     lost: bool = False
     confidence: float | None = None
+    points: np.ndarray | None = None
 
 
 def perturb_pose(R: Tensor, t: Tensor, rot_deg: float, trans_cm: float,
@@ -101,6 +105,16 @@ class TrackState:
         return (threshold is not None and self.settings.init == DETECT and state.confidence is not None
                 and state.confidence < threshold)
 
+    def _carried(self, state: InstanceState, points: Tensor, centroid: Tensor) -> tuple[Tensor, Tensor]:
+        """A tracked instance's seed: its previous pose moved as its cloud moved."""
+        if self.settings.motion == "icp" and state.points is not None:
+            from rfmpose.tracking.motion import register
+
+            R_m, t_m = register(state.points, points.detach().cpu().numpy())
+            R_m, t_m = torch.as_tensor(R_m, dtype=torch.float32), torch.as_tensor(t_m, dtype=torch.float32)
+            return R_m @ state.R, R_m @ state.t + t_m
+        return state.R, state.t - state.centroid + centroid
+
     def plan(self, batch: dict[str, Any]) -> dict[str, Any]:
         """What to do with each instance of a frame batch (``mode``: track, gt_noise or detect),
         its seed pose (``seed_R``, ``seed_t``) and whether it restarts (``reinit``)."""
@@ -117,8 +131,7 @@ class TrackState:
             state = self.states.get(key)
             if state is not None and not state.lost and not self._doubted(state):
                 modes.append(TRACK)
-                seed_R[i] = state.R
-                seed_t[i] = state.t - state.centroid + centroids[i]
+                seed_R[i], seed_t[i] = self._carried(state, batch["points"][i], centroids[i])
                 continue
             reinit[i] = state is not None
             modes.append(self.settings.init)
@@ -134,6 +147,22 @@ class TrackState:
             seed_R[noise_rows], seed_t[noise_rows] = R_n, t_n
         return {"mode": modes, "seed_R": seed_R, "seed_t": seed_t, "reinit": reinit}
 
+    def _smoothed(self, plan: dict[str, Any], outputs: dict[str, Any], batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+        """The frame's poses: the network's, averaged with the carried ones for tracked instances
+        (``track.smoothing`` below 1)."""
+        R, t = outputs["R"], outputs["t"]
+        rows = [i for i, m in enumerate(plan["mode"]) if m == TRACK]
+        weight = float(self.settings.smoothing)
+        if weight >= 1.0 or not rows:
+            return R, t
+        from rfmpose.tracking.motion import smooth
+
+        R, t = R.clone(), t.clone()
+        symmetric = torch.tensor([CATEGORIES[int(batch["category"][i])] in SYMMETRIC_CATEGORIES for i in rows])
+        R[rows], t[rows] = smooth(plan["seed_R"][rows].float(), plan["seed_t"][rows].float(), R[rows].float(),
+                                  t[rows].float(), weight, symmetric)
+        return R, t
+
     def update(self, plan: dict[str, Any], outputs: dict[str, Any], batch: dict[str, Any],
                timing: dict[str, float]) -> list[dict[str, Any]]:
         """Store a frame's poses (``outputs`` of ``TrackingModule.predict_step``) as the new
@@ -141,7 +170,7 @@ class TrackState:
         last. ``timing``: ``frame_net_ms`` and ``frame_data_ms`` of the records."""
         keys: list[str] = batch["keys"]
         frame, frame_id = int(batch["frame_index"]), str(batch["frame_id"])
-        R, t = outputs["R"], outputs["t"]
+        R, t = self._smoothed(plan, outputs, batch)
         confidence = outputs.get("confidence")
         lines = []
         errors = (None, None)
@@ -155,8 +184,9 @@ class TrackState:
             conf = None
             if confidence is not None and bool(torch.isfinite(confidence[i])):
                 conf = float(confidence[i])
+            points = batch["points"][i].detach().cpu().numpy().copy() if self.settings.motion == "icp" else None
             self.states[key] = InstanceState(R[i].clone(), t[i].clone(), centroids[i].clone(),
-                                             category, frame, confidence=conf)
+                                             category, frame, confidence=conf, points=points)
             state = TRACKED if mode == TRACK else (REINITIALISED if plan["reinit"][i] else NEW)
             rec = {
                 "frame": frame, "frame_id": frame_id, "instance": key,
