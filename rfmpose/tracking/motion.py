@@ -53,13 +53,14 @@ def register(previous: np.ndarray, current: np.ndarray, distance: float = 0.01, 
 
 
 #: Where the network's estimate and the carried pose differ by more than this (degrees, after
-#: the symmetric categories' free turn), :func:`smooth` takes the estimate as it is: the track
-#: found something the carried pose had wrong (a handle that came into view), not noise.
+#: the symmetric categories' free turn), :func:`smooth` does not average them: the estimate is
+#: either an outlier or a pose the carried one had wrong (a handle that came into view on
+#: another side), and the tracker tells them apart by whether it persists.
 SMOOTHING_GAP_DEG = 15.0
 
 
 def smooth(R_carried: Tensor, t_carried: Tensor, R_est: Tensor, t_est: Tensor, weight: float,
-           symmetric: Tensor) -> tuple[Tensor, Tensor]:
+           symmetric: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """The carried pose moved ``weight`` of the way towards the network's estimate (batched).
 
     Args:
@@ -74,8 +75,9 @@ def smooth(R_carried: Tensor, t_carried: Tensor, R_est: Tensor, t_est: Tensor, w
             turned about that axis to the carried pose's azimuth (which carries no information).
 
     Returns:
-        ``(R (B, 3, 3), t (B, 3))``; rows whose rotations differ by more than
-        :data:`SMOOTHING_GAP_DEG` are the estimate's.
+        ``(R (B, 3, 3), t (B, 3), far (B,))``: ``far`` marks the rows whose rotations differ by
+        more than :data:`SMOOTHING_GAP_DEG`; their ``R`` is the estimate's (the translation is
+        averaged in every row).
     """
     from rfmpose.geometry.rotations import axis_angle_to_matrix, matrix_to_axis_angle, rotation_about_y
 
@@ -88,5 +90,5 @@ def smooth(R_carried: Tensor, t_carried: Tensor, R_est: Tensor, t_est: Tensor, w
     R = R_carried @ axis_angle_to_matrix(weight * step)
     t = t_carried + weight * (t_est - t_carried)
     far = torch.rad2deg(step.norm(dim=-1)) > SMOOTHING_GAP_DEG
-    R[far], t[far] = R_est[far], t_est[far]
-    return R, t
+    R[far] = R_est[far]
+    return R, t, far

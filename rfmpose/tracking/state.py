@@ -52,6 +52,7 @@ class InstanceState:
         lost: True while the instance has too few points (re-initialised when it returns).
         confidence: The last pose's confidence (None: the model is not calibrated).
         points: The observed cloud of that frame ``(N, 3)`` (kept for ``track.motion=icp``).
+        far: Whether that frame's estimate was far from the carried pose (``track.smoothing``).
     """
 
     R: Tensor
@@ -62,6 +63,7 @@ class InstanceState:
     lost: bool = False
     confidence: float | None = None
     points: np.ndarray | None = None
+    far: bool = False
 
 
 def perturb_pose(R: Tensor, t: Tensor, rot_deg: float, trans_cm: float,
@@ -147,21 +149,29 @@ class TrackState:
             seed_R[noise_rows], seed_t[noise_rows] = R_n, t_n
         return {"mode": modes, "seed_R": seed_R, "seed_t": seed_t, "reinit": reinit}
 
-    def _smoothed(self, plan: dict[str, Any], outputs: dict[str, Any], batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
-        """The frame's poses: the network's, averaged with the carried ones for tracked instances
-        (``track.smoothing`` below 1)."""
+    def _smoothed(self, plan: dict[str, Any], outputs: dict[str, Any], batch: dict[str, Any]) -> tuple:
+        """The frame's poses with ``track.smoothing`` below 1: a tracked instance's estimate
+        averaged with its carried pose; one far from it (:func:`~rfmpose.tracking.motion.smooth`)
+        is held off for a frame (the carried rotation kept) and taken when the next frame's is
+        far too. Returns ``(R, t, far)``, ``far`` per instance (False where not tracked)."""
         R, t = outputs["R"], outputs["t"]
+        far = [False] * len(plan["mode"])
         rows = [i for i, m in enumerate(plan["mode"]) if m == TRACK]
         weight = float(self.settings.smoothing)
         if weight >= 1.0 or not rows:
-            return R, t
+            return R, t, far
         from rfmpose.tracking.motion import smooth
 
         R, t = R.clone(), t.clone()
         symmetric = torch.tensor([CATEGORIES[int(batch["category"][i])] in SYMMETRIC_CATEGORIES for i in rows])
-        R[rows], t[rows] = smooth(plan["seed_R"][rows].float(), plan["seed_t"][rows].float(), R[rows].float(),
-                                  t[rows].float(), weight, symmetric)
-        return R, t
+        R_c = plan["seed_R"][rows].float()
+        R_s, t_s, far_s = smooth(R_c, plan["seed_t"][rows].float(), R[rows].float(), t[rows].float(), weight,
+                                 symmetric)
+        for j, i in enumerate(rows):
+            far[i] = bool(far_s[j])
+            held = far[i] and not self.states[batch["keys"][i]].far
+            R[i], t[i] = (R_c[j] if held else R_s[j]), t_s[j]
+        return R, t, far
 
     def update(self, plan: dict[str, Any], outputs: dict[str, Any], batch: dict[str, Any],
                timing: dict[str, float]) -> list[dict[str, Any]]:
@@ -170,7 +180,7 @@ class TrackState:
         last. ``timing``: ``frame_net_ms`` and ``frame_data_ms`` of the records."""
         keys: list[str] = batch["keys"]
         frame, frame_id = int(batch["frame_index"]), str(batch["frame_id"])
-        R, t = self._smoothed(plan, outputs, batch)
+        R, t, far = self._smoothed(plan, outputs, batch)
         confidence = outputs.get("confidence")
         lines = []
         errors = (None, None)
@@ -186,7 +196,7 @@ class TrackState:
                 conf = float(confidence[i])
             points = batch["points"][i].detach().cpu().numpy().copy() if self.settings.motion == "icp" else None
             self.states[key] = InstanceState(R[i].clone(), t[i].clone(), centroids[i].clone(),
-                                             category, frame, confidence=conf, points=points)
+                                             category, frame, confidence=conf, points=points, far=far[i])
             state = TRACKED if mode == TRACK else (REINITIALISED if plan["reinit"][i] else NEW)
             rec = {
                 "frame": frame, "frame_id": frame_id, "instance": key,

@@ -107,11 +107,12 @@ def test_smooth_moves_the_carried_pose_part_of_the_way_to_the_estimate(seed):
     R_e = R_c @ torch.stack([_torch_rotation(rng, 8.0) for _ in range(4)])
     t_c, t_e = torch.zeros(4, 3), torch.full((4, 3), 0.02)
     none = torch.zeros(4, dtype=torch.bool)
-    R, t = smooth(R_c, t_c, R_e, t_e, 0.25, none)
+    R, t, far = smooth(R_c, t_c, R_e, t_e, 0.25, none)
+    assert not far.any()
     torch.testing.assert_close(geodesic_angle(R_c, R), 0.25 * geodesic_angle(R_c, R_e), atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(geodesic_angle(R, R_e), 0.75 * geodesic_angle(R_c, R_e), atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(t, torch.full((4, 3), 0.005))
-    R1, t1 = smooth(R_c, t_c, R_e, t_e, 1.0, none)
+    R1, t1, _ = smooth(R_c, t_c, R_e, t_e, 1.0, none)
     torch.testing.assert_close(R1, R_e, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(t1, t_e)
 
@@ -126,13 +127,15 @@ def test_smooth_ignores_a_symmetric_estimates_turn_and_keeps_a_far_estimate():
     turned = R_e @ rotation_about_y(torch.tensor([1.3, -2.0]))
     t = torch.zeros(2, 3)
     symmetric = torch.tensor([True, True])
-    R_a, _ = smooth(R_c, t, R_e, t, 0.5, symmetric)
-    R_b, _ = smooth(R_c, t, turned, t, 0.5, symmetric)
+    R_a, _, far_a = smooth(R_c, t, R_e, t, 0.5, symmetric)
+    R_b, _, far_b = smooth(R_c, t, turned, t, 0.5, symmetric)
+    assert not far_a.any() and not far_b.any()
     torch.testing.assert_close(R_a, R_b, atol=1e-5, rtol=1e-5)
     assert float(geodesic_angle(R_c, R_a).max()) < np.radians(3.01)
     # without the symmetry the turned estimate is far (> 15°): taken as it is
-    R_f, _ = smooth(R_c, t, turned, t, 0.5, torch.tensor([False, False]))
+    R_f, _, far = smooth(R_c, t, turned, t, 0.5, torch.tensor([False, False]))
     torch.testing.assert_close(R_f, turned)
+    assert far.all()
 
 
 def test_a_smoothing_outside_0_1_is_refused():
@@ -142,6 +145,8 @@ def test_a_smoothing_outside_0_1_is_refused():
 
 
 def test_smoothing_records_and_carries_the_smoothed_pose(fm, frames, tmp_path, monkeypatch):
+    """Each tracked frame records the smoothed pose; an estimate far from the carried pose is
+    held off (the carried rotation recorded) unless the previous frame's was far too."""
     import json
 
     import rfmpose.tracking.motion as motion
@@ -151,22 +156,57 @@ def test_smoothing_records_and_carries_the_smoothed_pose(fm, frames, tmp_path, m
 
     def spy(R_c, t_c, R_e, t_e, weight, symmetric):
         out = original(R_c, t_c, R_e, t_e, weight, symmetric)
-        seen.append((R_c, R_e, weight, symmetric, out))
+        seen.append((R_c, weight, symmetric, out))
         return out
 
     monkeypatch.setattr(motion, "smooth", spy)
     settings = TrackSettings(start_time=0.7, turns=0, motion="icp", smoothing=0.5, num_candidates=3, steps=2,
                              detect={"num_candidates": 3, "steps": 3, "refine": {"passes": 0}})
-    cb = track_sequence(fm, frames[:3], tmp_path, settings)
-    assert len(seen) == 2 and all(w == 0.5 for _, _, w, _, _ in seen)  # frames 1 and 2; frame 0 is the seed
+    cb = track_sequence(fm, frames[:4], tmp_path, settings)
+    assert len(seen) == 3 and all(w == 0.5 for _, w, _, _ in seen)  # frames 1-3; frame 0 is the seed
     keys = list(frames[0].samples)
     from rfmpose.categories import CATEGORIES, SYMMETRIC_CATEGORIES
 
     cats = [CATEGORIES[int(frames[1].samples[k]["category"])] for k in keys]
-    assert seen[0][3].tolist() == [c in SYMMETRIC_CATEGORIES for c in cats]
+    assert seen[0][2].tolist() == [c in SYMMETRIC_CATEGORIES for c in cats]
     lines = [json.loads(x) for x in (tmp_path / "track.jsonl").read_text().splitlines()]
-    R_smoothed = seen[-1][4][0]
+    for frame in (2, 3):
+        R_c, _, _, (R_s, t_s, far) = seen[frame - 1]
+        before = seen[frame - 2][3][2]
+        for i, key in enumerate(keys):
+            (rec,) = [r for r in lines if r["frame"] == frame and r["instance"] == key]
+            held = bool(far[i]) and not bool(before[i])
+            torch.testing.assert_close(torch.tensor(rec["R"]), R_c[i] if held else R_s[i], atol=1e-6, rtol=1e-6)
+            torch.testing.assert_close(torch.tensor(rec["t"]), t_s[i], atol=1e-6, rtol=1e-6)
     for i, key in enumerate(keys):
-        (rec,) = [r for r in lines if r["frame"] == 2 and r["instance"] == key]
-        torch.testing.assert_close(torch.tensor(rec["R"]), R_smoothed[i], atol=1e-6, rtol=1e-6)
-        torch.testing.assert_close(cb.states[key].R, R_smoothed[i])
+        assert cb.states[key].far == bool(seen[-1][3][2][i])
+
+
+def test_a_far_estimate_is_held_off_one_frame_then_taken():
+    from rfmpose.categories import CATEGORIES
+    from rfmpose.tracking.state import TrackState
+
+    state = TrackState(TrackSettings(smoothing=0.5))
+    points = torch.randn(1, 64, 3) * 0.02 + torch.tensor([0.0, 0.0, 0.7])
+    camera = torch.tensor([CATEGORIES.index("camera")])
+
+    def frame(index, R_est):
+        batch = {"keys": ["cam"], "points": points, "category": camera, "frame_index": index,
+                 "frame_id": f"f{index}", "R": torch.eye(3)[None], "t": torch.tensor([[0.0, 0.0, 0.7]])}
+        plan = state.plan(batch)
+        (line,) = state.update(plan, {"R": R_est[None], "t": plan["seed_t"].clone()}, batch, {})
+        return plan, torch.tensor(line["R"])
+
+    frame(0, torch.eye(3))  # the perturbed ground truth, as it starts
+    start = state.states["cam"].R.clone()
+    flipped = start @ torch.tensor(_rotation(np.random.default_rng(0), 40.0), dtype=torch.float32)
+    _, first = frame(1, flipped)
+    torch.testing.assert_close(first, start, atol=1e-6, rtol=1e-6)  # held off: the carried rotation
+    assert state.states["cam"].far
+    _, second = frame(2, flipped)
+    torch.testing.assert_close(second, flipped, atol=1e-6, rtol=1e-6)  # far again: taken
+    near = flipped @ torch.tensor(_rotation(np.random.default_rng(1), 4.0), dtype=torch.float32)
+    _, third = frame(3, near)
+    assert not state.states["cam"].far
+    angle = float(geodesic_angle(flipped[None], third[None]))
+    torch.testing.assert_close(angle, 0.5 * float(geodesic_angle(flipped[None], near[None])), atol=1e-5, rtol=1e-4)
