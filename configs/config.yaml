@@ -53,8 +53,8 @@ track:
   steps: null          # H' of a tracked frame; null: round((1 - start_time) * sampling.steps)
   num_points: null     # points of a tracked instance (a random subset of data.num_points); null: all
   turns: 3             # of a tracked mug's K candidates, this many start from its pose turned about its axis
-  motion: centroid     # how a tracked pose is carried to the next frame: centroid (rotation kept) | icp (its cloud's ICP motion)
-  smoothing: 1.0       # weight of a tracked frame's estimate against the carried pose, (0, 1]; 1: the estimate
+  motion: icp          # how a tracked pose is carried to the next frame: centroid (rotation kept) | icp (its cloud's ICP motion)
+  smoothing: 0.3       # weight of a tracked frame's estimate against the carried pose, (0, 1]; 1: the estimate
   min_points: 50       # fewer valid points: the instance counts as absent (keeps its last pose)
   min_pixels: 50       # mask pixels of a tracked instance (CAPTRA)
   rot_noise_deg: 5.0   # gt_noise: |N(0,1)| * this about a random axis

@@ -83,8 +83,8 @@ class TrackSettings:
     reinit_confidence: float | None = None
     num_points: int | None = None
     turns: int = 3
-    motion: str = "centroid"
-    smoothing: float = 1.0
+    motion: str = "icp"
+    smoothing: float = 0.3
 
     def __post_init__(self) -> None:
         if self.init not in INIT_MODES:

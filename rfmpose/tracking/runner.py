@@ -48,8 +48,8 @@ def settings_from_config(cfg: Any, labelled: bool = True) -> TrackSettings:
         trans_noise_cm=float(tr.get("trans_noise_cm", 3.0)), seed=int(cfg.get("seed", 0)),
         reinit_confidence=None if tr.get("reinit_confidence") is None else float(tr.reinit_confidence),
         num_points=None if tr.get("num_points") is None else int_setting("track.num_points", tr.num_points),
-        turns=int_setting("track.turns", tr.get("turns", 0), minimum=0), motion=str(tr.get("motion", "centroid")),
-        smoothing=float(tr.get("smoothing", 1.0)),
+        turns=int_setting("track.turns", tr.get("turns", 0), minimum=0), motion=str(tr.get("motion", TrackSettings.motion)),
+        smoothing=float(tr.get("smoothing", TrackSettings.smoothing)),
     )
 
 

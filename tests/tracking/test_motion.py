@@ -182,31 +182,38 @@ def test_smoothing_records_and_carries_the_smoothed_pose(fm, frames, tmp_path, m
         assert cb.states[key].far == bool(seen[-1][3][2][i])
 
 
+class _OneCamera:
+    """A TrackState fed frames of one camera instance whose estimate the test chooses."""
+
+    def __init__(self, smoothing):
+        from rfmpose.categories import CATEGORIES
+        from rfmpose.tracking.state import TrackState
+
+        self.state = TrackState(TrackSettings(smoothing=smoothing))
+        self.points = torch.randn(1, 64, 3) * 0.02 + torch.tensor([0.0, 0.0, 0.7])
+        self.category = torch.tensor([CATEGORIES.index("camera")])
+        self.index = 0
+
+    def frame(self, R_est):
+        """Feed one frame; the recorded rotation."""
+        batch = {"keys": ["cam"], "points": self.points, "category": self.category, "frame_index": self.index,
+                 "frame_id": f"f{self.index}", "R": torch.eye(3)[None], "t": torch.tensor([[0.0, 0.0, 0.7]])}
+        self.index += 1
+        plan = self.state.plan(batch)
+        (line,) = self.state.update(plan, {"R": R_est[None], "t": plan["seed_t"].clone()}, batch, {})
+        return torch.tensor(line["R"])
+
+
 def test_a_far_estimate_is_held_off_one_frame_then_taken():
-    from rfmpose.categories import CATEGORIES
-    from rfmpose.tracking.state import TrackState
-
-    state = TrackState(TrackSettings(smoothing=0.5))
-    points = torch.randn(1, 64, 3) * 0.02 + torch.tensor([0.0, 0.0, 0.7])
-    camera = torch.tensor([CATEGORIES.index("camera")])
-
-    def frame(index, R_est):
-        batch = {"keys": ["cam"], "points": points, "category": camera, "frame_index": index,
-                 "frame_id": f"f{index}", "R": torch.eye(3)[None], "t": torch.tensor([[0.0, 0.0, 0.7]])}
-        plan = state.plan(batch)
-        (line,) = state.update(plan, {"R": R_est[None], "t": plan["seed_t"].clone()}, batch, {})
-        return plan, torch.tensor(line["R"])
-
-    frame(0, torch.eye(3))  # the perturbed ground truth, as it starts
-    start = state.states["cam"].R.clone()
+    cam = _OneCamera(0.5)
+    cam.frame(torch.eye(3))  # the perturbed ground truth, as it starts
+    start = cam.state.states["cam"].R.clone()
     flipped = start @ torch.tensor(_rotation(np.random.default_rng(0), 40.0), dtype=torch.float32)
-    _, first = frame(1, flipped)
-    torch.testing.assert_close(first, start, atol=1e-6, rtol=1e-6)  # held off: the carried rotation
-    assert state.states["cam"].far
-    _, second = frame(2, flipped)
-    torch.testing.assert_close(second, flipped, atol=1e-6, rtol=1e-6)  # far again: taken
+    torch.testing.assert_close(cam.frame(flipped), start, atol=1e-6, rtol=1e-6)  # held off: the carried rotation
+    assert cam.state.states["cam"].far
+    torch.testing.assert_close(cam.frame(flipped), flipped, atol=1e-6, rtol=1e-6)  # far again: taken
     near = flipped @ torch.tensor(_rotation(np.random.default_rng(1), 4.0), dtype=torch.float32)
-    _, third = frame(3, near)
-    assert not state.states["cam"].far
+    third = cam.frame(near)
+    assert not cam.state.states["cam"].far
     angle = float(geodesic_angle(flipped[None], third[None]))
     torch.testing.assert_close(angle, 0.5 * float(geodesic_angle(flipped[None], near[None])), atol=1e-5, rtol=1e-4)

@@ -49,6 +49,7 @@ class _Spy:
 def test_each_frame_starts_from_the_previous_estimate(fm, frames, tmp_path, monkeypatch):
     spy = _Spy(monkeypatch, fm, "sample")
     settings = TrackSettings(start_time=0.7, turns=0,  # one pass: one sample per frame, every candidate from the seed
+                             motion="centroid", smoothing=1.0,  # the seed re-centred, the estimate recorded as it is
                              **{**FAST, "detect": {**FAST["detect"], "refine": {"passes": 0}}})
     cb = track_sequence(fm, frames, tmp_path, settings)
     lines = _lines(tmp_path)
