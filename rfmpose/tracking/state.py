@@ -4,17 +4,19 @@
 :class:`TrackState` plans a frame and takes its poses back:
 
 - :meth:`TrackState.plan`: an instance with a live state is *tracked* from its previous pose,
-  re-centred on the new observed centroid (``t_seed = t_prev − c_prev + c_new``, the rotation
-  kept), i.e. the same pose vector relative to the cloud, or with ``track.motion=icp`` carried
-  by the motion of its cloud (:func:`rfmpose.tracking.motion.register`); an instance seen for the first time,
-  back after frames without enough points, or (``track.reinit_confidence``, with ``init=detect``
-  and a calibrated model) whose last confidence fell below the threshold is (re-)initialised
-  from ``track.init``: ``gt_noise`` (CAPTRA: the frame's ground truth rotated by |N(0,1)|·5°
-  about a random axis and shifted by N(0,1)·3 cm in a random direction, seeded) or ``detect``
-  (a full single-frame estimate);
-- :meth:`TrackState.update`: stores the poses as the new state and returns one record per
-  instance (the lines of ``track.jsonl``); an instance absent from the frame keeps its last pose
-  and gets a ``"lost"`` record.
+  carried to this frame: by the motion of its cloud with ``track.motion=icp``
+  (:func:`rfmpose.tracking.motion.register`), or re-centred on the new observed centroid
+  (``t_seed = t_prev − c_prev + c_new``, the rotation kept: the same pose vector relative to
+  the cloud); an instance seen for the first time, back after frames without enough points, or
+  (``track.reinit_confidence``, with ``init=detect`` and a calibrated model) whose last
+  confidence fell below the threshold is (re-)initialised from ``track.init``: ``gt_noise``
+  (CAPTRA: the frame's ground truth rotated by |N(0,1)|·5° about a random axis and shifted by
+  N(0,1)·3 cm in a random direction, seeded) or ``detect`` (a full single-frame estimate);
+- :meth:`TrackState.update`: stores the poses as the new state (with ``track.smoothing`` below
+  1, a tracked instance's estimate averaged with its carried pose,
+  :func:`rfmpose.tracking.motion.smooth`) and returns one record per instance (the lines of
+  ``track.jsonl``); an instance absent from the frame keeps its last pose and gets a ``"lost"``
+  record.
 
 Records with ``"scored": true`` enter the metrics: tracked frames and ``detect`` initialisations
 (predictions); ``gt_noise`` initialisations are given, not predicted, and are not scored.
