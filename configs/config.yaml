@@ -59,7 +59,7 @@ track:
   min_pixels: 50       # mask pixels of a tracked instance (CAPTRA)
   rot_noise_deg: 5.0   # gt_noise: |N(0,1)| * this about a random axis
   trans_noise_cm: 3.0  # gt_noise: N(0,1) * this in a random direction
-  reinit_confidence: null  # init=detect, calibrated model: detect afresh below this confidence (null: never)
+  reinit_confidence: 0.3   # init=detect, calibrated model: detect afresh below this confidence (null: never)
   workers: 0           # processes reading the next frames while the networks run (0: none)
   device: cpu
 

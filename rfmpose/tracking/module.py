@@ -80,7 +80,7 @@ class TrackSettings:
     rot_noise_deg: float = 5.0
     trans_noise_cm: float = 3.0
     seed: int = 0
-    reinit_confidence: float | None = None
+    reinit_confidence: float | None = 0.3
     num_points: int | None = None
     turns: int = 3
     motion: str = "icp"
