@@ -34,7 +34,7 @@ def icp(source: np.ndarray, target: np.ndarray, dist: float, plane: bool) -> np.
     return np.asarray(result.transformation)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     import torch
 
     from rfmpose.categories import CATEGORIES
@@ -48,7 +48,7 @@ def main() -> None:
     ap.add_argument("--dist", type=float, default=0.01, help="ICP correspondence distance (m)")
     ap.add_argument("--point-to-point", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     total = defaultdict(list)
     for seq in args.seqs:
         source = FrameSource(seq, num_points=args.points)
@@ -76,6 +76,7 @@ def main() -> None:
             total[cat] += v
         print(seq, _table(hits))
     print("all", _table(total))
+    return 0
 
 
 def _table(hits: dict) -> str:
@@ -88,4 +89,4 @@ def _table(hits: dict) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

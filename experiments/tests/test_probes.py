@@ -111,3 +111,17 @@ def test_second_pass_probe_scores_every_pass(tiny_world, probe):
     table = results[(0.0, 0)]
     assert set(table) == set(probe("second_pass").PASSES)
     assert len({len(row) for row in table.values()}) == 1
+
+
+def test_icp_propagation_carries_each_instance_from_its_perturbed_start(tmp_path, probe, capsys):
+    """On a tiny world's sequence: one line per sequence and one over all, a 5°5cm per category."""
+    from rfmpose.data.synth import generate_world
+    from rfmpose.testing.fixtures import TINY_WORLD
+
+    world = generate_world(tmp_path / "seqworld", seed=0, progress=False,
+                           **{**TINY_WORLD, "train_scenes": 0, "test_scenes": 0, "train_shapes": 0})
+    seq = world / "seq" / "scene_1"
+    assert probe("icp_propagation").main([str(seq), "--points", "128"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith(str(seq) + " 5°5cm ") and lines[-1].startswith("all 5°5cm ")
+    assert lines[-1].split(": ", 1)[1] == lines[0].split(": ", 1)[1]  # one sequence: the same table
