@@ -1,8 +1,9 @@
 """How far does frame-to-frame registration alone carry a pose? No network: each instance starts
 from its perturbed ground truth (the tracking protocol's first frame) and is carried from frame
-to frame by ICP of its observed cloud onto the next frame's.
+to frame by ICP of its observed cloud onto the next frame's (:func:`rfmpose.tracking.motion.register`,
+what ``track.motion=icp`` carries a track's pose by).
 
-    python experiments/probes/icp_propagation.py SEQ [SEQ ...] [--points 1024] [--dist 0.01] [--seed 0]
+    python experiments/probes/icp_propagation.py SEQ [SEQ ...] [--points 256] [--dist 0.01] [--seed 0]
 
 Prints, per sequence and over all of them, 5°5cm (%) per category and the mean rotation error,
 with the tracking protocol's symmetry-aware errors.
@@ -16,42 +17,24 @@ from collections import defaultdict
 import numpy as np
 
 
-def icp(source: np.ndarray, target: np.ndarray, dist: float, plane: bool) -> np.ndarray:
-    """The rigid 4x4 transform taking ``source`` onto ``target`` (started from their centroids)."""
-    import open3d as o3d
-
-    src, tgt = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
-    src.points, tgt.points = o3d.utility.Vector3dVector(source), o3d.utility.Vector3dVector(target)
-    init = np.eye(4)
-    init[:3, 3] = target.mean(0) - source.mean(0)
-    reg = o3d.pipelines.registration
-    if plane:
-        tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * dist, max_nn=20))
-        method = reg.TransformationEstimationPointToPlane()
-    else:
-        method = reg.TransformationEstimationPointToPoint()
-    result = reg.registration_icp(src, tgt, dist, init, method, reg.ICPConvergenceCriteria(max_iteration=30))
-    return np.asarray(result.transformation)
-
-
 def main(argv: list[str] | None = None) -> int:
     import torch
 
     from rfmpose.categories import CATEGORIES
     from rfmpose.data.sequences import FrameSource
     from rfmpose.metrics.errors import pose_errors
+    from rfmpose.tracking.motion import register
     from rfmpose.tracking.state import perturb_pose
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("seqs", nargs="+")
-    ap.add_argument("--points", type=int, default=1024)
+    ap.add_argument("--points", type=int, default=256, help="points of each cloud ICP reads")
     ap.add_argument("--dist", type=float, default=0.01, help="ICP correspondence distance (m)")
-    ap.add_argument("--point-to-point", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     total = defaultdict(list)
     for seq in args.seqs:
-        source = FrameSource(seq, num_points=args.points)
+        source = FrameSource(seq, num_points=1024)
         gen = torch.Generator().manual_seed(args.seed)
         poses, clouds = {}, {}
         hits = defaultdict(list)
@@ -62,9 +45,9 @@ def main(argv: list[str] | None = None) -> int:
                     R, t = perturb_pose(s["R"][None], s["t"][None], 5.0, 3.0, gen)
                     poses[key] = (R[0].numpy().astype(np.float64), t[0].numpy().astype(np.float64))
                 else:
-                    T = icp(clouds[key], pts, args.dist, not args.point_to_point)
+                    R_m, t_m = register(clouds[key], pts, distance=args.dist, points=args.points)
                     R, t = poses[key]
-                    poses[key] = (T[:3, :3] @ R, T[:3, :3] @ t + T[:3, 3])
+                    poses[key] = (R_m @ R, R_m @ t + t_m)
                     rot, tr = pose_errors(torch.tensor(poses[key][0], dtype=torch.float32)[None],
                                           torch.tensor(poses[key][1], dtype=torch.float32)[None],
                                           s["R"][None].float(), s["t"][None].float(), s["category"].reshape(1),
