@@ -46,9 +46,11 @@ def settings_from_config(cfg: Any, labelled: bool = True) -> TrackSettings:
         init=init, start_time=t0, num_candidates=int_setting("track.num_candidates", tr.num_candidates),
         steps=steps, detect=detect, rot_noise_deg=float(tr.get("rot_noise_deg", 5.0)),
         trans_noise_cm=float(tr.get("trans_noise_cm", 3.0)), seed=int(cfg.get("seed", 0)),
-        reinit_confidence=None if tr.get("reinit_confidence") is None else float(tr.reinit_confidence),
+        reinit_confidence=None if (rc := tr.get("reinit_confidence", TrackSettings.reinit_confidence)) is None
+        else float(rc),
         num_points=None if tr.get("num_points") is None else int_setting("track.num_points", tr.num_points),
-        turns=int_setting("track.turns", tr.get("turns", 0), minimum=0), motion=str(tr.get("motion", TrackSettings.motion)),
+        turns=int_setting("track.turns", tr.get("turns", TrackSettings.turns), minimum=0),
+        motion=str(tr.get("motion", TrackSettings.motion)),
         smoothing=float(tr.get("smoothing", TrackSettings.smoothing)),
     )
 
